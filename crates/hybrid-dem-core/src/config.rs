@@ -1,0 +1,171 @@
+//! Case files: TOML with the same keys as the Python keywords, validated in one place.
+//!
+//! ```toml
+//! [bounding_box]          # the paper's case (spec section 9); every key optional
+//! n = 4000                # particles [-]
+//! solids_fraction = 0.4   # [-], (0, 0.6]
+//! restitution = 1.0       # [-], (0, 1]
+//! stiffness = 2e4         # k_n [N/m]
+//! diameter = 3e-3         # [m]
+//! density = 2500.0        # [kg/m^3]
+//! max_velocity = 0.15     # [m/s]
+//! seed = 1
+//! friction = 0.0          # [-]
+//! periodic = [false, false, false]
+//! equilibration_sweeps = 1000
+//!
+//! [run]                   # every key optional
+//! scheme = "soft"
+//! dt_factor = 10.0        # soft-sphere steps per collision time [-], >= 1
+//! end_time = 0.1          # [s]
+//! sample_every = 5e-4     # [s]; default end_time / 200
+//! gravity = [0.0, 0.0, 0.0]  # [m/s^2]
+//! threads = 2             # default: all cores
+//! vtk_every = 0.01        # [s]; default: no VTK output
+//! ```
+//!
+//! Unknown keys and wrong types are refused with the key path (serde `deny_unknown_fields`).
+
+use crate::error::{check, Error, Result};
+use crate::integrate::Scheme;
+use crate::setup::BoundingBox;
+use crate::simulation::SimulationParams;
+use crate::vec3::Vec3;
+use serde::{Deserialize, Serialize};
+
+/// Run settings of a case file (`[run]`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RunConfig {
+    pub scheme: Scheme,
+    /// Soft-sphere steps per collision time [-], >= 1.
+    pub dt_factor: f64,
+    /// Simulated time to reach [s].
+    pub end_time: f64,
+    /// Sampling period of the diagnostics [s]; `None` = end_time / 200.
+    pub sample_every: Option<f64>,
+    /// Uniform gravity [m/s^2].
+    pub gravity: Vec3,
+    /// Worker threads; `None` = all cores.
+    pub threads: Option<usize>,
+    /// Verlet-list skin [m]; `None` = 0.1 mean diameter.
+    pub skin: Option<f64>,
+    /// Period of VTK particle output [s]; `None` = none.
+    pub vtk_every: Option<f64>,
+}
+
+impl Default for RunConfig {
+    fn default() -> Self {
+        RunConfig {
+            scheme: Scheme::Soft,
+            dt_factor: 10.0,
+            end_time: 0.1,
+            sample_every: None,
+            gravity: [0.0; 3],
+            threads: None,
+            skin: None,
+            vtk_every: None,
+        }
+    }
+}
+
+impl RunConfig {
+    pub fn validate(&self) -> Result<()> {
+        check("end_time", self.end_time).positive("s")?;
+        check("dt_factor", self.dt_factor).finite()?;
+        if self.dt_factor < 1.0 {
+            return Err(Error::config("dt_factor", self.dt_factor, "must be >= 1"));
+        }
+        if let Some(s) = self.sample_every {
+            check("sample_every", s).positive("s")?;
+        }
+        if let Some(s) = self.vtk_every {
+            check("vtk_every", s).positive("s")?;
+        }
+        if let Some(s) = self.skin {
+            check("skin", s).positive("m")?;
+        }
+        if self.threads == Some(0) {
+            return Err(Error::config("threads", 0, "must be >= 1"));
+        }
+        for (k, &g) in self.gravity.iter().enumerate() {
+            check(&format!("gravity[{k}]"), g).finite()?;
+        }
+        Ok(())
+    }
+}
+
+/// A whole case file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct CaseFile {
+    pub bounding_box: BoundingBox,
+    pub run: RunConfig,
+}
+
+impl CaseFile {
+    /// Parses and validates TOML text; `origin` names the source in messages.
+    pub fn from_toml(text: &str, origin: &str) -> Result<Self> {
+        let case: CaseFile = toml::from_str(text).map_err(|e| {
+            Error::config(
+                "case file",
+                origin,
+                e.to_string().trim().replace('\n', " | "),
+            )
+        })?;
+        case.validate()?;
+        Ok(case)
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        self.bounding_box.validate()?;
+        self.run.validate()
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("a case serialises")
+    }
+
+    /// The simulation parameters this case asks for.
+    pub fn params(&self) -> SimulationParams {
+        SimulationParams {
+            stiffness: self.bounding_box.stiffness,
+            restitution: self.bounding_box.restitution,
+            friction: self.bounding_box.friction,
+            gravity: self.run.gravity,
+            scheme: self.run.scheme,
+            dt_factor: self.run.dt_factor,
+            skin: self.run.skin,
+            threads: self.run.threads,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_the_paper_case() {
+        let c = CaseFile::from_toml("", "empty").unwrap();
+        assert_eq!(c.bounding_box.n, 4000);
+        assert_eq!(c.run.end_time, 0.1);
+        let back = CaseFile::from_toml(&c.to_toml(), "round trip").unwrap();
+        assert_eq!(back, c);
+    }
+
+    #[test]
+    fn unknown_keys_and_bad_values_are_refused() {
+        let e = CaseFile::from_toml("[bounding_box]\nnn = 3\n", "x.toml").unwrap_err();
+        assert!(e.to_string().contains("nn"), "{e}");
+        let e = CaseFile::from_toml("[run]\nend_time = -1.0\n", "x.toml").unwrap_err();
+        assert!(e.to_string().contains("end_time"), "{e}");
+        let e = CaseFile::from_toml("[bounding_box]\nrestitution = 1.5\n", "x.toml").unwrap_err();
+        assert!(
+            e.to_string().contains("restitution") && e.to_string().contains("(0, 1]"),
+            "{e}"
+        );
+        let e = CaseFile::from_toml("[run]\nscheme = \"fast\"\n", "x.toml").unwrap_err();
+        assert!(e.to_string().contains("scheme"), "{e}");
+    }
+}

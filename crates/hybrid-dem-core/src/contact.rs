@@ -1,0 +1,248 @@
+//! Linear spring-dashpot (LSD) contact law with a Coulomb-limited tangential spring.
+//!
+//! Normal law (spec `hybrid-scheme.md` section 2, eqs. E1-E6; Tsuji et al. 1993):
+//!
+//! ```text
+//! m_eff  = m_a m_b / (m_a + m_b)       (particle-particle)      m_eff = m_a (particle-wall)   E1
+//! omega0 = sqrt(k_n / m_eff)                                                                  E2
+//! zeta   = -ln e / sqrt(pi^2 + ln^2 e)                                                        E3
+//! eta_n  = 2 zeta sqrt(m_eff k_n)                  [N s/m]                                     E4
+//! omega_d = omega0 sqrt(1 - zeta^2)                                                            E5
+//! t_coll = pi / omega_d                            [s]                                         E6
+//! F_n on a = -(k_n delta + eta_n g_n) n            (n from a to b, g_n > 0 approaching)       E29
+//! ```
+//!
+//! The contact ends when the overlap `delta` returns to zero, and the force is *not* clipped when
+//! it turns slightly attractive at the very end: this is the convention under which E3 and E6
+//! hold exactly (spec A13; LIGGGHTS `limitForce off`).
+//!
+//! Tangential law (E30-E31, Cundall & Strack 1979): a spring `xi` integrated from the tangential
+//! relative velocity of the contact points, rotated into the current tangent plane each step with
+//! its length kept (as LAMMPS `gran/hooke/history`), a dashpot, and a Coulomb cap `mu |F_n|` that
+//! resets the spring to the slip length. `k_t = (2/7) k_n` makes the tangential oscillation period
+//! of solid spheres equal to the normal one (LIGGGHTS `ktToKnUser`), and `eta_t = (2/7) eta_n`
+//! gives it the same damping ratio, so a sticking contact has tangential restitution close to e.
+
+use crate::error::{check, Result};
+use crate::vec3::{self, Vec3};
+use std::f64::consts::PI;
+
+/// Ratio k_t / k_n of tangential to normal stiffness (solid spheres: equal periods).
+pub const TANGENTIAL_STIFFNESS_RATIO: f64 = 2.0 / 7.0;
+
+/// Material parameters of the contact law, shared by particle-particle and particle-wall contacts.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ContactLaw {
+    /// Normal spring stiffness k_n [N/m].
+    pub stiffness: f64,
+    /// Normal coefficient of restitution e [-], in (0, 1].
+    pub restitution: f64,
+    /// Coulomb friction coefficient mu [-]; 0 disables the tangential spring.
+    pub friction: f64,
+    /// Damping ratio zeta [-] derived from e (E3).
+    pub zeta: f64,
+}
+
+impl ContactLaw {
+    pub fn new(stiffness: f64, restitution: f64, friction: f64) -> Result<Self> {
+        check("stiffness", stiffness).positive("N/m")?;
+        check("restitution", restitution).in_half_open(0.0, 1.0)?;
+        check("friction", friction).non_negative("(dimensionless)")?;
+        Ok(ContactLaw {
+            stiffness,
+            restitution,
+            friction,
+            zeta: damping_ratio(restitution),
+        })
+    }
+
+    /// Tangential stiffness k_t [N/m].
+    #[inline]
+    pub fn tangential_stiffness(&self) -> f64 {
+        TANGENTIAL_STIFFNESS_RATIO * self.stiffness
+    }
+
+    /// Normal dashpot coefficient eta_n [N s/m] for effective mass `m_eff` [kg] (E4).
+    #[inline]
+    pub fn damping(&self, m_eff: f64) -> f64 {
+        2.0 * self.zeta * (m_eff * self.stiffness).sqrt()
+    }
+
+    /// Undamped angular frequency omega0 [1/s] (E2).
+    #[inline]
+    pub fn omega0(&self, m_eff: f64) -> f64 {
+        (self.stiffness / m_eff).sqrt()
+    }
+
+    /// Damped angular frequency omega_d [1/s] (E5).
+    #[inline]
+    pub fn omega_d(&self, m_eff: f64) -> f64 {
+        self.omega0(m_eff) * (1.0 - self.zeta * self.zeta).sqrt()
+    }
+
+    /// Duration of one contact t_coll = pi / omega_d [s] (E6).
+    #[inline]
+    pub fn collision_time(&self, m_eff: f64) -> f64 {
+        PI / self.omega_d(m_eff)
+    }
+
+    /// Exact head-on overlap delta(tau) [m] of a contact that started at tau = 0 with normal
+    /// approach speed `u0` [m/s] (E8).
+    pub fn overlap_at(&self, m_eff: f64, u0: f64, tau: f64) -> f64 {
+        let w0 = self.omega0(m_eff);
+        let wd = self.omega_d(m_eff);
+        u0 / wd * (-self.zeta * w0 * tau).exp() * (wd * tau).sin()
+    }
+
+    /// Exact overlap rate d(delta)/dt [m/s] of the same contact (E9).
+    pub fn overlap_rate_at(&self, m_eff: f64, u0: f64, tau: f64) -> f64 {
+        let w0 = self.omega0(m_eff);
+        let wd = self.omega_d(m_eff);
+        let z = self.zeta;
+        u0 * (-z * w0 * tau).exp()
+            * ((wd * tau).cos() - z / (1.0 - z * z).sqrt() * (wd * tau).sin())
+    }
+}
+
+/// Damping ratio zeta [-] that gives restitution e for the LSD law (E3).
+pub fn damping_ratio(restitution: f64) -> f64 {
+    let ln_e = restitution.ln();
+    -ln_e / (PI * PI + ln_e * ln_e).sqrt()
+}
+
+/// Effective mass of a pair [kg] (E1a).
+#[inline]
+pub fn effective_mass(m_a: f64, m_b: f64) -> f64 {
+    m_a * m_b / (m_a + m_b)
+}
+
+/// Result of evaluating one soft contact over one (sub-)step.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct ContactForce {
+    /// Total contact force on body a [N].
+    pub force: Vec3,
+    /// Tangential part of the force on a [N] (for the torque, E31).
+    pub tangential: Vec3,
+    /// Energy dissipated by the normal dashpot over the step [J].
+    pub dissipated_normal: f64,
+    /// Energy dissipated by the tangential dashpot and by Coulomb slip over the step [J].
+    pub dissipated_tangential: f64,
+}
+
+/// Evaluates the LSD contact between body a and body b.
+///
+/// * `n` - unit normal from a to b [-]; `delta` - overlap [m], > 0;
+/// * `g` - relative velocity of the contact points, `v_a - v_b + (R_a w_a + R_b w_b) x n` [m/s];
+/// * `m_eff` [kg]; `xi` - tangential spring [m], updated in place (unused when mu = 0);
+/// * `h` - the step over which `xi` grows and dissipation is accrued [s].
+///
+/// Written so that swapping a and b (n -> -n, g -> -g, xi -> -xi) negates every vector output
+/// exactly: each pair is evaluated from both sides and must give opposite forces to round-off.
+#[inline]
+pub fn soft_contact(
+    law: &ContactLaw,
+    n: Vec3,
+    delta: f64,
+    g: Vec3,
+    m_eff: f64,
+    xi: &mut Vec3,
+    h: f64,
+) -> ContactForce {
+    let g_n = vec3::dot(g, n);
+    let eta_n = law.damping(m_eff);
+    let f_n_mag = law.stiffness * delta + eta_n * g_n;
+    let mut out = ContactForce {
+        force: vec3::scale(n, -f_n_mag),
+        tangential: vec3::ZERO,
+        dissipated_normal: eta_n * g_n * g_n * h,
+        dissipated_tangential: 0.0,
+    };
+    if law.friction > 0.0 {
+        let k_t = law.tangential_stiffness();
+        let eta_t = TANGENTIAL_STIFFNESS_RATIO * eta_n;
+        let g_t = vec3::axpy(g, -g_n, n);
+        // Rotate the stored spring into the current tangent plane, keeping its length.
+        let old_len2 = vec3::norm2(*xi);
+        let mut xi_p = vec3::axpy(*xi, -vec3::dot(*xi, n), n);
+        let p_len2 = vec3::norm2(xi_p);
+        if p_len2 > 0.0 {
+            xi_p = vec3::scale(xi_p, (old_len2 / p_len2).sqrt());
+        }
+        let mut xi_new = vec3::axpy(xi_p, h, g_t);
+        let mut f_t = vec3::add(vec3::scale(xi_new, -k_t), vec3::scale(g_t, -eta_t));
+        let f_t_mag = vec3::norm(f_t);
+        let limit = law.friction * f_n_mag.abs();
+        if f_t_mag > limit {
+            f_t = vec3::scale(f_t, limit / f_t_mag);
+            xi_new = vec3::scale(vec3::axpy(f_t, eta_t, g_t), -1.0 / k_t);
+        }
+        // Work taken from the particles by F_t minus what the spring stored is dissipated.
+        let stored = 0.5 * k_t * (vec3::norm2(xi_new) - old_len2);
+        out.dissipated_tangential = -vec3::dot(f_t, g_t) * h - stored;
+        out.force = vec3::add(out.force, f_t);
+        out.tangential = f_t;
+        *xi = xi_new;
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn damping_ratio_limits() {
+        assert_eq!(damping_ratio(1.0), 0.0);
+        // e = 0.9 -> zeta = 0.03352 (spec table 2.3).
+        assert!((damping_ratio(0.9) - 0.03352).abs() < 1e-5);
+    }
+
+    #[test]
+    fn analytic_solution_returns_to_zero_with_speed_e_u0() {
+        for &e in &[1.0, 0.9, 0.7, 0.5] {
+            let law = ContactLaw::new(2e4, e, 0.0).unwrap();
+            let m_eff = 1.7671e-5;
+            let t = law.collision_time(m_eff);
+            let u0 = 0.3;
+            assert!(law.overlap_at(m_eff, u0, t).abs() < 1e-15);
+            let rebound = -law.overlap_rate_at(m_eff, u0, t);
+            assert!((rebound / u0 - e).abs() < 1e-12, "e={e}: {}", rebound / u0);
+        }
+    }
+
+    #[test]
+    fn paper_collision_time() {
+        // Spec table 2.3: d = 3 mm, rho = 2500, k = 2e4 -> t_coll,pp = 9.3384e-5 s.
+        let m = 2500.0 * PI * 0.003f64.powi(3) / 6.0;
+        let law = ContactLaw::new(2e4, 1.0, 0.0).unwrap();
+        let t = law.collision_time(effective_mass(m, m));
+        assert!((t - 9.3384e-5).abs() < 1e-9, "{t}");
+        let tw = law.collision_time(m);
+        assert!((tw / t - 2f64.sqrt()).abs() < 1e-12);
+    }
+
+    #[test]
+    fn swapping_bodies_negates_force_exactly() {
+        let law = ContactLaw::new(2e4, 0.8, 0.4).unwrap();
+        let n = {
+            let v = [0.3, -0.2, 0.9];
+            vec3::scale(v, 1.0 / vec3::norm(v))
+        };
+        let g = [0.11, 0.05, -0.2];
+        let mut xi_a = [1e-6, 2e-6, -1e-6];
+        let mut xi_b = vec3::neg(xi_a);
+        let fa = soft_contact(&law, n, 1e-5, g, 1e-5, &mut xi_a, 1e-6);
+        let fb = soft_contact(
+            &law,
+            vec3::neg(n),
+            1e-5,
+            vec3::neg(g),
+            1e-5,
+            &mut xi_b,
+            1e-6,
+        );
+        assert_eq!(fa.force, vec3::neg(fb.force));
+        assert_eq!(xi_a, vec3::neg(xi_b));
+        assert_eq!(fa.dissipated_tangential, fb.dissipated_tangential);
+    }
+}

@@ -1,0 +1,203 @@
+//! Classic soft-sphere DEM (the baseline of Buist et al. 2017, spec section 8).
+//!
+//! Step order (velocity Verlet, kick-drift-kick; spec A14):
+//!
+//! ```text
+//! step(h):
+//!   v += (F/m + g) h/2;  w += T/I h/2           # first half kick, with F, T from the last step
+//!   x += v h                                    # drift; track max displacement, check finite
+//!   if max |x - x_ref| > skin/2: rebuild Verlet list (cell list), carry contact history
+//!   F, T = sum over contacts of E29-E31 at x(t+h), with the half-step velocities
+//!          (dashpot and tangential spring use v(t+h/2), as LAMMPS nve/sphere)
+//!   v += (F/m + g) h/2;  w += T/I h/2           # second half kick
+//! ```
+//!
+//! Contacts start when the overlap becomes positive at a force evaluation and end when it
+//! returns to zero or below; these instants feed the collision statistics. Each particle sums its
+//! own contacts from its full neighbour list in a fixed order, so the step is parallel over
+//! particles and bit-identical for any thread count.
+
+use crate::collisions::{Body, ContactChange};
+use crate::contact::{effective_mass, soft_contact, ContactLaw};
+use crate::neighbor::Entry;
+use crate::vec3::{self, Vec3};
+
+/// Force and torque on one particle [N], [N m].
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Load {
+    pub force: Vec3,
+    pub torque: Vec3,
+}
+
+/// Read-only inputs of the force kernel.
+pub struct ForceInputs<'a> {
+    pub positions: &'a [Vec3],
+    pub velocities: &'a [Vec3],
+    pub angular_velocities: &'a [Vec3],
+    pub radii: &'a [f64],
+    pub masses: &'a [f64],
+    pub law: &'a ContactLaw,
+    pub shifts: &'a [Vec3; 27],
+    /// Box lengths [m] and which axes are walled.
+    pub lengths: Vec3,
+    pub walled: [bool; 3],
+    /// Step [s] over which springs grow and dissipation accrues.
+    pub h: f64,
+}
+
+/// Mutable per-particle outputs of the force kernel.
+pub struct ForceOutputs<'a> {
+    pub load: &'a mut Load,
+    /// Energy dissipated so far by this particle's contacts, (normal, tangential) [J]; a pair's
+    /// loss is split half and half between its two particles.
+    pub dissipated: &'a mut [f64; 2],
+    pub entries: &'a mut [Entry],
+    /// Tangential springs of `entries` (empty slice when friction is off).
+    pub xi: &'a mut [Vec3],
+    /// Bit `2 axis + upper` set while touching that wall.
+    pub wall_touching: &'a mut u8,
+    /// Tangential spring of the wall contact on each axis (`None` when friction is off).
+    pub wall_xi: Option<&'a mut [Vec3; 3]>,
+    /// Contacts of this particle that started or ended (pairs reported by the lower index).
+    pub changes: &'a mut Vec<ContactChange>,
+}
+
+/// Sums the contact forces on particle `i` and updates its contact state (E29-E31).
+#[inline]
+pub fn particle_forces(i: usize, inp: &ForceInputs, mut out: ForceOutputs) {
+    let xi_pos = inp.positions[i];
+    let v_i = inp.velocities[i];
+    let w_i = inp.angular_velocities[i];
+    let r_i = inp.radii[i];
+    let m_i = inp.masses[i];
+    let friction = !out.xi.is_empty();
+    let mut load = Load::default();
+    let mut diss = [0.0; 2];
+    for (k, e) in out.entries.iter_mut().enumerate() {
+        let j = e.j as usize;
+        let d = vec3::sub(
+            vec3::add(inp.positions[j], inp.shifts[e.image as usize]),
+            xi_pos,
+        );
+        let sigma = r_i + inp.radii[j];
+        let dist2 = vec3::norm2(d);
+        if dist2 < sigma * sigma {
+            let dist = dist2.sqrt();
+            let n = vec3::scale(d, 1.0 / dist);
+            let delta = sigma - dist;
+            let spin = vec3::add(
+                vec3::scale(w_i, r_i),
+                vec3::scale(inp.angular_velocities[j], inp.radii[j]),
+            );
+            let g = vec3::add(vec3::sub(v_i, inp.velocities[j]), vec3::cross(spin, n));
+            let m_eff = effective_mass(m_i, inp.masses[j]);
+            let mut scratch = vec3::ZERO;
+            let spring = if friction {
+                &mut out.xi[k]
+            } else {
+                &mut scratch
+            };
+            let cf = soft_contact(inp.law, n, delta, g, m_eff, spring, inp.h);
+            load.force = vec3::add(load.force, cf.force);
+            if friction {
+                load.torque =
+                    vec3::add(load.torque, vec3::scale(vec3::cross(n, cf.tangential), r_i));
+            }
+            diss[0] += 0.5 * cf.dissipated_normal;
+            diss[1] += 0.5 * cf.dissipated_tangential;
+            if !e.touching {
+                e.touching = true;
+                if i < j {
+                    out.changes.push(ContactChange {
+                        particle: i as u32,
+                        other: Body::Particle(e.j),
+                        started: true,
+                    });
+                }
+            }
+        } else if e.touching {
+            e.touching = false;
+            if friction {
+                out.xi[k] = vec3::ZERO;
+            }
+            if i < j {
+                out.changes.push(ContactChange {
+                    particle: i as u32,
+                    other: Body::Particle(e.j),
+                    started: false,
+                });
+            }
+        }
+    }
+    for axis in 0..3 {
+        if !inp.walled[axis] {
+            continue;
+        }
+        for upper in [false, true] {
+            let bit = 1u8 << (2 * axis + upper as usize);
+            let gap = if upper {
+                inp.lengths[axis] - xi_pos[axis] - r_i
+            } else {
+                xi_pos[axis] - r_i
+            };
+            let was = *out.wall_touching & bit != 0;
+            if gap < 0.0 {
+                let mut n = vec3::ZERO;
+                n[axis] = if upper { 1.0 } else { -1.0 };
+                let g = vec3::add(v_i, vec3::cross(vec3::scale(w_i, r_i), n));
+                let mut scratch = vec3::ZERO;
+                let spring = match out.wall_xi.as_deref_mut() {
+                    Some(s) => &mut s[axis],
+                    None => &mut scratch,
+                };
+                let cf = soft_contact(inp.law, n, -gap, g, m_i, spring, inp.h);
+                load.force = vec3::add(load.force, cf.force);
+                if friction {
+                    load.torque =
+                        vec3::add(load.torque, vec3::scale(vec3::cross(n, cf.tangential), r_i));
+                }
+                diss[0] += cf.dissipated_normal;
+                diss[1] += cf.dissipated_tangential;
+                if !was {
+                    *out.wall_touching |= bit;
+                    out.changes.push(ContactChange {
+                        particle: i as u32,
+                        other: Body::Wall((2 * axis + upper as usize) as u8),
+                        started: true,
+                    });
+                }
+            } else if was {
+                *out.wall_touching &= !bit;
+                if let Some(s) = out.wall_xi.as_deref_mut() {
+                    s[axis] = vec3::ZERO;
+                }
+                out.changes.push(ContactChange {
+                    particle: i as u32,
+                    other: Body::Wall((2 * axis + upper as usize) as u8),
+                    started: false,
+                });
+            }
+        }
+    }
+    *out.load = load;
+    out.dissipated[0] += diss[0];
+    out.dissipated[1] += diss[1];
+}
+
+/// Half kick: `v += (F/m + g) h/2`, `w += T/I h/2`.
+#[inline]
+pub fn half_kick(
+    v: &mut Vec3,
+    w: &mut Vec3,
+    load: &Load,
+    inv_m: f64,
+    inv_i: f64,
+    gravity: Vec3,
+    h: f64,
+) {
+    let hh = 0.5 * h;
+    for k in 0..3 {
+        v[k] += (load.force[k] * inv_m + gravity[k]) * hh;
+        w[k] += load.torque[k] * inv_i * hh;
+    }
+}

@@ -1,0 +1,362 @@
+//! Neighbour search: a cell list that feeds a full Verlet list with skin, and a brute-force
+//! search kept as the test oracle.
+//!
+//! The Verlet list of particle i holds every j != i (and the periodic image of j) whose surface
+//! gap is below `skin`: `|x_j + s - x_i| < R_i + R_j + skin`. Each pair is stored from both
+//! sides, so each particle gathers its own forces in a fixed order: no scatter, no atomics, and
+//! bit-identical results for any thread count. The list stays valid while no particle has moved
+//! more than `skin / 2` since the build (then no pair can have closed the gap unseen).
+//!
+//! Per-entry contact state (`touching`, the tangential spring `xi`) lives beside the entry and is
+//! carried over to the new list at every rebuild, keyed by the partner j (only one image of j can
+//! be within reach, since the box is validated to be longer than twice the list cut-off).
+
+use crate::domain::{image_code, Domain, IDENTITY_IMAGE};
+use crate::par;
+use crate::vec3::{self, Vec3};
+
+/// One neighbour of a particle.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Entry {
+    /// Storage index of the neighbour.
+    pub j: u32,
+    /// Periodic image of j that is near i (see [`crate::domain::image_code`]).
+    pub image: u8,
+    /// Whether the pair overlapped at the last force evaluation.
+    pub touching: bool,
+}
+
+/// A uniform grid of cells, each at least `cell` wide, with particles bucketed by counting sort.
+#[derive(Debug, Clone)]
+pub struct CellGrid {
+    origin: Vec3,
+    width: Vec3,
+    pub dims: [usize; 3],
+    periodic: [bool; 3],
+    /// CSR offsets into `particles`, one per cell plus one.
+    pub cell_start: Vec<u32>,
+    /// Particle indices, sorted by cell, ascending within a cell.
+    pub particles: Vec<u32>,
+    /// Cell of every particle.
+    pub cell_of: Vec<u32>,
+}
+
+impl CellGrid {
+    /// Buckets `positions` into cells no narrower than `cell` [m]. Positions on periodic axes
+    /// must lie in `[0, L)` up to the drift allowed by the skin.
+    pub fn new(positions: &[Vec3], domain: &Domain, cell: f64) -> Self {
+        let n = positions.len();
+        let mut origin = [0.0; 3];
+        let mut extent = [0.0; 3];
+        for k in 0..3 {
+            if domain.periodic[k] {
+                extent[k] = domain.lengths.expect("periodic axis has a length")[k];
+            } else {
+                let (lo, hi) = positions
+                    .iter()
+                    .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), x| {
+                        (lo.min(x[k]), hi.max(x[k]))
+                    });
+                origin[k] = lo;
+                extent[k] = (hi - lo).max(0.0);
+            }
+        }
+        // Cap the number of cells near 2N (a dilute gas in a huge domain must not allocate a
+        // grid much larger than the particle count).
+        let mut cell = cell;
+        loop {
+            let cells: f64 = (0..3)
+                .map(|k| (extent[k] / cell).floor().max(1.0))
+                .product();
+            if cells <= 2.0 * n as f64 + 27.0 {
+                break;
+            }
+            cell *= 1.26;
+        }
+        let mut dims = [1usize; 3];
+        let mut width = [cell; 3];
+        for k in 0..3 {
+            dims[k] = ((extent[k] / cell).floor() as usize).max(1);
+            width[k] = if dims[k] > 1 {
+                extent[k] / dims[k] as f64
+            } else {
+                extent[k].max(cell)
+            };
+        }
+        let mut grid = CellGrid {
+            origin,
+            width,
+            dims,
+            periodic: domain.periodic,
+            cell_start: vec![0; dims[0] * dims[1] * dims[2] + 1],
+            particles: vec![0; n],
+            cell_of: vec![0; n],
+        };
+        for i in 0..n {
+            let c = grid.cell_index(grid.coords(positions[i]));
+            grid.cell_of[i] = c as u32;
+            grid.cell_start[c + 1] += 1;
+        }
+        for c in 0..grid.cell_start.len() - 1 {
+            grid.cell_start[c + 1] += grid.cell_start[c];
+        }
+        let mut fill = grid.cell_start.clone();
+        for i in 0..n {
+            let c = grid.cell_of[i] as usize;
+            grid.particles[fill[c] as usize] = i as u32;
+            fill[c] += 1;
+        }
+        grid
+    }
+
+    #[inline]
+    fn coords(&self, x: Vec3) -> [usize; 3] {
+        let mut c = [0usize; 3];
+        for k in 0..3 {
+            let f = ((x[k] - self.origin[k]) / self.width[k]).floor();
+            let d = self.dims[k] as f64;
+            let f = if self.periodic[k] { f.rem_euclid(d) } else { f };
+            c[k] = f.clamp(0.0, d - 1.0) as usize;
+        }
+        c
+    }
+
+    #[inline]
+    fn cell_index(&self, c: [usize; 3]) -> usize {
+        c[0] + self.dims[0] * (c[1] + self.dims[1] * c[2])
+    }
+
+    /// Calls `f(cell, image)` for every neighbouring cell of `cell` (itself included) and the
+    /// periodic image offset that brings its particles next to `cell`.
+    #[inline]
+    pub fn for_each_neighbor_cell(&self, cell: usize, mut f: impl FnMut(usize, u8)) {
+        let c = [
+            cell % self.dims[0],
+            (cell / self.dims[0]) % self.dims[1],
+            cell / (self.dims[0] * self.dims[1]),
+        ];
+        for oz in -1i32..=1 {
+            for oy in -1i32..=1 {
+                'offset: for ox in -1i32..=1 {
+                    let o = [ox, oy, oz];
+                    let mut nc = [0usize; 3];
+                    let mut img = [0i32; 3];
+                    for k in 0..3 {
+                        let d = self.dims[k] as i32;
+                        let mut v = c[k] as i32 + o[k];
+                        if self.periodic[k] {
+                            if v < 0 {
+                                v += d;
+                                img[k] = -1;
+                            } else if v >= d {
+                                v -= d;
+                                img[k] = 1;
+                            }
+                        } else if v < 0 || v >= d {
+                            continue 'offset;
+                        }
+                        nc[k] = v as usize;
+                    }
+                    f(self.cell_index(nc), image_code(img));
+                }
+            }
+        }
+    }
+
+    /// Particles in cell `c`.
+    #[inline]
+    pub fn cell(&self, c: usize) -> &[u32] {
+        &self.particles[self.cell_start[c] as usize..self.cell_start[c + 1] as usize]
+    }
+}
+
+/// Full Verlet list in CSR form, with per-entry contact history.
+#[derive(Debug, Clone, Default)]
+pub struct NeighborList {
+    /// Surface-gap margin of the list [m].
+    pub skin: f64,
+    /// CSR offsets: the entries of particle i are `entries[start[i]..start[i+1]]`.
+    pub start: Vec<u32>,
+    pub entries: Vec<Entry>,
+    /// Tangential spring of each entry [m] (empty when friction is off).
+    pub xi: Vec<Vec3>,
+    /// Positions at the last build [m].
+    pub reference: Vec<Vec3>,
+    /// Number of builds so far.
+    pub builds: u64,
+}
+
+impl NeighborList {
+    pub fn new(skin: f64) -> Self {
+        NeighborList {
+            skin,
+            ..Default::default()
+        }
+    }
+
+    /// Entries of particle i.
+    #[inline]
+    pub fn of(&self, i: usize) -> &[Entry] {
+        &self.entries[self.start[i] as usize..self.start[i + 1] as usize]
+    }
+
+    /// Rebuilds the list from scratch and carries over `touching` and `xi` of existing pairs.
+    pub fn build(
+        &mut self,
+        positions: &[Vec3],
+        radii: &[f64],
+        domain: &Domain,
+        shifts: &[Vec3; 27],
+        with_springs: bool,
+    ) {
+        let n = positions.len();
+        let r_max = radii.iter().cloned().fold(0.0, f64::max);
+        let grid = CellGrid::new(positions, domain, 2.0 * r_max + self.skin);
+        let skin = self.skin;
+        let cuts = par::chunk_cuts(n);
+        let ranges: Vec<(usize, usize)> = cuts.windows(2).map(|w| (w[0], w[1])).collect();
+        let per_chunk: Vec<(Vec<u32>, Vec<Entry>)> = par::map(ranges, |(a, b)| {
+            let mut counts = Vec::with_capacity(b - a);
+            let mut entries = Vec::new();
+            for i in a..b {
+                let before = entries.len();
+                let xi = positions[i];
+                let ri = radii[i];
+                grid.for_each_neighbor_cell(grid.cell_of[i] as usize, |c, image| {
+                    let s = shifts[image as usize];
+                    for &j in grid.cell(c) {
+                        if j as usize == i && image == IDENTITY_IMAGE {
+                            continue;
+                        }
+                        let d = vec3::sub(vec3::add(positions[j as usize], s), xi);
+                        let reach = ri + radii[j as usize] + skin;
+                        if vec3::norm2(d) < reach * reach {
+                            entries.push(Entry {
+                                j,
+                                image,
+                                touching: false,
+                            });
+                        }
+                    }
+                });
+                counts.push((entries.len() - before) as u32);
+            }
+            (counts, entries)
+        });
+        let mut start = Vec::with_capacity(n + 1);
+        start.push(0u32);
+        let total: usize = per_chunk.iter().map(|(_, e)| e.len()).sum();
+        let mut entries = Vec::with_capacity(total);
+        for (counts, e) in per_chunk {
+            for c in counts {
+                start.push(start.last().unwrap() + c);
+            }
+            entries.extend_from_slice(&e);
+        }
+        let mut xi = if with_springs {
+            vec![[0.0; 3]; entries.len()]
+        } else {
+            Vec::new()
+        };
+
+        if self.start.len() == n + 1 {
+            // Carry the contact history over, matching partners by j.
+            let old = &*self;
+            let cuts_e: Vec<usize> = cuts.iter().map(|&i| start[i] as usize).collect();
+            let e_parts = par::split_at_cuts(&mut entries, &cuts_e);
+            let xi_parts: Vec<Option<&mut [Vec3]>> = if with_springs {
+                par::split_at_cuts(&mut xi, &cuts_e)
+                    .into_iter()
+                    .map(Some)
+                    .collect()
+            } else {
+                (0..e_parts.len()).map(|_| None).collect()
+            };
+            let work: Vec<_> = e_parts
+                .into_iter()
+                .zip(xi_parts)
+                .zip(cuts.windows(2).map(|w| w[0]))
+                .collect();
+            let start_ref = &start;
+            par::for_each(work, |((e_part, mut xi_part), first)| {
+                let base = start_ref[first] as usize;
+                let mut i = first;
+                for k in 0..e_part.len() {
+                    let global = base + k;
+                    while start_ref[i + 1] as usize <= global {
+                        i += 1;
+                    }
+                    let lo = old.start[i] as usize;
+                    let hi = old.start[i + 1] as usize;
+                    for o in lo..hi {
+                        let oe = old.entries[o];
+                        if oe.j == e_part[k].j {
+                            e_part[k].touching = oe.touching;
+                            if let (Some(x), false) = (xi_part.as_deref_mut(), old.xi.is_empty()) {
+                                x[k] = old.xi[o];
+                            }
+                            break;
+                        }
+                    }
+                }
+            });
+        }
+        self.start = start;
+        self.entries = entries;
+        self.xi = xi;
+        self.reference = positions.to_vec();
+        self.builds += 1;
+    }
+
+    /// Largest squared displacement since the last build [m^2].
+    pub fn max_displacement2(&self, positions: &[Vec3]) -> f64 {
+        positions
+            .iter()
+            .zip(&self.reference)
+            .map(|(x, r)| vec3::norm2(vec3::sub(*x, *r)))
+            .fold(0.0, f64::max)
+    }
+
+    /// The unordered pairs `(i, j, image)` with i < j, for comparison with the oracle.
+    pub fn pairs(&self) -> Vec<(u32, u32, u8)> {
+        let mut out = Vec::new();
+        for i in 0..self.start.len().saturating_sub(1) {
+            for e in self.of(i) {
+                if (i as u32) < e.j {
+                    out.push((i as u32, e.j, e.image));
+                }
+            }
+        }
+        out.sort_unstable();
+        out
+    }
+}
+
+/// O(N^2) oracle: all pairs i < j (any periodic image) with surface gap below `skin`.
+pub fn brute_force_pairs(
+    positions: &[Vec3],
+    radii: &[f64],
+    domain: &Domain,
+    skin: f64,
+) -> Vec<(u32, u32, u8)> {
+    let shifts = domain.image_shifts();
+    let mut out = Vec::new();
+    let n = positions.len();
+    for i in 0..n {
+        for j in i + 1..n {
+            for (code, s) in shifts.iter().enumerate() {
+                let o = crate::domain::image_offsets(code as u8);
+                if (0..3).any(|k| o[k] != 0 && !domain.periodic[k]) {
+                    continue;
+                }
+                let d = vec3::sub(vec3::add(positions[j], *s), positions[i]);
+                let reach = radii[i] + radii[j] + skin;
+                if vec3::norm2(d) < reach * reach {
+                    out.push((i as u32, j as u32, code as u8));
+                }
+            }
+        }
+    }
+    out.sort_unstable();
+    out
+}

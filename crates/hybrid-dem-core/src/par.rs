@@ -1,0 +1,139 @@
+//! Deterministic data-parallel helpers.
+//!
+//! Work is split into chunks of a fixed number of particles, independent of the thread count, and
+//! every result is either written per particle or gathered in chunk order. No floating-point
+//! reduction depends on how rayon schedules the chunks, so 1, 2 or N threads give bit-identical
+//! results. Without the `parallel` feature the same chunks run in order on one thread.
+
+#[cfg(feature = "parallel")]
+use rayon::prelude::*;
+
+/// Particles per work chunk.
+pub const CHUNK: usize = 256;
+
+/// Splits `slice` at the given ascending `cuts` (first 0, last `slice.len()`).
+pub fn split_at_cuts<'a, T>(mut slice: &'a mut [T], cuts: &[usize]) -> Vec<&'a mut [T]> {
+    let mut out = Vec::with_capacity(cuts.len().saturating_sub(1));
+    for w in cuts.windows(2) {
+        let (head, tail) = std::mem::take(&mut slice).split_at_mut(w[1] - w[0]);
+        out.push(head);
+        slice = tail;
+    }
+    out
+}
+
+/// Chunk boundaries `[0, CHUNK, 2 CHUNK, ..., n]` over `n` particles.
+pub fn chunk_cuts(n: usize) -> Vec<usize> {
+    let mut cuts: Vec<usize> = (0..n).step_by(CHUNK).collect();
+    cuts.push(n);
+    if n == 0 {
+        cuts.insert(0, 0);
+    }
+    cuts
+}
+
+/// Runs `f` on every item, in parallel when the feature is on.
+pub fn for_each<I, F>(items: Vec<I>, f: F)
+where
+    I: Send,
+    F: Fn(I) + Sync + Send,
+{
+    #[cfg(feature = "parallel")]
+    items.into_par_iter().for_each(f);
+    #[cfg(not(feature = "parallel"))]
+    items.into_iter().for_each(f);
+}
+
+/// Maps every item and returns the results in item order.
+pub fn map<I, R, F>(items: Vec<I>, f: F) -> Vec<R>
+where
+    I: Send,
+    R: Send,
+    F: Fn(I) -> R + Sync + Send,
+{
+    #[cfg(feature = "parallel")]
+    return items.into_par_iter().map(f).collect();
+    #[cfg(not(feature = "parallel"))]
+    return items.into_iter().map(f).collect();
+}
+
+/// Applies `f(global_index, item)` to every element of `data`, chunked.
+pub fn for_each_indexed<T, F>(data: &mut [T], f: F)
+where
+    T: Send,
+    F: Fn(usize, &mut T) + Sync + Send,
+{
+    #[cfg(feature = "parallel")]
+    data.par_chunks_mut(CHUNK).enumerate().for_each(|(c, s)| {
+        for (k, x) in s.iter_mut().enumerate() {
+            f(c * CHUNK + k, x)
+        }
+    });
+    #[cfg(not(feature = "parallel"))]
+    for (i, x) in data.iter_mut().enumerate() {
+        f(i, x)
+    }
+}
+
+/// Runs `f` inside `pool` if one is given (fixed thread count), else on the global pool.
+pub struct Threads {
+    #[cfg(feature = "parallel")]
+    pool: Option<rayon::ThreadPool>,
+    count: usize,
+}
+
+impl Threads {
+    /// `None` = all cores. Fails only if the OS cannot start threads.
+    pub fn new(threads: Option<usize>) -> crate::Result<Self> {
+        #[cfg(feature = "parallel")]
+        {
+            let pool = match threads {
+                Some(k) => Some(
+                    rayon::ThreadPoolBuilder::new()
+                        .num_threads(k)
+                        .build()
+                        .map_err(|e| crate::Error::config("threads", k, e.to_string()))?,
+                ),
+                None => None,
+            };
+            let count = threads.unwrap_or_else(rayon::current_num_threads);
+            Ok(Threads { pool, count })
+        }
+        #[cfg(not(feature = "parallel"))]
+        Ok(Threads {
+            count: threads.unwrap_or(1).min(1),
+        })
+    }
+
+    pub fn count(&self) -> usize {
+        self.count
+    }
+
+    pub fn install<R: Send>(&self, f: impl FnOnce() -> R + Send) -> R {
+        #[cfg(feature = "parallel")]
+        if let Some(p) = &self.pool {
+            return p.install(f);
+        }
+        f()
+    }
+}
+
+impl std::fmt::Debug for Threads {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "Threads({})", self.count)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    #[test]
+    fn split_covers_everything() {
+        let mut v: Vec<usize> = (0..1000).collect();
+        let cuts = chunk_cuts(1000);
+        let parts = split_at_cuts(&mut v, &cuts);
+        assert_eq!(parts.len(), 4);
+        assert_eq!(parts.iter().map(|p| p.len()).sum::<usize>(), 1000);
+        assert_eq!(parts[3][0], 768);
+    }
+}

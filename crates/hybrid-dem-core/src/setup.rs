@@ -1,0 +1,750 @@
+//! Initial states: random non-overlapping packings at solids fractions up to 0.6, their
+//! equilibration, Gaussian velocity fields, and the paper's bounding-box case (spec section 9).
+//!
+//! Random sequential addition saturates near phi = 0.38 in 3D (Torquato, Uche & Stillinger,
+//! PRE 74, 061308, 2006), so the packing follows the spec's recipe 9.3:
+//!
+//! 1. uniform random centres, overlaps ignored;
+//! 2. overlap removal by Jacobi projection at a diameter inflated by `1 + EPS`: every pair closer
+//!    than that is pushed apart by half its overlap along its axis (the pushes on one particle
+//!    averaged), until every residual overlap is below `EPS sigma / 2`, which leaves a true gap of
+//!    at least `EPS sigma / 2` between every pair;
+//! 3. hard-sphere Monte-Carlo displacement sweeps at the diameter `sigma (1 + EPS/2)`, which keep
+//!    that gap, to remove the excess of near-contacts that step 2 leaves (without it the early
+//!    collision rate is about twice the equilibrium one and MBCs are over-represented, spec 9.3).
+//!    The sweeps are checkerboard-parallel: cells at least one interaction range wide, an even
+//!    number of them per axis, a random grid offset per sweep; cells of one of the 8 colours are
+//!    independent and run in parallel, each with its own random stream derived from
+//!    (seed, sweep, cell), so the result does not depend on the thread count.
+//!
+//! Velocities (spec 9.1): each Cartesian component ~ N(0, (v_max/2)^2), redrawn while beyond
+//! +-v_max, then the mean velocity is removed.
+
+use crate::domain::Domain;
+use crate::error::{check, Error, Result};
+use crate::neighbor::NeighborList;
+use crate::par;
+use crate::vec3::{self, Vec3};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+use rand_pcg::Pcg64Mcg;
+use serde::Serialize;
+use std::f64::consts::PI;
+
+/// Relative inflation of the diameter during overlap removal [-].
+pub const EPS: f64 = 0.01;
+/// Largest solids fraction the packer accepts [-] (random close packing is near 0.64).
+pub const MAX_SOLIDS_FRACTION: f64 = 0.6;
+
+/// How the packing was made, for the record.
+#[derive(Debug, Clone, PartialEq, Serialize, Default)]
+pub struct PackingReport {
+    /// Jacobi projection iterations until no overlap remained.
+    pub projection_iterations: usize,
+    /// Monte-Carlo sweeps (one trial move per particle each).
+    pub mc_sweeps: usize,
+    /// Acceptance ratio of the last sweeps [-].
+    pub mc_acceptance: f64,
+    /// Final maximum trial displacement [m].
+    pub mc_step: f64,
+    /// Smallest surface gap over the mean diameter [-] (> 0: no overlaps).
+    pub min_gap_over_diameter: f64,
+    /// Pairs with surface gap below 2 % of their contact distance (at the Monte-Carlo hard-core
+    /// diameter), over the number expected in an equilibrium hard-sphere fluid with the
+    /// Carnahan-Starling contact value [-]; about 1 when equilibrated (monodisperse estimate),
+    /// about 5 straight after overlap removal at phi = 0.4.
+    pub near_contact_excess: f64,
+}
+
+/// The paper's test problem (spec 9.1): monodisperse spheres with random velocities in a cubic box
+/// of edge `L = (n pi d^3 / (6 phi))^(1/3)`, six walls (or periodic axes).
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct BoundingBox {
+    /// Number of particles [-], >= 1.
+    pub n: usize,
+    /// Solids fraction phi [-], in (0, 0.6].
+    pub solids_fraction: f64,
+    /// Normal restitution e [-], in (0, 1].
+    pub restitution: f64,
+    /// Normal stiffness k_n [N/m].
+    pub stiffness: f64,
+    /// Particle diameter d [m].
+    pub diameter: f64,
+    /// Particle density rho [kg/m^3].
+    pub density: f64,
+    /// Velocity cap v_max [m/s]; components have standard deviation v_max / 2.
+    pub max_velocity: f64,
+    /// Seed of the packing (and of the velocities unless `velocity_seed` is set).
+    pub seed: u64,
+    /// Seed of the velocities; `None` = `seed`.
+    pub velocity_seed: Option<u64>,
+    /// Coulomb friction mu [-] (the paper: 0).
+    pub friction: f64,
+    /// Periodic axes instead of walls (the paper: all walled).
+    pub periodic: [bool; 3],
+    /// Hard-sphere Monte-Carlo sweeps that equilibrate the structure.
+    pub equilibration_sweeps: usize,
+}
+
+impl Default for BoundingBox {
+    fn default() -> Self {
+        BoundingBox {
+            n: 4000,
+            solids_fraction: 0.4,
+            restitution: 1.0,
+            stiffness: 2e4,
+            diameter: 3e-3,
+            density: 2500.0,
+            max_velocity: 0.15,
+            seed: 1,
+            velocity_seed: None,
+            friction: 0.0,
+            periodic: [false; 3],
+            equilibration_sweeps: DEFAULT_SWEEPS,
+        }
+    }
+}
+
+/// Default upper limit of equilibration sweeps; they stop earlier once the near-contact excess
+/// (see [`PackingReport`]) is below [`TARGET_EXCESS`].
+pub const DEFAULT_SWEEPS: usize = 1000;
+/// Near-contact excess at which the structure counts as equilibrated [-].
+pub const TARGET_EXCESS: f64 = 1.1;
+/// Sweeps between two checks of the near-contact excess.
+const CHECK_EVERY: usize = 50;
+
+/// A generated initial state.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Case {
+    pub positions: Vec<Vec3>,
+    pub velocities: Vec<Vec3>,
+    /// Radius of each particle [m].
+    pub radii: Vec<f64>,
+    /// Density of each particle [kg/m^3].
+    pub densities: Vec<f64>,
+    pub domain: Domain,
+    pub restitution: f64,
+    pub stiffness: f64,
+    pub friction: f64,
+    pub packing: PackingReport,
+}
+
+impl BoundingBox {
+    /// Box edge L = (n pi d^3 / (6 phi))^(1/3) [m].
+    pub fn box_length(&self) -> f64 {
+        (self.n as f64 * PI * self.diameter.powi(3) / (6.0 * self.solids_fraction)).cbrt()
+    }
+
+    /// Checks every parameter; called before any work.
+    pub fn validate(&self) -> Result<()> {
+        if self.n < 1 {
+            return Err(Error::config("n", self.n, "must be >= 1"));
+        }
+        check("solids_fraction", self.solids_fraction).in_half_open(0.0, MAX_SOLIDS_FRACTION)?;
+        check("restitution", self.restitution).in_half_open(0.0, 1.0)?;
+        check("stiffness", self.stiffness).positive("N/m")?;
+        check("diameter", self.diameter).positive("m")?;
+        check("density", self.density).positive("kg/m^3")?;
+        check("max_velocity", self.max_velocity).non_negative("m/s")?;
+        check("friction", self.friction).non_negative("(dimensionless)")?;
+        if self.periodic.iter().any(|&p| p) && self.box_length() < 5.0 * self.diameter {
+            return Err(Error::config(
+                "n",
+                self.n,
+                format!(
+                    "a periodic box needs an edge of at least 5 diameters; this one is {:.2} d",
+                    self.box_length() / self.diameter
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Generates the packing and the velocities.
+    pub fn generate(&self) -> Result<Case> {
+        self.validate()?;
+        let l = self.box_length();
+        let domain = Domain::new(Some([l; 3]), self.periodic)?;
+        let radii = vec![0.5 * self.diameter; self.n];
+        let (positions, packing) =
+            random_packing(&radii, &domain, self.seed, self.equilibration_sweeps)?;
+        let velocities = gaussian_velocities(
+            self.n,
+            self.max_velocity,
+            self.velocity_seed.unwrap_or(self.seed),
+        );
+        Ok(Case {
+            positions,
+            velocities,
+            densities: vec![self.density; self.n],
+            radii,
+            domain,
+            restitution: self.restitution,
+            stiffness: self.stiffness,
+            friction: self.friction,
+            packing,
+        })
+    }
+}
+
+/// SplitMix64 finaliser: decorrelates seeds derived from (seed, sweep, cell).
+fn mix(mut z: u64) -> u64 {
+    z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+fn stream(seed: u64, a: u64, b: u64) -> ChaCha8Rng {
+    ChaCha8Rng::seed_from_u64(mix(mix(mix(seed) ^ a) ^ b))
+}
+
+/// A cheap portable stream for one Monte-Carlo cell and pass (seeded per cell, so cheap seeding
+/// matters more than period).
+fn cell_stream(seed: u64, a: u64, b: u64) -> Pcg64Mcg {
+    Pcg64Mcg::new((mix(mix(mix(seed) ^ a) ^ b) as u128) << 64 | mix(b ^ 0x5bd1e995) as u128 | 1)
+}
+
+/// Velocities with each component ~ N(0, (v_max/2)^2), redrawn beyond +-v_max, mean removed
+/// (spec 9.1) [m/s].
+pub fn gaussian_velocities(n: usize, max_velocity: f64, seed: u64) -> Vec<Vec3> {
+    let mut rng = stream(seed, 0x7665_6c6f, 0);
+    let sigma = 0.5 * max_velocity;
+    let mut v: Vec<Vec3> = (0..n)
+        .map(|_| {
+            let mut c = [0.0; 3];
+            for x in c.iter_mut() {
+                loop {
+                    let z: f64 = StandardNormal.sample(&mut rng);
+                    *x = sigma * z;
+                    if x.abs() <= max_velocity {
+                        break;
+                    }
+                }
+            }
+            c
+        })
+        .collect();
+    if n > 1 {
+        let mut mean = [0.0; 3];
+        for c in &v {
+            mean = vec3::add(mean, *c);
+        }
+        mean = vec3::scale(mean, 1.0 / n as f64);
+        for c in v.iter_mut() {
+            *c = vec3::sub(*c, mean);
+        }
+    }
+    v
+}
+
+/// A random non-overlapping packing of spheres with the given radii in a box, equilibrated by
+/// `sweeps` hard-sphere Monte-Carlo sweeps (module docs). Positions [m].
+pub fn random_packing(
+    radii: &[f64],
+    domain: &Domain,
+    seed: u64,
+    sweeps: usize,
+) -> Result<(Vec<Vec3>, PackingReport)> {
+    let l = domain
+        .lengths
+        .ok_or_else(|| Error::config("box", "None", "a packing needs a box"))?;
+    let n = radii.len();
+    let volume: f64 = radii.iter().map(|r| 4.0 / 3.0 * PI * r * r * r).sum();
+    let phi = volume / (l[0] * l[1] * l[2]);
+    if phi > MAX_SOLIDS_FRACTION {
+        return Err(Error::config(
+            "solids_fraction",
+            phi,
+            format!("valid range is (0, {MAX_SOLIDS_FRACTION}]"),
+        ));
+    }
+    let r_max = radii.iter().cloned().fold(0.0, f64::max);
+    for k in 0..3 {
+        if l[k] <= 2.0 * r_max * (1.0 + EPS) {
+            return Err(Error::config(
+                format!("box[{k}]"),
+                l[k],
+                format!(
+                    "must be longer than one particle diameter ({:.3e} m)",
+                    2.0 * r_max
+                ),
+            ));
+        }
+    }
+    let inflated: Vec<f64> = radii.iter().map(|r| r * (1.0 + EPS)).collect();
+    let mut rng = stream(seed, 0x706f_7369, 0);
+    let mut x: Vec<Vec3> = inflated
+        .iter()
+        .map(|&r| {
+            let mut p = [0.0; 3];
+            for k in 0..3 {
+                p[k] = if domain.periodic[k] {
+                    rng.random::<f64>() * l[k]
+                } else {
+                    r + rng.random::<f64>() * (l[k] - 2.0 * r)
+                };
+            }
+            p
+        })
+        .collect();
+    let mut report = PackingReport::default();
+    if n > 1 {
+        report.projection_iterations = remove_overlaps(&mut x, &inflated, domain, radii)?;
+        let mc_radii: Vec<f64> = radii.iter().map(|r| r * (1.0 + 0.5 * EPS)).collect();
+        monte_carlo(&mut x, &mc_radii, domain, seed, sweeps, &mut report);
+    }
+    let (min_gap, excess) = gap_statistics(&x, radii, domain);
+    report.min_gap_over_diameter = min_gap;
+    report.near_contact_excess = excess;
+    Ok((x, report))
+}
+
+/// Jacobi projection (module docs, step 2). Returns the iterations used.
+fn remove_overlaps(
+    x: &mut [Vec3],
+    inflated: &[f64],
+    domain: &Domain,
+    radii: &[f64],
+) -> Result<usize> {
+    let l = domain.lengths.expect("box");
+    let shifts = domain.image_shifts();
+    let mean_d = 2.0 * radii.iter().sum::<f64>() / radii.len() as f64;
+    let tolerance = 0.5 * EPS * 2.0 * radii.iter().cloned().fold(f64::INFINITY, f64::min);
+    let mut list = NeighborList::new(0.3 * mean_d);
+    let mut disp = vec![[0.0; 3]; x.len()];
+    const MAX_ITER: usize = 100_000;
+    for iter in 0..MAX_ITER {
+        wrap(x, domain);
+        let half = 0.5 * list.skin;
+        if list.builds == 0 || list.max_displacement2(x) > half * half {
+            list.build(x, inflated, domain, &shifts, false);
+        }
+        let xs: &[Vec3] = x;
+        let worst = {
+            let lst = &list;
+            let parts = par::map(
+                par::chunk_cuts(xs.len())
+                    .windows(2)
+                    .map(|w| (w[0], w[1]))
+                    .collect(),
+                |(a, b)| {
+                    let mut worst = 0.0f64;
+                    let mut out = Vec::with_capacity(b - a);
+                    for i in a..b {
+                        let mut push = [0.0; 3];
+                        let mut count = 0u32;
+                        for e in lst.of(i) {
+                            let j = e.j as usize;
+                            let d = vec3::sub(xs[i], vec3::add(xs[j], shifts[e.image as usize]));
+                            let sigma = inflated[i] + inflated[j];
+                            let dist2 = vec3::norm2(d);
+                            if dist2 < sigma * sigma {
+                                let dist = dist2.sqrt();
+                                let overlap = sigma - dist;
+                                worst = worst.max(overlap);
+                                // Coincident centres: push along a direction fixed by the indices.
+                                let axis = if dist > 0.0 {
+                                    vec3::scale(d, 1.0 / dist)
+                                } else if i < j {
+                                    [1.0, 0.0, 0.0]
+                                } else {
+                                    [-1.0, 0.0, 0.0]
+                                };
+                                push = vec3::axpy(push, 0.5 * overlap, axis);
+                                count += 1;
+                            }
+                        }
+                        out.push(if count > 0 {
+                            vec3::scale(push, 1.0 / count as f64)
+                        } else {
+                            [0.0; 3]
+                        });
+                    }
+                    (worst, out)
+                },
+            );
+            let mut worst = 0.0f64;
+            let mut k = 0;
+            for (w, out) in parts {
+                worst = worst.max(w);
+                for d in out {
+                    disp[k] = d;
+                    k += 1;
+                }
+            }
+            worst
+        };
+        if worst < tolerance {
+            return Ok(iter);
+        }
+        for i in 0..x.len() {
+            for k in 0..3 {
+                let mut v = x[i][k] + disp[i][k];
+                if !domain.periodic[k] {
+                    v = v.clamp(inflated[i], l[k] - inflated[i]);
+                }
+                x[i][k] = v;
+            }
+        }
+    }
+    Err(Error::config(
+        "solids_fraction",
+        "too dense",
+        format!("overlap removal did not converge in {MAX_ITER} iterations; use a lower solids fraction"),
+    ))
+}
+
+fn wrap(x: &mut [Vec3], domain: &Domain) {
+    if let Some(l) = domain.lengths {
+        for p in x.iter_mut() {
+            for k in 0..3 {
+                if domain.periodic[k] {
+                    p[k] = p[k].rem_euclid(l[k]);
+                    if p[k] >= l[k] {
+                        p[k] = 0.0;
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Shares a mutable slice between the tasks of one checkerboard colour.
+///
+/// Safety contract: during a colour pass every task writes only the entries of its own cell and
+/// reads only its own cell and the 26 neighbouring cells, which have other colours (an even
+/// number of cells per axis, or one) and are not written during that pass.
+struct SharedSlice<T> {
+    ptr: *mut T,
+    len: usize,
+}
+unsafe impl<T: Send> Sync for SharedSlice<T> {}
+unsafe impl<T: Send> Send for SharedSlice<T> {}
+impl<T: Copy> SharedSlice<T> {
+    /// # Safety
+    /// `i < len`, and no other task writes entry `i` concurrently (type docs).
+    #[inline]
+    unsafe fn get(&self, i: usize) -> T {
+        debug_assert!(i < self.len);
+        // SAFETY: bounds and exclusivity as documented on the type.
+        unsafe { *self.ptr.add(i) }
+    }
+    /// # Safety
+    /// `i < len`, and entry `i` belongs to the calling task's cell (type docs).
+    #[inline]
+    unsafe fn set(&self, i: usize, v: T) {
+        debug_assert!(i < self.len);
+        // SAFETY: bounds and exclusivity as documented on the type.
+        unsafe { *self.ptr.add(i) = v }
+    }
+}
+
+/// Hard-sphere Monte Carlo with checkerboard-parallel cells (module docs, step 3).
+fn monte_carlo(
+    x: &mut [Vec3],
+    radii: &[f64],
+    domain: &Domain,
+    seed: u64,
+    sweeps: usize,
+    report: &mut PackingReport,
+) {
+    let l = domain.lengths.expect("box");
+    let n = x.len();
+    let r_max = radii.iter().cloned().fold(0.0, f64::max);
+    let r_min = radii.iter().cloned().fold(f64::INFINITY, f64::min);
+    let range = 2.0 * r_max;
+    let mut dims = [1usize; 3];
+    let mut width = [0.0; 3];
+    for k in 0..3 {
+        let mut c = (l[k] / range).floor() as usize;
+        if c % 2 == 1 {
+            c -= 1;
+        }
+        dims[k] = c.max(1);
+        width[k] = l[k] / dims[k] as f64;
+    }
+    let n_cells = dims[0] * dims[1] * dims[2];
+    let mut step = 0.1 * r_min;
+    let mut sorted = vec![[0.0; 3]; n];
+    let mut sorted_r = vec![0.0; n];
+    let mut order = vec![0u32; n];
+    let mut cell_start = vec![0u32; n_cells + 1];
+    let mut accepted_recent = 0u64;
+    let mut trials_recent = 0u64;
+    // Cells of each of the 8 checkerboard colours (parity per axis).
+    let colors: Vec<Vec<usize>> = (0..8usize)
+        .map(|color| {
+            let par_k = [color & 1, (color >> 1) & 1, (color >> 2) & 1];
+            (0..n_cells)
+                .filter(|&c| {
+                    let cc = [
+                        c % dims[0],
+                        (c / dims[0]) % dims[1],
+                        c / (dims[0] * dims[1]),
+                    ];
+                    (0..3).all(|k| cc[k] % 2 == par_k[k])
+                })
+                .collect()
+        })
+        .collect();
+    // Neighbouring cells of every cell, deduplicated (with one or two cells on an axis the
+    // offsets revisit cells). A shifted cell may straddle the periodic boundary, so distances use
+    // the minimum image rather than a per-cell shift (L >= 2 range holds).
+    let neighbour_cells: Vec<Vec<usize>> = (0..n_cells)
+        .map(|c| {
+            let cc = [
+                c % dims[0],
+                (c / dims[0]) % dims[1],
+                c / (dims[0] * dims[1]),
+            ];
+            let mut out: Vec<usize> = Vec::with_capacity(27);
+            for o in 0..27i64 {
+                let o = [o % 3 - 1, (o / 3) % 3 - 1, o / 9 - 1];
+                let q =
+                    [0, 1, 2].map(|k| (cc[k] as i64 + o[k]).rem_euclid(dims[k] as i64) as usize);
+                let qi = q[0] + dims[0] * (q[1] + dims[1] * q[2]);
+                if !out.contains(&qi) {
+                    out.push(qi);
+                }
+            }
+            out
+        })
+        .collect();
+    let mut done = 0;
+    for sweep in 0..sweeps {
+        let mut rng = stream(seed, 0x6d63_6f66, sweep as u64);
+        let offset: Vec3 = [0, 1, 2].map(|k| rng.random::<f64>() * width[k]);
+        let cell_of = |p: &Vec3| -> [usize; 3] {
+            [0, 1, 2].map(|k| {
+                let u = (p[k] - offset[k]).rem_euclid(l[k]);
+                ((u / width[k]) as usize).min(dims[k] - 1)
+            })
+        };
+        let index = |c: [usize; 3]| c[0] + dims[0] * (c[1] + dims[1] * c[2]);
+        // Counting sort by cell.
+        cell_start.iter_mut().for_each(|c| *c = 0);
+        let cells: Vec<u32> = x.iter().map(|p| index(cell_of(p)) as u32).collect();
+        for &c in &cells {
+            cell_start[c as usize + 1] += 1;
+        }
+        for c in 0..n_cells {
+            cell_start[c + 1] += cell_start[c];
+        }
+        let mut fill = cell_start.clone();
+        for (i, &c) in cells.iter().enumerate() {
+            let slot = fill[c as usize] as usize;
+            order[slot] = i as u32;
+            sorted[slot] = x[i];
+            sorted_r[slot] = radii[i];
+            fill[c as usize] += 1;
+        }
+        let shared = SharedSlice {
+            ptr: sorted.as_mut_ptr(),
+            len: n,
+        };
+        let (starts, rs) = (&cell_start, &sorted_r);
+        let mut accepted = 0u64;
+        let mut trials = 0u64;
+        for (color, active) in colors.iter().enumerate() {
+            let neighbour_cells = &neighbour_cells;
+            let counts = par::map(active.clone(), |c| {
+                let (lo, hi) = (starts[c] as usize, starts[c + 1] as usize);
+                if lo == hi {
+                    return (0u64, 0u64);
+                }
+                let mut rng = cell_stream(seed, sweep as u64, (color * n_cells + c) as u64 + 1);
+                let neighbours = &neighbour_cells[c];
+                let mut acc = 0u64;
+                let m = (hi - lo) as u64;
+                for _ in 0..m {
+                    let s = lo + rng.random_range(0..hi - lo);
+                    // SAFETY: s is in this task's cell (SharedSlice contract).
+                    let old = unsafe { shared.get(s) };
+                    let r = rs[s];
+                    let mut new = old;
+                    for k in 0..3 {
+                        new[k] += step * (2.0 * rng.random::<f64>() - 1.0);
+                        if domain.periodic[k] {
+                            new[k] = new[k].rem_euclid(l[k]);
+                            if new[k] >= l[k] {
+                                new[k] = 0.0;
+                            }
+                        }
+                    }
+                    if (0..3).any(|k| !domain.periodic[k] && (new[k] < r || new[k] > l[k] - r)) {
+                        continue;
+                    }
+                    if index(cell_of(&new)) != c {
+                        continue;
+                    }
+                    let mut free = true;
+                    'scan: for &qc in neighbours {
+                        for t in starts[qc] as usize..starts[qc + 1] as usize {
+                            if t == s {
+                                continue;
+                            }
+                            // SAFETY: t is in this cell or a neighbouring one (contract).
+                            let p = unsafe { shared.get(t) };
+                            let sigma = r + rs[t];
+                            let mut d2 = 0.0;
+                            for k in 0..3 {
+                                let mut d = p[k] - new[k];
+                                if domain.periodic[k] {
+                                    d -= l[k] * (d / l[k]).round();
+                                }
+                                d2 += d * d;
+                            }
+                            if d2 < sigma * sigma {
+                                free = false;
+                                break 'scan;
+                            }
+                        }
+                    }
+                    if free {
+                        // SAFETY: s is in this task's cell.
+                        unsafe { shared.set(s, new) };
+                        acc += 1;
+                    }
+                }
+                (acc, m)
+            });
+            for (a, t) in counts {
+                accepted += a;
+                trials += t;
+            }
+        }
+        for (slot, &i) in order.iter().enumerate() {
+            x[i as usize] = sorted[slot];
+        }
+        accepted_recent += accepted;
+        trials_recent += trials;
+        // Tune the step towards 30-50 % acceptance every 10 sweeps (integer counts: deterministic).
+        if (sweep + 1) % 10 == 0 && trials_recent > 0 {
+            let a = accepted_recent as f64 / trials_recent as f64;
+            report.mc_acceptance = a;
+            if a < 0.3 {
+                step *= 0.8;
+            } else if a > 0.5 {
+                step = (step * 1.25).min(0.5 * r_min);
+            }
+            accepted_recent = 0;
+            trials_recent = 0;
+        }
+        done = sweep + 1;
+        // Stop once the near-contact excess has relaxed to its equilibrium value.
+        if done % CHECK_EVERY == 0 && near_contact_excess(x, radii, domain) < TARGET_EXCESS {
+            break;
+        }
+    }
+    report.mc_sweeps = done;
+    report.mc_step = step;
+}
+
+/// Relative width of the shell of near contacts [-].
+const SHELL: f64 = 0.02;
+
+/// Pairs in the shell `[sigma, sigma (1 + SHELL)]` of the given (hard-core) radii, over the
+/// number expected in an equilibrium hard-sphere fluid: `N/2 * 24 phi SHELL chi_CS(phi)` with
+/// the Carnahan-Starling contact value `chi = (1 - phi/2)/(1 - phi)^3` (monodisperse estimate).
+fn near_contact_excess(x: &[Vec3], radii: &[f64], domain: &Domain) -> f64 {
+    let volume: f64 = radii.iter().map(|r| 4.0 / 3.0 * PI * r * r * r).sum();
+    let phi = volume / domain.volume().expect("box");
+    let near = pair_gaps(x, radii, domain, SHELL)
+        .iter()
+        .filter(|&&(gap, sigma)| gap < SHELL * sigma)
+        .count();
+    let chi = (1.0 - 0.5 * phi) / (1.0 - phi).powi(3);
+    near as f64 / (0.5 * x.len() as f64 * 24.0 * phi * SHELL * chi)
+}
+
+/// (surface gap [m], contact distance [m]) of every pair closer than `shell` contact distances.
+fn pair_gaps(x: &[Vec3], radii: &[f64], domain: &Domain, shell: f64) -> Vec<(f64, f64)> {
+    let r_max = radii.iter().cloned().fold(0.0, f64::max);
+    let mut list = NeighborList::new(shell * 2.0 * r_max);
+    let shifts = domain.image_shifts();
+    list.build(x, radii, domain, &shifts, false);
+    let mut out = Vec::new();
+    for i in 0..x.len() {
+        for e in list.of(i) {
+            let j = e.j as usize;
+            if j > i {
+                let sigma = radii[i] + radii[j];
+                let dist = vec3::norm(vec3::sub(vec3::add(x[j], shifts[e.image as usize]), x[i]));
+                out.push((dist - sigma, sigma));
+            }
+        }
+    }
+    out
+}
+
+/// Smallest gap over the mean diameter, and the near-contact excess at the MC diameter.
+fn gap_statistics(x: &[Vec3], radii: &[f64], domain: &Domain) -> (f64, f64) {
+    if x.len() < 2 {
+        return (f64::INFINITY, 0.0);
+    }
+    let mean_d = 2.0 * radii.iter().sum::<f64>() / x.len() as f64;
+    let min_gap = pair_gaps(x, radii, domain, SHELL)
+        .iter()
+        .map(|&(gap, _)| gap)
+        .fold(f64::INFINITY, f64::min);
+    let mc_radii: Vec<f64> = radii.iter().map(|r| r * (1.0 + 0.5 * EPS)).collect();
+    (min_gap / mean_d, near_contact_excess(x, &mc_radii, domain))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn velocities_are_capped_and_mean_free() {
+        let v = gaussian_velocities(5000, 0.15, 3);
+        let mut mean = [0.0; 3];
+        let mut var = 0.0;
+        for c in &v {
+            mean = vec3::add(mean, *c);
+            var += vec3::norm2(*c) / 3.0;
+            for x in c {
+                assert!(x.abs() <= 0.15 + 0.01);
+            }
+        }
+        assert!(vec3::norm(mean) < 1e-12);
+        // Truncated normal at 2 sigma: variance 0.774 sigma^2 (spec 9.1).
+        let theta = var / 5000.0;
+        assert!(
+            (theta / (0.774 * 0.075f64.powi(2)) - 1.0).abs() < 0.05,
+            "{theta}"
+        );
+    }
+
+    #[test]
+    fn packing_has_no_overlaps_and_reaches_high_fractions() {
+        for &(phi, periodic) in &[(0.4, false), (0.55, false), (0.3, true)] {
+            let b = BoundingBox {
+                n: 500,
+                solids_fraction: phi,
+                periodic: [periodic; 3],
+                equilibration_sweeps: 50,
+                ..Default::default()
+            };
+            let c = b.generate().unwrap();
+            assert!(
+                c.packing.min_gap_over_diameter >= 0.5 * EPS * 0.999,
+                "{:?}",
+                c.packing
+            );
+            for p in &c.positions {
+                for k in 0..3 {
+                    let l = b.box_length();
+                    if periodic {
+                        assert!(p[k] >= 0.0 && p[k] < l);
+                    } else {
+                        assert!(p[k] >= 0.5 * b.diameter && p[k] <= l - 0.5 * b.diameter);
+                    }
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,591 @@
+//! The simulation: owns the particles, the domain, the contact law, the neighbour list, the
+//! diagnostics and the thread pool, and advances them with the chosen scheme.
+
+use crate::collisions::{CollisionStatistics, CollisionTracker, ContactChange};
+use crate::contact::{effective_mass, ContactLaw};
+use crate::diagnostics::Sample;
+use crate::domain::Domain;
+use crate::error::{check, Error, Result};
+use crate::integrate::soft::{self, ForceInputs, ForceOutputs, Load};
+use crate::integrate::Scheme;
+use crate::neighbor::NeighborList;
+use crate::par::{self, split_at_cuts};
+use crate::state::Particles;
+use crate::vec3::{self, Vec3};
+
+/// Everything but the particles and the domain.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SimulationParams {
+    /// Normal spring stiffness k_n [N/m] (particle-particle and particle-wall).
+    pub stiffness: f64,
+    /// Normal restitution e [-] in (0, 1] (particle-particle and particle-wall).
+    pub restitution: f64,
+    /// Coulomb friction coefficient mu [-] >= 0.
+    pub friction: f64,
+    /// Uniform gravitational acceleration [m/s^2].
+    pub gravity: Vec3,
+    pub scheme: Scheme,
+    /// Soft-sphere steps per collision time [-], >= 1: `dt = t_coll / dt_factor`.
+    pub dt_factor: f64,
+    /// Verlet-list skin [m]; `None` = 0.1 mean diameter.
+    pub skin: Option<f64>,
+    /// Worker threads; `None` = all cores. Results do not depend on it.
+    pub threads: Option<usize>,
+}
+
+impl Default for SimulationParams {
+    fn default() -> Self {
+        SimulationParams {
+            stiffness: 2e4,
+            restitution: 1.0,
+            friction: 0.0,
+            gravity: [0.0; 3],
+            scheme: Scheme::Soft,
+            dt_factor: 10.0,
+            skin: None,
+            threads: None,
+        }
+    }
+}
+
+#[derive(Debug)]
+pub struct Simulation {
+    pub particles: Particles,
+    pub domain: Domain,
+    pub law: ContactLaw,
+    pub gravity: Vec3,
+    pub scheme: Scheme,
+    pub dt_factor: f64,
+    /// Global time step [s].
+    dt: f64,
+    /// Duration of the shortest particle-particle contact (or the wall contact if N = 1) [s].
+    collision_time: f64,
+    step: u64,
+    neighbors: NeighborList,
+    shifts: [Vec3; 27],
+    cuts: Vec<usize>,
+    loads: Vec<Load>,
+    dissipated: Vec<[f64; 2]>,
+    wall_touching: Vec<u8>,
+    wall_xi: Vec<[Vec3; 3]>,
+    change_buffers: Vec<Vec<ContactChange>>,
+    tracker: CollisionTracker,
+    threads: std::sync::Arc<par::Threads>,
+    samples: Vec<Sample>,
+}
+
+impl Simulation {
+    /// Validates the input and prepares the first step (forces at t = 0).
+    pub fn new(particles: Particles, domain: Domain, params: &SimulationParams) -> Result<Self> {
+        let law = ContactLaw::new(params.stiffness, params.restitution, params.friction)?;
+        check("dt_factor", params.dt_factor).finite()?;
+        if params.dt_factor < 1.0 {
+            return Err(Error::config("dt_factor", params.dt_factor, "must be >= 1"));
+        }
+        for (k, &g) in params.gravity.iter().enumerate() {
+            check(&format!("gravity[{k}]"), g).finite()?;
+        }
+        if let Some(t) = params.threads {
+            if t == 0 {
+                return Err(Error::config(
+                    "threads",
+                    t,
+                    "must be >= 1 (or None for all cores)",
+                ));
+            }
+        }
+        let mean_d = 2.0 * particles.radii.iter().sum::<f64>() / particles.len() as f64;
+        let skin = params.skin.unwrap_or(0.1 * mean_d);
+        check("skin", skin).positive("m")?;
+        let mut particles = particles;
+        validate_geometry(&mut particles, &domain, skin)?;
+
+        let collision_time = shortest_collision_time(&particles, &law);
+        let dt = match params.scheme {
+            Scheme::Soft => collision_time / params.dt_factor,
+        };
+        let n = particles.len();
+        let friction = law.friction > 0.0;
+        let mut sim = Simulation {
+            shifts: domain.image_shifts(),
+            cuts: par::chunk_cuts(n),
+            loads: vec![Load::default(); n],
+            dissipated: vec![[0.0; 2]; n],
+            wall_touching: vec![0; n],
+            wall_xi: if friction {
+                vec![[[0.0; 3]; 3]; n]
+            } else {
+                Vec::new()
+            },
+            change_buffers: Vec::new(),
+            tracker: CollisionTracker::new(n),
+            threads: std::sync::Arc::new(par::Threads::new(params.threads)?),
+            neighbors: NeighborList::new(skin),
+            samples: Vec::new(),
+            particles,
+            domain,
+            law,
+            gravity: params.gravity,
+            scheme: params.scheme,
+            dt_factor: params.dt_factor,
+            dt,
+            collision_time,
+            step: 0,
+        };
+        sim.change_buffers = vec![Vec::new(); sim.cuts.len() - 1];
+        let threads = sim.threads.clone();
+        threads.install(|| {
+            sim.rebuild_neighbors();
+            sim.compute_forces(0.0);
+        });
+        Ok(sim)
+    }
+
+    /// Global time step [s].
+    pub fn dt(&self) -> f64 {
+        self.dt
+    }
+    /// Duration of one particle-particle contact, t_coll = pi / omega_d (E6) [s].
+    pub fn collision_time(&self) -> f64 {
+        self.collision_time
+    }
+    /// Steps taken so far.
+    pub fn steps(&self) -> u64 {
+        self.step
+    }
+    /// Simulated time [s].
+    pub fn time(&self) -> f64 {
+        self.step as f64 * self.dt
+    }
+    /// Number of worker threads in use.
+    pub fn threads(&self) -> usize {
+        self.threads.count()
+    }
+    /// Neighbour-list builds so far.
+    pub fn neighbor_builds(&self) -> u64 {
+        self.neighbors.builds
+    }
+    /// Verlet-list skin [m].
+    pub fn skin(&self) -> f64 {
+        self.neighbors.skin
+    }
+    pub fn samples(&self) -> &[Sample] {
+        &self.samples
+    }
+    pub fn collision_statistics(&self) -> CollisionStatistics {
+        self.tracker.statistics()
+    }
+
+    /// Steps needed to reach `end_time` [s] from now (the last step may end just past it).
+    pub fn steps_until(&self, end_time: f64) -> u64 {
+        let remaining = (end_time - self.time()) / self.dt;
+        if remaining <= 1e-9 {
+            0
+        } else {
+            (remaining - 1e-9).ceil() as u64
+        }
+    }
+
+    /// Advances `n` steps, sampling whenever the step counter is a multiple of `sample_interval`
+    /// (and at step 0 if nothing has been sampled yet).
+    pub fn run_steps(&mut self, n: u64, sample_interval: u64) -> Result<()> {
+        let interval = sample_interval.max(1);
+        let threads = self.threads.clone();
+        threads.install(|| {
+            if self.samples.is_empty() {
+                let s = self.sample();
+                self.samples.push(s);
+            }
+            for _ in 0..n {
+                self.step_once()?;
+                if self.step % interval == 0 {
+                    let s = self.sample();
+                    self.samples.push(s);
+                }
+            }
+            Ok(())
+        })
+    }
+
+    /// Runs until `end_time` [s], sampling about every `sample_every` [s], and always at the end.
+    pub fn run_until(&mut self, end_time: f64, sample_every: Option<f64>) -> Result<()> {
+        check("end_time", end_time).positive("s")?;
+        let steps = self.steps_until(end_time);
+        let interval =
+            self.sample_interval(sample_every.unwrap_or((end_time - self.time()) / 100.0))?;
+        self.run_steps(steps, interval)?;
+        self.sample_now();
+        Ok(())
+    }
+
+    /// Steps between samples for a sampling period `every` [s].
+    pub fn sample_interval(&self, every: f64) -> Result<u64> {
+        check("sample_every", every).positive("s")?;
+        Ok(((every / self.dt).round() as u64).max(1))
+    }
+
+    /// Appends a sample of the current state unless the last one is already of this step.
+    pub fn sample_now(&mut self) {
+        if self.samples.last().map(|s| s.step) != Some(self.step) {
+            let threads = self.threads.clone();
+            let s = threads.install(|| self.sample());
+            self.samples.push(s);
+        }
+    }
+
+    fn step_once(&mut self) -> Result<()> {
+        match self.scheme {
+            Scheme::Soft => self.soft_step(),
+        }
+    }
+
+    /// One velocity-Verlet step of the classic soft-sphere scheme (see [`soft`]).
+    fn soft_step(&mut self) -> Result<()> {
+        let h = self.dt;
+        self.kick(h);
+        let max_disp2 = self.drift(h)?;
+        let half_skin = 0.5 * self.neighbors.skin;
+        if max_disp2 > half_skin * half_skin {
+            self.rebuild_neighbors();
+        }
+        self.compute_forces(h);
+        self.kick(h);
+        self.step += 1;
+        Ok(())
+    }
+
+    fn kick(&mut self, h: f64) {
+        let p = &mut self.particles;
+        let g = self.gravity;
+        let v = split_at_cuts(&mut p.velocities, &self.cuts);
+        let w = split_at_cuts(&mut p.angular_velocities, &self.cuts);
+        let items: Vec<_> = v.into_iter().zip(w).zip(self.cuts.windows(2)).collect();
+        let (loads, im, ii) = (&self.loads, &p.inv_masses, &p.inv_inertias);
+        par::for_each(items, |((v, w), c)| {
+            for k in 0..v.len() {
+                let i = c[0] + k;
+                soft::half_kick(&mut v[k], &mut w[k], &loads[i], im[i], ii[i], g, h);
+            }
+        });
+    }
+
+    /// Moves every particle along its velocity for `h` [s]; returns the largest squared
+    /// displacement since the last neighbour build [m^2] and fails on a non-finite position or
+    /// a particle that left the box.
+    fn drift(&mut self, h: f64) -> Result<f64> {
+        let p = &mut self.particles;
+        let x = split_at_cuts(&mut p.positions, &self.cuts);
+        let items: Vec<_> = x.into_iter().zip(self.cuts.windows(2)).collect();
+        let (vel, refs, radii) = (&p.velocities, &self.neighbors.reference, &p.radii);
+        let lengths = self.domain.lengths.unwrap_or([f64::INFINITY; 3]);
+        let walled = [0, 1, 2].map(|k| self.domain.walled(k));
+        let results = par::map(items, |(x, c)| {
+            let mut max2 = 0.0f64;
+            let mut bad = None;
+            for k in 0..x.len() {
+                let i = c[0] + k;
+                x[k] = vec3::axpy(x[k], h, vel[i]);
+                let ok = vec3::is_finite(x[k])
+                    && (0..3).all(|a| {
+                        !walled[a] || (x[k][a] > -radii[i] && x[k][a] < lengths[a] + radii[i])
+                    });
+                if !ok && bad.is_none() {
+                    bad = Some(i);
+                }
+                max2 = max2.max(vec3::norm2(vec3::sub(x[k], refs[i])));
+            }
+            (max2, bad)
+        });
+        if let Some(i) = results.iter().find_map(|r| r.1) {
+            let x = self.particles.positions[i];
+            let what = if vec3::is_finite(x) && vec3::is_finite(self.particles.velocities[i]) {
+                "left the box through a wall (the contact stiffness is too low for its speed, or the time step too long)".to_string()
+            } else {
+                "has a non-finite position or velocity".to_string()
+            };
+            return Err(Error::Numerical {
+                step: self.step + 1,
+                time: (self.step + 1) as f64 * self.dt,
+                particle: self.particles.ids[i],
+                position: x,
+                what,
+            });
+        }
+        Ok(results.iter().map(|r| r.0).fold(0.0, f64::max))
+    }
+
+    /// Wraps periodic coordinates into `[0, L)` and rebuilds the Verlet list.
+    fn rebuild_neighbors(&mut self) {
+        if let Some(l) = self.domain.lengths {
+            let p = &mut self.particles;
+            for k in 0..3 {
+                if !self.domain.periodic[k] {
+                    continue;
+                }
+                for (x, img) in p.positions.iter_mut().zip(p.images.iter_mut()) {
+                    let shift = (x[k] / l[k]).floor();
+                    if shift != 0.0 {
+                        x[k] -= shift * l[k];
+                        if x[k] >= l[k] {
+                            x[k] -= l[k];
+                        }
+                        img[k] += shift as i32;
+                    }
+                }
+            }
+        }
+        let friction = self.law.friction > 0.0;
+        self.neighbors.build(
+            &self.particles.positions,
+            &self.particles.radii,
+            &self.domain,
+            &self.shifts,
+            friction,
+        );
+    }
+
+    /// Evaluates all contact forces at the current positions with the current velocities, and
+    /// feeds started/ended contacts to the collision statistics.
+    fn compute_forces(&mut self, h: f64) {
+        let p = &self.particles;
+        let inp = ForceInputs {
+            positions: &p.positions,
+            velocities: &p.velocities,
+            angular_velocities: &p.angular_velocities,
+            radii: &p.radii,
+            masses: &p.masses,
+            law: &self.law,
+            shifts: &self.shifts,
+            lengths: self.domain.lengths.unwrap_or([0.0; 3]),
+            walled: [0, 1, 2].map(|k| self.domain.walled(k)),
+            h,
+        };
+        let cuts = &self.cuts;
+        let nl = &mut self.neighbors;
+        let entry_cuts: Vec<usize> = cuts.iter().map(|&i| nl.start[i] as usize).collect();
+        let loads = split_at_cuts(&mut self.loads, cuts);
+        let diss = split_at_cuts(&mut self.dissipated, cuts);
+        let entries = split_at_cuts(&mut nl.entries, &entry_cuts);
+        let friction = !nl.xi.is_empty();
+        let mut xi = if friction {
+            split_at_cuts(&mut nl.xi, &entry_cuts)
+        } else {
+            Vec::new()
+        };
+        let mut wall_xi = if friction {
+            split_at_cuts(&mut self.wall_xi, cuts)
+        } else {
+            Vec::new()
+        };
+        let touching = split_at_cuts(&mut self.wall_touching, cuts);
+        let starts = &nl.start;
+        let items: Vec<_> = loads
+            .into_iter()
+            .zip(diss)
+            .zip(entries)
+            .zip(touching)
+            .zip(self.change_buffers.iter_mut())
+            .enumerate()
+            .map(|(c, ((((l, d), e), t), ch))| {
+                let x = if friction {
+                    Some(std::mem::take(&mut xi[c]))
+                } else {
+                    None
+                };
+                let wx = if friction {
+                    Some(std::mem::take(&mut wall_xi[c]))
+                } else {
+                    None
+                };
+                (c, l, d, e, t, ch, x, wx)
+            })
+            .collect();
+        par::for_each(items, |(c, l, d, e, t, ch, mut x, mut wx)| {
+            ch.clear();
+            let first = cuts[c];
+            let base = starts[first] as usize;
+            for k in 0..l.len() {
+                let i = first + k;
+                let (lo, hi) = (starts[i] as usize - base, starts[i + 1] as usize - base);
+                let xi_i: &mut [Vec3] = match x.as_deref_mut() {
+                    Some(s) => &mut s[lo..hi],
+                    None => &mut [],
+                };
+                soft::particle_forces(
+                    i,
+                    &inp,
+                    ForceOutputs {
+                        load: &mut l[k],
+                        dissipated: &mut d[k],
+                        entries: &mut e[lo..hi],
+                        xi: xi_i,
+                        wall_touching: &mut t[k],
+                        wall_xi: wx.as_deref_mut().map(|s| &mut s[k]),
+                        changes: ch,
+                    },
+                );
+            }
+        });
+        for ch in &self.change_buffers {
+            self.tracker.apply(ch);
+        }
+    }
+
+    /// Energies and contact counts of the current state.
+    pub fn sample(&self) -> Sample {
+        let p = &self.particles;
+        let ranges: Vec<(usize, usize)> = self.cuts.windows(2).map(|w| (w[0], w[1])).collect();
+        let k_t = self.law.tangential_stiffness();
+        let k_n = self.law.stiffness;
+        let lengths = self.domain.lengths.unwrap_or([0.0; 3]);
+        let g = self.gravity;
+        let nl = &self.neighbors;
+        let parts = par::map(ranges, |(a, b)| {
+            let mut s = [0.0f64; 6];
+            for i in a..b {
+                let v = p.velocities[i];
+                s[0] += 0.5 * p.masses[i] * vec3::norm2(v);
+                s[1] += 0.5 * p.inertia(i) * vec3::norm2(p.angular_velocities[i]);
+                s[3] -= p.masses[i] * vec3::dot(g, p.positions[i]);
+                s[4] += self.dissipated[i][0];
+                s[5] += self.dissipated[i][1];
+                let lo = nl.start[i] as usize;
+                for (k, e) in nl.of(i).iter().enumerate() {
+                    if e.touching && (i as u32) < e.j {
+                        let j = e.j as usize;
+                        let d = vec3::sub(
+                            vec3::add(p.positions[j], self.shifts[e.image as usize]),
+                            p.positions[i],
+                        );
+                        let delta = p.radii[i] + p.radii[j] - vec3::norm(d);
+                        s[2] += 0.5 * k_n * delta * delta;
+                        if !nl.xi.is_empty() {
+                            s[2] += 0.5 * k_t * vec3::norm2(nl.xi[lo + k]);
+                        }
+                    }
+                }
+                let t = self.wall_touching[i];
+                if t != 0 {
+                    for bit in 0..6u8 {
+                        if t & (1 << bit) != 0 {
+                            let axis = (bit / 2) as usize;
+                            let gap = if bit % 2 == 1 {
+                                lengths[axis] - p.positions[i][axis] - p.radii[i]
+                            } else {
+                                p.positions[i][axis] - p.radii[i]
+                            };
+                            s[2] += 0.5 * k_n * gap * gap;
+                            if !self.wall_xi.is_empty() {
+                                s[2] += 0.5 * k_t * vec3::norm2(self.wall_xi[i][axis]);
+                            }
+                        }
+                    }
+                }
+            }
+            s
+        });
+        let mut tot = [0.0f64; 6];
+        for s in parts {
+            for k in 0..6 {
+                tot[k] += s[k];
+            }
+        }
+        let (pp, pw) = self.tracker.open_contacts();
+        Sample {
+            step: self.step,
+            time: self.time(),
+            kinetic_translational: tot[0],
+            kinetic_rotational: tot[1],
+            elastic: tot[2],
+            potential: tot[3],
+            dissipated_normal: tot[4],
+            dissipated_tangential: tot[5],
+            particle_contacts: pp,
+            wall_contacts: pw,
+        }
+    }
+}
+
+/// t_coll [s] of the lightest particle pair (E6), or of the wall contact for a single particle.
+fn shortest_collision_time(p: &Particles, law: &ContactLaw) -> f64 {
+    let mut m1 = f64::INFINITY;
+    let mut m2 = f64::INFINITY;
+    for &m in &p.masses {
+        if m < m1 {
+            m2 = m1;
+            m1 = m;
+        } else if m < m2 {
+            m2 = m;
+        }
+    }
+    if p.len() == 1 {
+        law.collision_time(m1)
+    } else {
+        law.collision_time(effective_mass(m1, m2))
+    }
+}
+
+/// Refuses particles outside the walls, overlapping particles, and periodic boxes too short for
+/// the minimum-image convention; wraps positions on periodic axes into `[0, L)`.
+fn validate_geometry(p: &mut Particles, domain: &Domain, skin: f64) -> Result<()> {
+    let r_max = p.max_radius();
+    if let Some(l) = domain.lengths {
+        for k in 0..3 {
+            let axis = ["x", "y", "z"][k];
+            if domain.periodic[k] {
+                let need = 2.0 * (2.0 * r_max + skin);
+                if l[k] <= need {
+                    return Err(Error::config(
+                        format!("box[{k}]"),
+                        l[k],
+                        format!(
+                            "a periodic axis must be longer than 2 (2 R_max + skin) = {need:.6e} m"
+                        ),
+                    ));
+                }
+                for (x, img) in p.positions.iter_mut().zip(p.images.iter_mut()) {
+                    let s = (x[k] / l[k]).floor();
+                    x[k] -= s * l[k];
+                    img[k] += s as i32;
+                }
+            } else {
+                for i in 0..p.len() {
+                    let (x, r) = (p.positions[i][k], p.radii[i]);
+                    if x < r || x > l[k] - r {
+                        return Err(Error::config(
+                            format!("positions[{}]", p.ids[i]),
+                            format!("{x:.6e} m on {axis}"),
+                            format!(
+                                "particle of radius {r:.3e} m must lie inside the walls: {r:.6e} <= {axis} <= {:.6e} m",
+                                l[k] - r
+                            ),
+                        ));
+                    }
+                }
+            }
+        }
+    }
+    // A list with zero skin holds exactly the overlapping pairs.
+    let shifts = domain.image_shifts();
+    let mut probe = NeighborList::new(0.0);
+    probe.build(&p.positions, &p.radii, domain, &shifts, false);
+    for i in 0..p.len() {
+        if let Some(e) = probe.of(i).first() {
+            let j = e.j as usize;
+            let d = vec3::sub(
+                vec3::add(p.positions[j], shifts[e.image as usize]),
+                p.positions[i],
+            );
+            let gap = vec3::norm(d) - p.radii[i] - p.radii[j];
+            return Err(Error::config(
+                "positions",
+                format!(
+                    "particles {} and {} overlap by {:.3e} m",
+                    p.ids[i], p.ids[j], -gap
+                ),
+                "explicit particles must not overlap",
+            ));
+        }
+    }
+    Ok(())
+}

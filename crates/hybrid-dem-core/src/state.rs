@@ -1,0 +1,136 @@
+//! Particle state as a structure of arrays.
+//!
+//! Vectors are `[f64; 3]`, so `positions` is one C-contiguous `(N, 3)` float64 block. Every
+//! particle has a stable `id` apart from its storage index, so storage may be reordered for
+//! locality without changing what the user sees.
+
+use crate::error::{check, Error, Result};
+use crate::vec3::Vec3;
+use std::f64::consts::PI;
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Particles {
+    /// Stable particle ids (the index in the user's input arrays).
+    pub ids: Vec<u64>,
+    /// Centre positions [m].
+    pub positions: Vec<Vec3>,
+    /// Translational velocities [m/s].
+    pub velocities: Vec<Vec3>,
+    /// Angular velocities [rad/s].
+    pub angular_velocities: Vec<Vec3>,
+    /// Radii R [m].
+    pub radii: Vec<f64>,
+    /// Masses m = rho (4/3) pi R^3 [kg].
+    pub masses: Vec<f64>,
+    /// 1/m [1/kg].
+    pub inv_masses: Vec<f64>,
+    /// 1/I with I = (2/5) m R^2 (solid sphere) [1/(kg m^2)].
+    pub inv_inertias: Vec<f64>,
+    /// Periodic images crossed since the start, per axis, so unwrapped = x + images L.
+    pub images: Vec<[i32; 3]>,
+}
+
+impl Particles {
+    /// Builds solid spheres from radii [m] and densities [kg/m^3], validating every value.
+    pub fn new(
+        positions: Vec<Vec3>,
+        velocities: Vec<Vec3>,
+        radii: Vec<f64>,
+        densities: Vec<f64>,
+    ) -> Result<Self> {
+        let n = positions.len();
+        if n == 0 {
+            return Err(Error::config(
+                "positions",
+                "0 particles",
+                "need n >= 1 particles",
+            ));
+        }
+        for (name, len) in [
+            ("velocities", velocities.len()),
+            ("radius", radii.len()),
+            ("density", densities.len()),
+        ] {
+            if len != n {
+                return Err(Error::config(
+                    name,
+                    format!("length {len}"),
+                    format!("must have one entry per particle ({n})"),
+                ));
+            }
+        }
+        for i in 0..n {
+            for k in 0..3 {
+                if !positions[i][k].is_finite() {
+                    return Err(Error::config(
+                        format!("positions[{i}][{k}]"),
+                        positions[i][k],
+                        "must be finite [m]",
+                    ));
+                }
+                if !velocities[i][k].is_finite() {
+                    return Err(Error::config(
+                        format!("velocities[{i}][{k}]"),
+                        velocities[i][k],
+                        "must be finite [m/s]",
+                    ));
+                }
+            }
+            check(&format!("radius[{i}]"), radii[i]).positive("m")?;
+            check(&format!("density[{i}]"), densities[i]).positive("kg/m^3")?;
+        }
+        let masses: Vec<f64> = radii
+            .iter()
+            .zip(&densities)
+            .map(|(&r, &rho)| rho * 4.0 / 3.0 * PI * r * r * r)
+            .collect();
+        let inv_masses = masses.iter().map(|m| 1.0 / m).collect();
+        let inv_inertias = masses
+            .iter()
+            .zip(&radii)
+            .map(|(&m, &r)| 1.0 / (0.4 * m * r * r))
+            .collect();
+        Ok(Particles {
+            ids: (0..n as u64).collect(),
+            angular_velocities: vec![[0.0; 3]; n],
+            images: vec![[0; 3]; n],
+            positions,
+            velocities,
+            radii,
+            masses,
+            inv_masses,
+            inv_inertias,
+        })
+    }
+
+    #[inline]
+    pub fn len(&self) -> usize {
+        self.positions.len()
+    }
+
+    #[inline]
+    pub fn is_empty(&self) -> bool {
+        self.positions.is_empty()
+    }
+
+    pub fn max_radius(&self) -> f64 {
+        self.radii.iter().cloned().fold(0.0, f64::max)
+    }
+
+    /// Moment of inertia I_i [kg m^2].
+    #[inline]
+    pub fn inertia(&self, i: usize) -> f64 {
+        1.0 / self.inv_inertias[i]
+    }
+
+    /// Total linear momentum [kg m/s], summed in index order (deterministic).
+    pub fn momentum(&self) -> Vec3 {
+        let mut p = [0.0; 3];
+        for (m, v) in self.masses.iter().zip(&self.velocities) {
+            for k in 0..3 {
+                p[k] += m * v[k];
+            }
+        }
+        p
+    }
+}
