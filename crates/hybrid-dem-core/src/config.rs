@@ -107,10 +107,16 @@ impl CaseFile {
     /// Parses and validates TOML text; `origin` names the source in messages.
     pub fn from_toml(text: &str, origin: &str) -> Result<Self> {
         let case: CaseFile = toml::from_str(text).map_err(|e| {
+            let reason = e.message().trim().to_string();
+            let at = e.span().map(|span| {
+                let line_no = text[..span.start.min(text.len())].matches('\n').count() + 1;
+                let line = text.lines().nth(line_no - 1).unwrap_or("").trim();
+                format!("line {line_no}: `{line}`: ")
+            });
             Error::config(
                 "case file",
                 origin,
-                e.to_string().trim().replace('\n', " | "),
+                format!("{}{reason}", at.unwrap_or_default()),
             )
         })?;
         case.validate()?;

@@ -177,13 +177,21 @@ impl Simulation {
     }
 
     /// Steps needed to reach `end_time` [s] from now (the last step may end just past it).
-    pub fn steps_until(&self, end_time: f64) -> u64 {
+    pub fn steps_until(&self, end_time: f64) -> Result<u64> {
+        check("end_time", end_time).positive("s")?;
+        if end_time < self.time() - 1e-9 * self.dt {
+            return Err(Error::config(
+                "end_time",
+                end_time,
+                format!("must not be before the current time {:.6e} s", self.time()),
+            ));
+        }
         let remaining = (end_time - self.time()) / self.dt;
-        if remaining <= 1e-9 {
+        Ok(if remaining <= 1e-9 {
             0
         } else {
             (remaining - 1e-9).ceil() as u64
-        }
+        })
     }
 
     /// Advances `n` steps, sampling whenever the step counter is a multiple of `sample_interval`
@@ -209,8 +217,7 @@ impl Simulation {
 
     /// Runs until `end_time` [s], sampling about every `sample_every` [s], and always at the end.
     pub fn run_until(&mut self, end_time: f64, sample_every: Option<f64>) -> Result<()> {
-        check("end_time", end_time).positive("s")?;
-        let steps = self.steps_until(end_time);
+        let steps = self.steps_until(end_time)?;
         let interval =
             self.sample_interval(sample_every.unwrap_or((end_time - self.time()) / 100.0))?;
         self.run_steps(steps, interval)?;

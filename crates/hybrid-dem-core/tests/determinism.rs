@@ -1,0 +1,51 @@
+//! Same seed and inputs give bit-identical results whatever the thread count: the packing (its
+//! Monte-Carlo cells draw from per-cell streams) and a frictional, dissipative soft-sphere run
+//! with walls on two axes and one periodic axis.
+
+use hybrid_dem_core::*;
+
+fn run(threads: usize) -> (Vec<[f64; 3]>, Vec<[f64; 3]>, Vec<[f64; 3]>, Sample) {
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .unwrap();
+    pool.install(|| {
+        let b = setup::BoundingBox {
+            n: 3000,
+            solids_fraction: 0.45,
+            restitution: 0.8,
+            friction: 0.3,
+            periodic: [false, false, true],
+            equilibration_sweeps: 100,
+            ..Default::default()
+        };
+        let c = b.generate().unwrap();
+        let p = Particles::new(c.positions, c.velocities, c.radii, c.densities).unwrap();
+        let params = SimulationParams {
+            restitution: 0.8,
+            friction: 0.3,
+            gravity: [0.0, -9.81, 0.0],
+            threads: Some(threads),
+            ..Default::default()
+        };
+        let mut sim = Simulation::new(p, c.domain, &params).unwrap();
+        sim.run_steps(600, 100).unwrap();
+        let s = sim.sample();
+        (
+            sim.particles.positions.clone(),
+            sim.particles.velocities.clone(),
+            sim.particles.angular_velocities.clone(),
+            s,
+        )
+    })
+}
+
+#[test]
+fn one_and_two_threads_are_bit_identical() {
+    let a = run(1);
+    let b = run(2);
+    assert!(a.0 == b.0, "positions differ");
+    assert!(a.1 == b.1, "velocities differ");
+    assert!(a.2 == b.2, "angular velocities differ");
+    assert_eq!(a.3, b.3);
+}

@@ -1,0 +1,323 @@
+"""Command line: ``hybrid-dem run | validate | bench``.
+
+The CLI reads options or a TOML case file, builds the simulation, runs it and writes results. It
+owns no physics and no validation: every value goes to the engine, which checks it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+import hybrid_dem as hd
+from hybrid_dem import _core, output
+from hybrid_dem.errors import ConfigError, HybridDemError, NumericalError
+
+#: CLI option -> (case-file section, key).
+OVERRIDES = {
+    "n": ("bounding_box", "n"),
+    "solids_fraction": ("bounding_box", "solids_fraction"),
+    "restitution": ("bounding_box", "restitution"),
+    "stiffness": ("bounding_box", "stiffness"),
+    "diameter": ("bounding_box", "diameter"),
+    "density": ("bounding_box", "density"),
+    "max_velocity": ("bounding_box", "max_velocity"),
+    "friction": ("bounding_box", "friction"),
+    "seed": ("bounding_box", "seed"),
+    "scheme": ("run", "scheme"),
+    "dt_factor": ("run", "dt_factor"),
+    "end_time": ("run", "end_time"),
+    "sample_every": ("run", "sample_every"),
+    "threads": ("run", "threads"),
+    "vtk_every": ("run", "vtk_every"),
+}
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="hybrid-dem",
+        description="Hybrid soft-sphere/hard-sphere DEM (Buist et al. 2017). SI units.",
+    )
+    p.add_argument("--version", action="version", version=f"hybrid-dem {hd.__version__}")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    run = sub.add_parser(
+        "run",
+        help="run a case (default: the paper's bounding box, N = 4000, phi = 0.4, e = 1, 0.1 s)",
+        description="Run a case. With no arguments: the paper's bounding-box case. Options "
+        "override the case file. Writes summary.json, trace.csv, energy.png (and VTU/PVD "
+        "with --vtk-every) to --out.",
+    )
+    run.add_argument("case", nargs="?", type=Path, help="TOML case file (see docs/case-files.md)")
+    run.add_argument("--scheme", choices=["soft"], help="collision integration scheme")
+    run.add_argument("--n", type=int, help="number of particles [-]")
+    run.add_argument("--solids-fraction", type=float, help="solids fraction phi [-], (0, 0.6]")
+    run.add_argument("--restitution", type=float, help="normal restitution e [-], (0, 1]")
+    run.add_argument("--stiffness", type=float, help="normal stiffness k_n [N/m]")
+    run.add_argument("--diameter", type=float, help="particle diameter [m]")
+    run.add_argument("--density", type=float, help="particle density [kg/m^3]")
+    run.add_argument("--max-velocity", type=float, help="velocity cap v_max [m/s]")
+    run.add_argument("--friction", type=float, help="Coulomb friction mu [-]")
+    run.add_argument("--end-time", type=float, help="simulated time [s] (default 0.1)")
+    run.add_argument("--dt-factor", type=float, help="soft-sphere steps per collision time [-]")
+    run.add_argument("--sample-every", type=float, help="diagnostics period [s]")
+    run.add_argument("--seed", type=int, help="random seed of the initial state")
+    run.add_argument("--threads", type=int, help="worker threads (default: all cores)")
+    run.add_argument("--out", type=Path, default=Path("hybrid-dem-out"), help="output folder")
+    run.add_argument("--vtk-every", type=float, help="write VTU/PVD particle files every T [s]")
+    run.add_argument("--quiet", action="store_true", help="no progress bar and no table")
+
+    val = sub.add_parser("validate", help="check a case file without running it")
+    val.add_argument("case", type=Path)
+
+    bench = sub.add_parser(
+        "bench",
+        help="measure particle-steps per second on the default case",
+        description="Runs the bounding-box case for each N, scheme and thread count and prints "
+        "wall time and particle-steps per second (setup excluded). Not a test: numbers depend "
+        "on the machine.",
+    )
+    bench.add_argument("--n", default="4000", help="comma-separated particle counts")
+    bench.add_argument("--scheme", default="soft", help="comma-separated schemes")
+    bench.add_argument("--threads", default="1", help="comma-separated thread counts")
+    bench.add_argument("--end-time", type=float, default=0.1, help="simulated time [s]")
+    bench.add_argument("--solids-fraction", type=float, default=0.4)
+    bench.add_argument("--json", type=Path, help="also write the table as JSON here")
+    return p
+
+
+def _case_from_args(args: argparse.Namespace) -> dict[str, Any]:
+    case = hd.load_case(args.case) if args.case else json.loads(_core.parse_case("", "defaults"))
+    for opt, (section, key) in OVERRIDES.items():
+        value = getattr(args, opt, None)
+        if value is not None:
+            case[section][key] = value
+    return hd.validate_case(case, "command line")
+
+
+def _summary(
+    sim: hd.Simulation,
+    case: dict[str, Any],
+    box: hd.BoundingBox,
+    setup_time: float,
+    status: str,
+) -> dict[str, Any]:
+    trace = sim.trace
+    stats = sim.collision_statistics()
+    bb = case["bounding_box"]
+    steps = sim.steps
+    e0 = float(trace.total_energy[0])
+    dev = float(np.max(np.abs(trace.total_energy / e0 - 1.0))) if e0 != 0 else 0.0
+    return {
+        "status": status,
+        "version": hd.__version__,
+        "scheme": sim.scheme,
+        "n": sim.n,
+        "solids_fraction": bb["solids_fraction"],
+        "restitution": bb["restitution"],
+        "stiffness": bb["stiffness"],
+        "friction": bb["friction"],
+        "diameter": bb["diameter"],
+        "density": bb["density"],
+        "max_velocity": bb["max_velocity"],
+        "seed": bb["seed"],
+        "box": list(box.box),
+        "dt_factor": sim.dt_factor,
+        "dt": sim.dt,
+        "collision_time": sim.collision_time,
+        "steps": steps,
+        "simulated_time": sim.time,
+        "wall_time": sim.wall_time,
+        "setup_time": setup_time,
+        "threads": sim.threads,
+        "particle_steps_per_second": sim.n * steps / sim.wall_time if sim.wall_time > 0 else None,
+        "neighbor_builds": sim.neighbor_builds,
+        "kinetic_energy_initial": float(trace.kinetic_energy[0]),
+        "kinetic_energy_final": float(trace.kinetic_energy[-1]),
+        "total_energy_initial": e0,
+        "total_energy_final": float(trace.total_energy[-1]),
+        "total_energy_max_relative_deviation": dev,
+        "elastic_energy_final": float(trace.elastic_energy[-1]),
+        "dissipated_energy_final": float(trace.dissipated_energy[-1]),
+        "collisions": {
+            "binary": stats["binary"],
+            "multibody": stats["multibody"],
+            "per_particle": stats["collisions_per_particle"],
+            "events_per_particle": stats["events_per_particle"],
+            "multibody_per_particle": stats["multibody_per_particle"],
+            "binary_share": stats["binary_share"],
+            "particle_contacts": stats["particle_contacts"],
+            "wall_contacts": stats["wall_contacts"],
+            "open_events": stats["open_events"],
+        },
+        "collision_order_histogram": {
+            str(k): v for k, v in enumerate(stats["order_histogram"]) if k >= 2
+        },
+        "packing": box.packing,
+        "machine": {"python": platform.python_version(), "platform": platform.platform()},
+    }
+
+
+def _write_results(
+    out: Path, sim: hd.Simulation, summary: dict[str, Any], title: str
+) -> None:
+    output.write_json(out / "summary.json", summary)
+    output.write_trace_csv(out / "trace.csv", sim.trace)
+    output.plot_energy(out / "energy.png", sim.trace, title)
+
+
+def _table(summary: dict[str, Any]) -> str:
+    c = summary["collisions"]
+    rows = [
+        ("scheme", summary["scheme"]),
+        ("particles", f"{summary['n']}"),
+        ("time step", f"{summary['dt']:.4e} s  (t_coll = {summary['collision_time']:.4e} s)"),
+        ("steps", f"{summary['steps']}"),
+        ("simulated time", f"{summary['simulated_time']:.4g} s"),
+        ("wall time", f"{summary['wall_time']:.3f} s  (setup {summary['setup_time']:.2f} s)"),
+        ("particle-steps/s", f"{summary['particle_steps_per_second'] or 0:.3e}"),
+        (
+            "total energy",
+            f"{summary['total_energy_final'] / summary['total_energy_initial']:.6f} of initial "
+            f"(max deviation {summary['total_energy_max_relative_deviation']:.2e})",
+        ),
+        (
+            "kinetic energy",
+            f"{summary['kinetic_energy_final'] / summary['kinetic_energy_initial']:.6f} of initial",
+        ),
+        ("collisions/particle", f"{c['per_particle']:.2f}"),
+        ("events", f"{c['binary']} binary, {c['multibody']} multi-body "
+                   f"({100 * c['binary_share']:.2f} % binary)"),
+    ]
+    w = max(len(k) for k, _ in rows)
+    return "\n".join(f"  {k:<{w}}  {v}" for k, v in rows)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    case = _case_from_args(args)
+    run = case["run"]
+    t0 = time.perf_counter()
+    box = hd.BoundingBox(**case["bounding_box"])
+    sim = hd.Simulation.from_case(
+        box,
+        scheme=run["scheme"],
+        dt_factor=run["dt_factor"],
+        threads=run["threads"],
+        gravity=tuple(run["gravity"]),
+        skin=run["skin"],
+    )
+    setup_time = time.perf_counter() - t0
+    end = float(run["end_time"])
+    sample_every = run["sample_every"] or end / 200
+    vtk = output.VtkSeries(args.out / "vtk") if run["vtk_every"] else None
+    frame_times = (
+        list(np.arange(1, int(np.floor(end / run["vtk_every"] + 1e-9)) + 1) * run["vtk_every"])
+        if vtk
+        else []
+    )
+    if not frame_times or frame_times[-1] < end:
+        frame_times.append(end)
+    show = not args.quiet and sys.stderr.isatty()
+    bar = None
+    if show:
+        from tqdm import tqdm
+
+        bar = tqdm(total=sim._sim.steps_until(end), unit="step", desc=f"{sim.scheme} N={sim.n}")
+    status = "completed"
+    code = 0
+    try:
+        if vtk:
+            vtk.write(sim)
+        for t in frame_times:
+            sim.run(min(t, end), sample_every=sample_every, progress=bar or False)
+            if vtk and t <= end:
+                vtk.write(sim)
+    except KeyboardInterrupt:
+        status, code = "interrupted", 130
+        print("hybrid-dem: interrupted; writing the results so far", file=sys.stderr)
+    except NumericalError as e:
+        status, code = f"numerical error: {e}", 3
+        print(f"hybrid-dem: error: {e}", file=sys.stderr)
+    finally:
+        if bar is not None:
+            bar.close()
+    summary = _summary(sim, case, box, setup_time, status)
+    _write_results(args.out, sim, summary, f"{sim.scheme}, N = {sim.n}, e = {box.restitution}")
+    if not args.quiet:
+        print(_table(summary))
+        print(f"  results in {args.out}/")
+    return code
+
+
+def cmd_validate(args: argparse.Namespace) -> int:
+    case = hd.load_case(args.case)
+    bb, run = case["bounding_box"], case["run"]
+    print(
+        f"{args.case}: valid: bounding box N = {bb['n']}, phi = {bb['solids_fraction']}, "
+        f"e = {bb['restitution']}, scheme {run['scheme']}, end time {run['end_time']} s"
+    )
+    return 0
+
+
+def _list(text: str, kind: type) -> list[Any]:
+    try:
+        return [kind(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise ConfigError(f"invalid list {text!r}: expected comma-separated values") from None
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    rows = []
+    for n in _list(args.n, int):
+        box = hd.BoundingBox(n=n, solids_fraction=args.solids_fraction)
+        for scheme in _list(args.scheme, str):
+            for threads in _list(args.threads, int):
+                sim = hd.Simulation.from_case(box, scheme=scheme, threads=threads)
+                sim.run(args.end_time, sample_every=args.end_time)
+                ps = n * sim.steps / sim.wall_time
+                rows.append(
+                    {
+                        "n": n,
+                        "scheme": scheme,
+                        "threads": threads,
+                        "steps": sim.steps,
+                        "wall_time": sim.wall_time,
+                        "particle_steps_per_second": ps,
+                        "simulated_seconds_per_wall_second": sim.time / sim.wall_time,
+                    }
+                )
+                print(
+                    f"N={n:>8}  {scheme:<6} threads={threads}  steps={sim.steps:>7}  "
+                    f"wall={sim.wall_time:8.3f} s  {ps:.3e} particle-steps/s",
+                    flush=True,
+                )
+    if args.json:
+        output.write_json(args.json, {"rows": rows})
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        if args.command == "run":
+            return cmd_run(args)
+        if args.command == "validate":
+            return cmd_validate(args)
+        return cmd_bench(args)
+    except ConfigError as e:
+        print(f"hybrid-dem: error: {e}", file=sys.stderr)
+        return 2
+    except HybridDemError as e:
+        print(f"hybrid-dem: error: {e}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,31 @@
+"""Exception hierarchy of hybrid-dem.
+
+Every error raised by the engine derives from :class:`HybridDemError`. The binding crate maps the
+core's error variants onto these classes in one place.
+"""
+
+from __future__ import annotations
+
+
+class HybridDemError(Exception):
+    """Base class of every hybrid-dem error."""
+
+
+class ConfigError(HybridDemError, ValueError):
+    """An input is invalid. ``parameter``, ``value`` and ``expected`` name what and why."""
+
+    parameter: str | None = None
+    value: str | None = None
+    expected: str | None = None
+
+
+class NumericalError(HybridDemError, ArithmeticError):
+    """The run became non-finite or a particle left the domain.
+
+    ``particle`` (stable id), ``step``, ``time`` [s] and ``position`` [m] say where.
+    """
+
+    particle: int | None = None
+    step: int | None = None
+    time: float | None = None
+    position: list[float] | None = None

@@ -1,0 +1,352 @@
+"""The Python face of the engine: :class:`Simulation` and its :class:`Trace`."""
+
+from __future__ import annotations
+
+import json
+import time as _time
+from dataclasses import dataclass, fields
+from typing import Any
+
+import numpy as np
+
+from hybrid_dem import _core
+from hybrid_dem._convert import per_particle, to_array, to_float, to_optional_int, to_triple
+from hybrid_dem.case import BoundingBox
+
+#: Samples per run when ``sample_every`` is not given.
+DEFAULT_SAMPLES = 200
+
+
+@dataclass(frozen=True)
+class Trace:
+    """Diagnostics sampled during the runs so far, one entry per sample (NumPy arrays).
+
+    ``total_energy = kinetic_energy + elastic_energy + potential_energy``; for a scheme without
+    integration error ``total_energy + dissipated_energy`` is constant.
+    """
+
+    #: Step counter at each sample.
+    step: np.ndarray
+    #: Simulated time [s].
+    time: np.ndarray
+    #: Kinetic energy, translational plus rotational [J].
+    kinetic_energy: np.ndarray
+    #: Translational kinetic energy sum 1/2 m v^2 [J].
+    kinetic_translational: np.ndarray
+    #: Rotational kinetic energy sum 1/2 I w^2 [J].
+    kinetic_rotational: np.ndarray
+    #: Elastic energy stored in contact springs, 1/2 k_n delta^2 + 1/2 k_t |xi|^2 [J].
+    elastic_energy: np.ndarray
+    #: Gravitational potential energy -sum m g.x [J].
+    potential_energy: np.ndarray
+    #: Kinetic + elastic + potential energy [J].
+    total_energy: np.ndarray
+    #: Energy dissipated since the start, normal + tangential [J].
+    dissipated_energy: np.ndarray
+    #: Energy dissipated by normal dashpots [J].
+    dissipated_normal: np.ndarray
+    #: Energy dissipated by tangential dashpots and Coulomb slip [J].
+    dissipated_tangential: np.ndarray
+    #: Open contacts, particle-particle + particle-wall [-].
+    contacts: np.ndarray
+    #: Open particle-particle contacts [-].
+    particle_contacts: np.ndarray
+    #: Open particle-wall contacts [-].
+    wall_contacts: np.ndarray
+
+    @classmethod
+    def _from_samples(cls, s: dict[str, np.ndarray]) -> Trace:
+        kin = s["kinetic_translational"] + s["kinetic_rotational"]
+        return cls(
+            step=s["step"],
+            time=s["time"],
+            kinetic_energy=kin,
+            kinetic_translational=s["kinetic_translational"],
+            kinetic_rotational=s["kinetic_rotational"],
+            elastic_energy=s["elastic_energy"],
+            potential_energy=s["potential_energy"],
+            total_energy=kin + s["elastic_energy"] + s["potential_energy"],
+            dissipated_energy=s["dissipated_normal"] + s["dissipated_tangential"],
+            dissipated_normal=s["dissipated_normal"],
+            dissipated_tangential=s["dissipated_tangential"],
+            contacts=s["particle_contacts"] + s["wall_contacts"],
+            particle_contacts=s["particle_contacts"],
+            wall_contacts=s["wall_contacts"],
+        )
+
+    def columns(self) -> dict[str, np.ndarray]:
+        """Every field by name, in declaration order."""
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    def __len__(self) -> int:
+        return len(self.time)
+
+
+class Simulation:
+    """A DEM simulation of spheres with the linear spring-dashpot contact law.
+
+    Parameters
+    ----------
+    positions : array (N, 3)
+        Centre positions [m]. Inside the walls, not overlapping.
+    velocities : array (N, 3)
+        Velocities [m/s].
+    radius : float or array (N,)
+        Radii [m], > 0.
+    density : float or array (N,)
+        Densities [kg/m^3], > 0.
+    stiffness : float
+        Normal spring stiffness k_n [N/m], > 0 (particles and walls); k_t = 2/7 k_n.
+    restitution : float
+        Normal restitution e [-], in (0, 1]; sets the dashpot (spec E3-E4).
+    box : (Lx, Ly, Lz), optional
+        The box [0, Lx] x [0, Ly] x [0, Lz] [m], walled on non-periodic axes. None = unbounded.
+    periodic : (bool, bool, bool)
+        Periodic axes of the box.
+    friction : float
+        Coulomb friction coefficient mu [-], >= 0.
+    gravity : (gx, gy, gz)
+        Uniform gravity [m/s^2].
+    scheme : str
+        ``"soft"``: classic soft sphere, velocity Verlet with dt = t_coll / dt_factor.
+    dt_factor : float
+        Soft-sphere steps per collision time [-], >= 1 (the paper's baseline: 10).
+    threads : int, optional
+        Worker threads; None = all cores. Results are bit-identical for any value.
+    skin : float, optional
+        Verlet-list skin [m]; None = 0.1 mean diameter.
+    """
+
+    def __init__(
+        self,
+        positions: Any,
+        velocities: Any,
+        radius: Any,
+        density: Any,
+        stiffness: float,
+        restitution: float,
+        box: tuple[float, float, float] | None = None,
+        periodic: tuple[bool, bool, bool] = (False, False, False),
+        friction: float = 0.0,
+        gravity: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        scheme: str = "soft",
+        dt_factor: float = 10,
+        threads: int | None = None,
+        *,
+        skin: float | None = None,
+    ) -> None:
+        x = to_array("positions", positions)
+        n = x.shape[0] if x.ndim >= 1 else 0
+        self._sim = _core.Simulation(
+            x,
+            to_array("velocities", velocities),
+            per_particle("radius", radius, n),
+            per_particle("density", density, n),
+            to_float("stiffness", stiffness),
+            to_float("restitution", restitution),
+            None if box is None else to_triple("box", box, float),
+            to_triple("periodic", periodic, bool),
+            to_float("friction", friction),
+            to_triple("gravity", gravity, float),
+            str(scheme),
+            to_float("dt_factor", dt_factor),
+            to_optional_int("threads", threads),
+            None if skin is None else to_float("skin", skin),
+        )
+        self.stiffness = float(stiffness)
+        self.restitution = float(restitution)
+        self.friction = float(friction)
+        self.gravity = tuple(float(g) for g in gravity)
+        self.dt_factor = float(dt_factor)
+        #: Wall-clock seconds spent in :meth:`run` so far [s].
+        self.wall_time = 0.0
+
+    @classmethod
+    def from_case(
+        cls,
+        case: BoundingBox,
+        scheme: str = "soft",
+        dt_factor: float = 10,
+        threads: int | None = None,
+        *,
+        gravity: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        skin: float | None = None,
+    ) -> Simulation:
+        """A simulation of a generated case (e.g. :class:`BoundingBox`) with its material."""
+        return cls(
+            case.positions,
+            case.velocities,
+            case.radii,
+            case.densities,
+            stiffness=case.config["stiffness"],
+            restitution=case.config["restitution"],
+            box=case.box,
+            periodic=case.config["periodic"],
+            friction=case.config["friction"],
+            gravity=gravity,
+            scheme=scheme,
+            dt_factor=dt_factor,
+            threads=threads,
+            skin=skin,
+        )
+
+    def run(
+        self,
+        end_time: float,
+        sample_every: float | None = None,
+        progress: Any = False,
+    ) -> Trace:
+        """Advances to the simulated time ``end_time`` [s] and returns the trace of all samples.
+
+        ``sample_every`` [s] is the sampling period (default: the run's length / 200); a sample is
+        always taken at the start and at the end. ``progress`` = True shows a tqdm progress bar
+        with ETA; an object with an ``update(steps)`` method (a tqdm bar) is fed instead. The GIL
+        is released while the engine runs, in
+        chunks of about a quarter of a second, so Ctrl-C interrupts within one chunk (the state
+        and the trace stay consistent at the last completed step).
+        """
+        end_time = to_float("end_time", end_time)
+        total = self._sim.steps_until(end_time)
+        if sample_every is None:
+            sample_every = max(end_time - self.time, self.dt) / DEFAULT_SAMPLES
+        interval = self._sim.sample_interval(to_float("sample_every", sample_every))
+        bar, own_bar = None, False
+        if hasattr(progress, "update"):
+            bar = progress
+        elif progress:
+            from tqdm import tqdm
+
+            bar, own_bar = tqdm(total=total, unit="step", desc=f"{self.scheme} N={self.n}"), True
+        done, chunk = 0, 16
+        start = _time.perf_counter()
+        try:
+            while done < total:
+                k = min(chunk, total - done)
+                t0 = _time.perf_counter()
+                self._sim.run_steps(k, interval)
+                elapsed = _time.perf_counter() - t0
+                done += k
+                if bar is not None:
+                    bar.update(k)
+                # Aim for chunks of ~0.25 s of wall time.
+                chunk = int(max(1, min(chunk * 4, k * 0.25 / max(elapsed, 1e-6))))
+            self._sim.sample_now()
+        finally:
+            self.wall_time += _time.perf_counter() - start
+            if own_bar:
+                bar.close()
+        return self.trace
+
+    @property
+    def trace(self) -> Trace:
+        """All samples taken so far."""
+        return Trace._from_samples(self._sim.samples())
+
+    def collision_statistics(self) -> dict[str, Any]:
+        """Collision events so far (spec section 5): ``binary``, ``multibody``,
+        ``order_histogram`` (index = number of bodies), ``collisions_per_particle`` (contact
+        participations per particle), ``events_per_particle``, ``multibody_per_particle``,
+        ``binary_share``, ``multibody_contact_share``, ``particle_contacts``, ``wall_contacts``,
+        ``open_events``."""
+        return json.loads(self._sim.collision_statistics_json())
+
+    def kinetic_energy(self) -> float:
+        """Kinetic energy, translational + rotational [J]."""
+        return float(self._sim.current()["kinetic_energy"])
+
+    def total_energy(self) -> float:
+        """Kinetic + elastic + potential energy [J]."""
+        return float(self._sim.current()["total_energy"])
+
+    def energies(self) -> dict[str, float]:
+        """Every energy of the current state [J] and the number of open contacts."""
+        return dict(self._sim.current())
+
+    def momentum(self) -> np.ndarray:
+        """Total linear momentum [kg m/s]."""
+        return np.array(self._sim.momentum())
+
+    @property
+    def time(self) -> float:
+        """Simulated time [s]."""
+        return float(self._sim.time)
+
+    @property
+    def dt(self) -> float:
+        """Global time step [s]."""
+        return float(self._sim.dt)
+
+    @property
+    def collision_time(self) -> float:
+        """Duration of a particle-particle contact t_coll = pi / omega_d [s] (lightest pair)."""
+        return float(self._sim.collision_time)
+
+    @property
+    def steps(self) -> int:
+        return int(self._sim.steps)
+
+    @property
+    def n(self) -> int:
+        return int(self._sim.n)
+
+    @property
+    def scheme(self) -> str:
+        return str(self._sim.scheme)
+
+    @property
+    def threads(self) -> int:
+        return int(self._sim.threads)
+
+    @property
+    def neighbor_builds(self) -> int:
+        return int(self._sim.neighbor_builds)
+
+    @property
+    def positions(self) -> np.ndarray:
+        """Centre positions (N, 3) [m] (wrapped into the box on periodic axes)."""
+        return self._sim.positions
+
+    @property
+    def unwrapped_positions(self) -> np.ndarray:
+        """Centre positions (N, 3) [m] with periodic images undone."""
+        return self._sim.unwrapped_positions
+
+    @property
+    def velocities(self) -> np.ndarray:
+        """Velocities (N, 3) [m/s]."""
+        return self._sim.velocities
+
+    @property
+    def angular_velocities(self) -> np.ndarray:
+        """Angular velocities (N, 3) [rad/s]."""
+        return self._sim.angular_velocities
+
+    @property
+    def radii(self) -> np.ndarray:
+        """Radii (N,) [m]."""
+        return self._sim.radii
+
+    @property
+    def masses(self) -> np.ndarray:
+        """Masses (N,) [kg]."""
+        return self._sim.masses
+
+    @property
+    def ids(self) -> np.ndarray:
+        """Stable particle ids (N,) (the index in the input arrays)."""
+        return self._sim.ids
+
+    @property
+    def box(self) -> tuple[float, float, float] | None:
+        """Box edges [m], or None when unbounded."""
+        return self._sim.box_lengths
+
+    @property
+    def periodic(self) -> tuple[bool, bool, bool]:
+        return self._sim.periodic
+
+    def __repr__(self) -> str:
+        return (
+            f"Simulation(scheme={self.scheme!r}, n={self.n}, t={self.time:.6g} s, "
+            f"dt={self.dt:.6g} s, t_coll={self.collision_time:.6g} s)"
+        )
