@@ -63,7 +63,10 @@ def to_array(name: str, value: Any) -> np.ndarray:
 
 def per_particle(name: str, value: Any, n: int) -> np.ndarray:
     """A scalar broadcast to (n,), or an (n,) array."""
-    arr = to_array(name, value)
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise _fail(name, value, "must be a number or an array of numbers") from None
     if arr.ndim == 0:
         return np.full(n, float(arr))
-    return arr
+    return np.ascontiguousarray(arr)

@@ -130,7 +130,9 @@ def load_case(path: str | Path) -> dict[str, Any]:
     except OSError as e:
         from hybrid_dem.errors import ConfigError
 
-        raise ConfigError(f"invalid case file = {str(p)!r}: cannot be read ({e.strerror})") from None
+        raise ConfigError(
+            f"invalid case file = {str(p)!r}: cannot be read ({e.strerror})"
+        ) from None
     return json.loads(_core.parse_case(text, str(p)))
 
 
@@ -140,7 +142,11 @@ def _toml_value(key: str, v: Any) -> str:
     if isinstance(v, int):
         return str(v)
     if isinstance(v, float):
-        return "nan" if v != v else ("inf" if v == float("inf") else "-inf" if v == -float("inf") else repr(v))
+        return (
+            "nan"
+            if v != v
+            else ("inf" if v == float("inf") else "-inf" if v == -float("inf") else repr(v))
+        )
     if isinstance(v, str):
         return json.dumps(v)
     if isinstance(v, list | tuple):

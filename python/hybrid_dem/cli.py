@@ -165,9 +165,7 @@ def _summary(
     }
 
 
-def _write_results(
-    out: Path, sim: hd.Simulation, summary: dict[str, Any], title: str
-) -> None:
+def _write_results(out: Path, sim: hd.Simulation, summary: dict[str, Any], title: str) -> None:
     output.write_json(out / "summary.json", summary)
     output.write_trace_csv(out / "trace.csv", sim.trace)
     output.plot_energy(out / "energy.png", sim.trace, title)
@@ -193,8 +191,11 @@ def _table(summary: dict[str, Any]) -> str:
             f"{summary['kinetic_energy_final'] / summary['kinetic_energy_initial']:.6f} of initial",
         ),
         ("collisions/particle", f"{c['per_particle']:.2f}"),
-        ("events", f"{c['binary']} binary, {c['multibody']} multi-body "
-                   f"({100 * c['binary_share']:.2f} % binary)"),
+        (
+            "events",
+            f"{c['binary']} binary, {c['multibody']} multi-body "
+            f"({100 * c['binary_share']:.2f} % binary)",
+        ),
     ]
     w = max(len(k) for k, _ in rows)
     return "\n".join(f"  {k:<{w}}  {v}" for k, v in rows)

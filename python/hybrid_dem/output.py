@@ -65,7 +65,10 @@ def atomic_write(path: Path, write: Callable[[Path], None], suffix: str = ".tmp"
 
 
 def write_text(path: Path, text: str) -> None:
-    atomic_write(path, lambda p: p.write_text(text))
+    def write(p: Path) -> None:
+        p.write_text(text)
+
+    atomic_write(path, write)
 
 
 def write_json(path: Path, data: dict[str, Any]) -> None:

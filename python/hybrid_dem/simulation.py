@@ -233,7 +233,7 @@ class Simulation:
             self._sim.sample_now()
         finally:
             self.wall_time += _time.perf_counter() - start
-            if own_bar:
+            if own_bar and bar is not None:
                 bar.close()
         return self.trace
 

@@ -32,15 +32,17 @@ pub fn chunk_cuts(n: usize) -> Vec<usize> {
     cuts
 }
 
-/// Runs `f` on every item, in parallel when the feature is on.
+/// Runs `f` on every item, in parallel when the feature is on and the current pool has more than
+/// one thread (on one thread the rayon dispatch costs more than it saves).
 pub fn for_each<I, F>(items: Vec<I>, f: F)
 where
     I: Send,
     F: Fn(I) + Sync + Send,
 {
     #[cfg(feature = "parallel")]
-    items.into_par_iter().for_each(f);
-    #[cfg(not(feature = "parallel"))]
+    if rayon::current_num_threads() > 1 {
+        return items.into_par_iter().for_each(f);
+    }
     items.into_iter().for_each(f);
 }
 
@@ -52,9 +54,10 @@ where
     F: Fn(I) -> R + Sync + Send,
 {
     #[cfg(feature = "parallel")]
-    return items.into_par_iter().map(f).collect();
-    #[cfg(not(feature = "parallel"))]
-    return items.into_iter().map(f).collect();
+    if rayon::current_num_threads() > 1 {
+        return items.into_par_iter().map(f).collect();
+    }
+    items.into_iter().map(f).collect()
 }
 
 /// Applies `f(global_index, item)` to every element of `data`, chunked.

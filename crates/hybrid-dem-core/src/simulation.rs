@@ -61,6 +61,9 @@ pub struct Simulation {
     /// Duration of the shortest particle-particle contact (or the wall contact if N = 1) [s].
     collision_time: f64,
     step: u64,
+    /// The second half kick of the last step is still to be applied (it is fused into the next
+    /// step's pass, or applied by [`Simulation::synchronize`] before anyone reads velocities).
+    pending_kick: bool,
     neighbors: NeighborList,
     shifts: [Vec3; 27],
     cuts: Vec<usize>,
@@ -131,6 +134,7 @@ impl Simulation {
             dt,
             collision_time,
             step: 0,
+            pending_kick: false,
         };
         sim.change_buffers = vec![Vec::new(); sim.cuts.len() - 1];
         let threads = sim.threads.clone();
@@ -164,6 +168,10 @@ impl Simulation {
     /// Neighbour-list builds so far.
     pub fn neighbor_builds(&self) -> u64 {
         self.neighbors.builds
+    }
+    /// Entries in the (full) Verlet list, each pair counted twice.
+    pub fn neighbor_entries(&self) -> usize {
+        self.neighbors.entries.len()
     }
     /// Verlet-list skin [m].
     pub fn skin(&self) -> f64 {
@@ -204,14 +212,19 @@ impl Simulation {
                 let s = self.sample();
                 self.samples.push(s);
             }
-            for _ in 0..n {
-                self.step_once()?;
-                if self.step % interval == 0 {
-                    let s = self.sample();
-                    self.samples.push(s);
+            let result = (|| {
+                for _ in 0..n {
+                    self.step_once()?;
+                    if self.step % interval == 0 {
+                        self.synchronize();
+                        let s = self.sample();
+                        self.samples.push(s);
+                    }
                 }
-            }
-            Ok(())
+                Ok(())
+            })();
+            self.synchronize();
+            result
         })
     }
 
@@ -246,19 +259,27 @@ impl Simulation {
         }
     }
 
-    /// One velocity-Verlet step of the classic soft-sphere scheme (see [`soft`]).
+    /// One velocity-Verlet step of the classic soft-sphere scheme (see [`soft`]). The second
+    /// half kick is left pending and fused into the next step's pass.
     fn soft_step(&mut self) -> Result<()> {
         let h = self.dt;
-        self.kick(h);
-        let max_disp2 = self.drift(h)?;
+        let max_disp2 = self.kick_drift(h)?;
         let half_skin = 0.5 * self.neighbors.skin;
         if max_disp2 > half_skin * half_skin {
             self.rebuild_neighbors();
         }
         self.compute_forces(h);
-        self.kick(h);
+        self.pending_kick = true;
         self.step += 1;
         Ok(())
+    }
+
+    /// Applies a pending second half kick, so that velocities are those at the current time.
+    fn synchronize(&mut self) {
+        if self.pending_kick {
+            self.kick(self.dt);
+            self.pending_kick = false;
+        }
     }
 
     fn kick(&mut self, h: f64) {
@@ -268,34 +289,56 @@ impl Simulation {
         let w = split_at_cuts(&mut p.angular_velocities, &self.cuts);
         let items: Vec<_> = v.into_iter().zip(w).zip(self.cuts.windows(2)).collect();
         let (loads, im, ii) = (&self.loads, &p.inv_masses, &p.inv_inertias);
+        let rotate = self.law.friction > 0.0;
         par::for_each(items, |((v, w), c)| {
             for k in 0..v.len() {
                 let i = c[0] + k;
-                soft::half_kick(&mut v[k], &mut w[k], &loads[i], im[i], ii[i], g, h);
+                soft::half_kick(&mut v[k], &mut w[k], &loads[i], im[i], ii[i], g, h, rotate);
             }
         });
     }
 
-    /// Moves every particle along its velocity for `h` [s]; returns the largest squared
-    /// displacement since the last neighbour build [m^2] and fails on a non-finite position or
-    /// a particle that left the box.
-    fn drift(&mut self, h: f64) -> Result<f64> {
+    /// The pending second half kick of the last step (if any), the first half kick of this one
+    /// and the drift in one pass: `v += (F/m + g) h/2` (twice, in that order, so the rounding
+    /// is that of two separate kicks), `x += v h`. Returns the
+    /// largest squared displacement since the last neighbour build [m^2]; fails on a non-finite
+    /// position or a particle that left the box.
+    fn kick_drift(&mut self, h: f64) -> Result<f64> {
+        let (lo, hi) = self.wall_planes();
         let p = &mut self.particles;
+        let g = self.gravity;
         let x = split_at_cuts(&mut p.positions, &self.cuts);
-        let items: Vec<_> = x.into_iter().zip(self.cuts.windows(2)).collect();
-        let (vel, refs, radii) = (&p.velocities, &self.neighbors.reference, &p.radii);
-        let lengths = self.domain.lengths.unwrap_or([f64::INFINITY; 3]);
-        let walled = [0, 1, 2].map(|k| self.domain.walled(k));
-        let results = par::map(items, |(x, c)| {
+        let v = split_at_cuts(&mut p.velocities, &self.cuts);
+        let w = split_at_cuts(&mut p.angular_velocities, &self.cuts);
+        let items: Vec<_> = x
+            .into_iter()
+            .zip(v)
+            .zip(w)
+            .zip(self.cuts.windows(2))
+            .collect();
+        let (loads, im, ii) = (&self.loads, &p.inv_masses, &p.inv_inertias);
+        let rotate = self.law.friction > 0.0;
+        let (refs, radii) = (&self.neighbors.reference, &p.radii);
+        let pending = self.pending_kick;
+        // A centre beyond a wall by more than its radius has left the box; the open bounds of
+        // other axes are infinite, and NaN fails every comparison, so one test covers both.
+        let results = par::map(items, |(((x, v), w), c)| {
             let mut max2 = 0.0f64;
             let mut bad = None;
             for k in 0..x.len() {
                 let i = c[0] + k;
-                x[k] = vec3::axpy(x[k], h, vel[i]);
-                let ok = vec3::is_finite(x[k])
-                    && (0..3).all(|a| {
-                        !walled[a] || (x[k][a] > -radii[i] && x[k][a] < lengths[a] + radii[i])
-                    });
+                if pending {
+                    soft::half_kick(&mut v[k], &mut w[k], &loads[i], im[i], ii[i], g, h, rotate);
+                }
+                soft::half_kick(&mut v[k], &mut w[k], &loads[i], im[i], ii[i], g, h, rotate);
+                x[k] = vec3::axpy(x[k], h, v[k]);
+                let (p, r) = (x[k], radii[i]);
+                let ok = (p[0] > lo[0] - r)
+                    & (p[0] < hi[0] + r)
+                    & (p[1] > lo[1] - r)
+                    & (p[1] < hi[1] + r)
+                    & (p[2] > lo[2] - r)
+                    & (p[2] < hi[2] + r);
                 if !ok && bad.is_none() {
                     bad = Some(i);
                 }
@@ -303,6 +346,7 @@ impl Simulation {
             }
             (max2, bad)
         });
+        self.pending_kick = false;
         if let Some(i) = results.iter().find_map(|r| r.1) {
             let x = self.particles.positions[i];
             let what = if vec3::is_finite(x) && vec3::is_finite(self.particles.velocities[i]) {
@@ -319,6 +363,16 @@ impl Simulation {
             });
         }
         Ok(results.iter().map(|r| r.0).fold(0.0, f64::max))
+    }
+
+    /// Wall planes per axis [m]: (0, L) on walled axes, (-inf, +inf) on periodic or open ones.
+    fn wall_planes(&self) -> (Vec3, Vec3) {
+        let l = self.domain.lengths.unwrap_or([0.0; 3]);
+        let walled = [0, 1, 2].map(|k| self.domain.walled(k));
+        (
+            [0, 1, 2].map(|k| if walled[k] { 0.0 } else { f64::NEG_INFINITY }),
+            [0, 1, 2].map(|k| if walled[k] { l[k] } else { f64::INFINITY }),
+        )
     }
 
     /// Wraps periodic coordinates into `[0, L)` and rebuilds the Verlet list.
@@ -354,6 +408,7 @@ impl Simulation {
     /// Evaluates all contact forces at the current positions with the current velocities, and
     /// feeds started/ended contacts to the collision statistics.
     fn compute_forces(&mut self, h: f64) {
+        let (wall_lo, wall_hi) = self.wall_planes();
         let p = &self.particles;
         let inp = ForceInputs {
             positions: &p.positions,
@@ -365,6 +420,8 @@ impl Simulation {
             shifts: &self.shifts,
             lengths: self.domain.lengths.unwrap_or([0.0; 3]),
             walled: [0, 1, 2].map(|k| self.domain.walled(k)),
+            wall_lo,
+            wall_hi,
             h,
         };
         let cuts = &self.cuts;

@@ -4,7 +4,9 @@
 
 use hybrid_dem_core::*;
 
-fn run(threads: usize) -> (Vec<[f64; 3]>, Vec<[f64; 3]>, Vec<[f64; 3]>, Sample) {
+type Vectors = Vec<[f64; 3]>;
+
+fn run(threads: usize) -> (Vectors, Vectors, Vectors, Sample) {
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .build()

@@ -41,6 +41,9 @@ pub struct ForceInputs<'a> {
     /// Box lengths [m] and which axes are walled.
     pub lengths: Vec3,
     pub walled: [bool; 3],
+    /// Wall planes per axis [m]: 0 and L on walled axes, -inf and +inf on the others.
+    pub wall_lo: Vec3,
+    pub wall_hi: Vec3,
     /// Step [s] over which springs grow and dissipation accrues.
     pub h: f64,
 }
@@ -129,18 +132,28 @@ pub fn particle_forces(i: usize, inp: &ForceInputs, mut out: ForceOutputs) {
             }
         }
     }
+    // Most particles touch no wall: one branch-free test against the wall planes (infinitely far
+    // on open axes) skips the per-wall bookkeeping.
+    let (lo, hi) = (inp.wall_lo, inp.wall_hi);
+    let near = (xi_pos[0] - r_i < lo[0])
+        | (xi_pos[0] + r_i > hi[0])
+        | (xi_pos[1] - r_i < lo[1])
+        | (xi_pos[1] + r_i > hi[1])
+        | (xi_pos[2] - r_i < lo[2])
+        | (xi_pos[2] + r_i > hi[2]);
     for axis in 0..3 {
-        if !inp.walled[axis] {
+        if !(near || *out.wall_touching != 0) || !inp.walled[axis] {
             continue;
         }
+        let gaps = [xi_pos[axis] - r_i, inp.lengths[axis] - xi_pos[axis] - r_i];
         for upper in [false, true] {
+            let gap = gaps[upper as usize];
             let bit = 1u8 << (2 * axis + upper as usize);
-            let gap = if upper {
-                inp.lengths[axis] - xi_pos[axis] - r_i
-            } else {
-                xi_pos[axis] - r_i
-            };
             let was = *out.wall_touching & bit != 0;
+            if gap >= 0.0 && !was {
+                continue;
+            }
+            let wall = Body::Wall((2 * axis + upper as usize) as u8);
             if gap < 0.0 {
                 let mut n = vec3::ZERO;
                 n[axis] = if upper { 1.0 } else { -1.0 };
@@ -162,18 +175,18 @@ pub fn particle_forces(i: usize, inp: &ForceInputs, mut out: ForceOutputs) {
                     *out.wall_touching |= bit;
                     out.changes.push(ContactChange {
                         particle: i as u32,
-                        other: Body::Wall((2 * axis + upper as usize) as u8),
+                        other: wall,
                         started: true,
                     });
                 }
-            } else if was {
+            } else {
                 *out.wall_touching &= !bit;
                 if let Some(s) = out.wall_xi.as_deref_mut() {
                     s[axis] = vec3::ZERO;
                 }
                 out.changes.push(ContactChange {
                     particle: i as u32,
-                    other: Body::Wall((2 * axis + upper as usize) as u8),
+                    other: wall,
                     started: false,
                 });
             }
@@ -184,7 +197,8 @@ pub fn particle_forces(i: usize, inp: &ForceInputs, mut out: ForceOutputs) {
     out.dissipated[1] += diss[1];
 }
 
-/// Half kick: `v += (F/m + g) h/2`, `w += T/I h/2`.
+/// Half kick: `v += (F/m + g) h/2`, and `w += T/I h/2` when `rotate` (without friction every
+/// torque is exactly zero, so the angular kick is skipped).
 #[inline]
 pub fn half_kick(
     v: &mut Vec3,
@@ -194,10 +208,15 @@ pub fn half_kick(
     inv_i: f64,
     gravity: Vec3,
     h: f64,
+    rotate: bool,
 ) {
     let hh = 0.5 * h;
     for k in 0..3 {
         v[k] += (load.force[k] * inv_m + gravity[k]) * hh;
-        w[k] += load.torque[k] * inv_i * hh;
+    }
+    if rotate {
+        for k in 0..3 {
+            w[k] += load.torque[k] * inv_i * hh;
+        }
     }
 }

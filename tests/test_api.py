@@ -1,0 +1,121 @@
+"""The public Python API: names, shapes, units and the trace contract of the foundation issue."""
+
+from __future__ import annotations
+
+import math
+
+import hybrid_dem as hd
+import numpy as np
+import pytest
+
+
+def test_bounding_box_is_the_papers_case() -> None:
+    box = hd.BoundingBox(n=500, equilibration_sweeps=20)
+    d, phi = 3e-3, 0.4
+    edge = (500 * math.pi * d**3 / (6 * phi)) ** (1 / 3)
+    assert box.box == pytest.approx((edge, edge, edge), rel=1e-12)
+    assert box.positions.shape == (500, 3) and box.positions.dtype == np.float64
+    assert box.velocities.shape == (500, 3)
+    # Spec 9.1: components capped at v_max before the mean is removed, mean zero after.
+    assert np.abs(box.velocities).max() < 0.15 + 0.01
+    assert np.allclose(box.velocities.mean(axis=0), 0.0, atol=1e-15)
+    r = box.radii[0]
+    assert np.all(box.positions >= r) and np.all(box.positions <= edge - r)
+    assert box.packing["min_gap_over_diameter"] > 0
+
+
+def test_same_seed_same_state_other_seed_other_state() -> None:
+    a = hd.BoundingBox(n=200, seed=5, equilibration_sweeps=10)
+    b = hd.BoundingBox(n=200, seed=5, equilibration_sweeps=10)
+    c = hd.BoundingBox(n=200, seed=6, equilibration_sweeps=10)
+    v = hd.BoundingBox(n=200, seed=5, velocity_seed=9, equilibration_sweeps=10)
+    assert np.array_equal(a.positions, b.positions) and np.array_equal(a.velocities, b.velocities)
+    assert not np.array_equal(a.positions, c.positions)
+    assert np.array_equal(a.positions, v.positions) and not np.array_equal(
+        a.velocities, v.velocities
+    )
+
+
+def test_simulation_from_case_and_trace(small_box: hd.BoundingBox) -> None:
+    sim = hd.Simulation.from_case(small_box, threads=1)
+    m_eff = 2500.0 * math.pi * (3e-3) ** 3 / 6 / 2
+    assert sim.collision_time == pytest.approx(math.pi / math.sqrt(2e4 / m_eff), rel=1e-12)
+    assert sim.dt == pytest.approx(sim.collision_time / 10, rel=1e-12)
+    trace = sim.run(0.005, sample_every=1e-3)
+    assert sim.time == pytest.approx(0.005, abs=sim.dt)
+    for name in (
+        "time",
+        "kinetic_energy",
+        "elastic_energy",
+        "total_energy",
+        "dissipated_energy",
+        "contacts",
+    ):
+        arr = getattr(trace, name)
+        assert isinstance(arr, np.ndarray) and len(arr) == len(trace)
+    assert trace.time[0] == 0.0 and trace.time[-1] == pytest.approx(sim.time)
+    assert np.all(np.diff(trace.time) > 0)
+    np.testing.assert_allclose(
+        trace.total_energy, trace.kinetic_energy + trace.elastic_energy + trace.potential_energy
+    )
+    assert sim.kinetic_energy() == pytest.approx(trace.kinetic_energy[-1])
+    assert sim.total_energy() == pytest.approx(trace.total_energy[-1])
+    for name in ("positions", "velocities", "angular_velocities"):
+        arr = getattr(sim, name)
+        assert arr.shape == (300, 3) and arr.dtype == np.float64
+    stats = sim.collision_statistics()
+    for key in ("binary", "multibody", "order_histogram", "collisions_per_particle"):
+        assert key in stats
+    assert stats["binary"] > 0
+    assert sum(stats["order_histogram"][2:]) == stats["binary"] + stats["multibody"]
+
+
+def test_run_continues_and_chunking_does_not_change_results(small_box: hd.BoundingBox) -> None:
+    a = hd.Simulation.from_case(small_box, threads=1)
+    a.run(0.004)
+    b = hd.Simulation.from_case(small_box, threads=2)
+    b.run(0.001)
+    b.run(0.004)
+    assert np.array_equal(a.positions, b.positions)
+    assert np.array_equal(a.velocities, b.velocities)
+
+
+def test_explicit_particles_head_on_collision() -> None:
+    """Two spheres from the API: restitution and momentum (the core tests sample the phase)."""
+    d = 2e-3
+    sim = hd.Simulation(
+        positions=[[0.01, 0.01, 0.01], [0.01 + 1.2 * d, 0.01, 0.01]],
+        velocities=[[0.1, 0, 0], [-0.1, 0, 0]],
+        radius=d / 2,
+        density=2000.0,
+        stiffness=1e4,
+        restitution=0.8,
+        box=(0.02, 0.02, 0.02),
+        dt_factor=100,
+    )
+    p0 = sim.momentum()
+    sim.run(0.005)  # contact at 2 ms, over by 2.1 ms
+    v = sim.velocities
+    assert (v[1, 0] - v[0, 0]) / 0.2 == pytest.approx(0.8, rel=0.01)
+    np.testing.assert_allclose(sim.momentum(), p0, atol=1e-18)
+    assert sim.trace.dissipated_energy[-1] > 0
+
+
+def test_polydisperse_radius_array_and_gravity() -> None:
+    radii = np.array([1e-3, 2e-3])
+    sim = hd.Simulation(
+        positions=[[0.01, 0.01, 0.002], [0.01, 0.01, 0.01]],
+        velocities=np.zeros((2, 3)),
+        radius=radii,
+        density=[2500.0, 1000.0],
+        stiffness=1e4,
+        restitution=0.5,
+        box=(0.02, 0.02, 0.03),
+        gravity=(0, 0, -9.81),
+    )
+    np.testing.assert_array_equal(sim.radii, radii)
+    sim.run(0.01)
+    # Free fall of the upper sphere for 0.01 s: v = -g t.
+    assert sim.velocities[1, 2] == pytest.approx(-9.81 * sim.time, rel=1e-9)
+    e = sim.trace.total_energy
+    assert e[-1] == pytest.approx(e[0], rel=1e-6)

@@ -1,0 +1,127 @@
+"""The command line: the paper's default case end to end, the result files and their contract,
+case files, and errors (one line on stderr, exit code 2)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import hybrid_dem as hd
+import pytest
+from hybrid_dem.cli import main
+
+SUMMARY_KEYS = {
+    "scheme",
+    "n",
+    "solids_fraction",
+    "restitution",
+    "stiffness",
+    "dt",
+    "collision_time",
+    "steps",
+    "simulated_time",
+    "wall_time",
+    "particle_steps_per_second",
+    "kinetic_energy_initial",
+    "kinetic_energy_final",
+    "total_energy_initial",
+    "total_energy_final",
+    "collisions",
+    "collision_order_histogram",
+}
+
+
+def run_cli(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
+    exe = Path(sys.executable).with_name("hybrid-dem")
+    return subprocess.run([str(exe), *args], cwd=cwd, capture_output=True, text=True, check=False)
+
+
+def test_default_run_is_the_papers_case(tmp_path: Path) -> None:
+    """`hybrid-dem run` with no arguments: N = 4000, phi = 0.4, e = 1, 0.1 s (about 5 s)."""
+    res = run_cli("run", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    out = tmp_path / "hybrid-dem-out"
+    summary = json.loads((out / "summary.json").read_text())
+    assert SUMMARY_KEYS <= summary.keys()
+    assert summary["status"] == "completed"
+    assert summary["n"] == 4000 and summary["solids_fraction"] == 0.4
+    assert summary["restitution"] == 1.0 and summary["stiffness"] == 2e4
+    assert summary["steps"] == 10709 and summary["simulated_time"] == pytest.approx(0.1, abs=1e-5)
+    assert abs(summary["total_energy_final"] / summary["total_energy_initial"] - 1) < 5e-3
+    assert {"binary", "multibody", "per_particle"} <= summary["collisions"].keys()
+    assert 40 < summary["collisions"]["per_particle"] < 60
+    hist = summary["collision_order_histogram"]
+    assert (
+        sum(hist.values()) == summary["collisions"]["binary"] + summary["collisions"]["multibody"]
+    )
+    with open(out / "trace.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert "time [s]" in rows[0] and "total_energy [J]" in rows[0]
+    assert float(rows[-1]["time [s]"]) == pytest.approx(summary["simulated_time"])
+    assert (out / "energy.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "particle-steps/s" in res.stdout
+
+
+def test_case_file_options_and_vtk(tmp_path: Path) -> None:
+    case = tmp_path / "small.toml"
+    case.write_text(
+        "[bounding_box]\nn = 300\nrestitution = 0.9\nequilibration_sweeps = 20\n"
+        "[run]\nend_time = 0.004\n"
+    )
+    out = tmp_path / "out"
+    code = main(
+        [
+            "run",
+            str(case),
+            "--solids-fraction",
+            "0.3",
+            "--vtk-every",
+            "0.002",
+            "--out",
+            str(out),
+            "--quiet",
+        ]
+    )
+    assert code == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["n"] == 300 and summary["solids_fraction"] == 0.3
+    assert summary["restitution"] == 0.9
+    pvd = ET.parse(out / "vtk" / "particles.pvd").getroot()
+    files = [d.get("file") for d in pvd.iter("DataSet")]
+    assert len(files) == 3  # t = 0, 0.002, 0.004
+    for f in files:
+        vtu = (out / "vtk" / f).read_bytes()
+        assert vtu.startswith(b"<?xml") and b"UnstructuredGrid" in vtu
+        assert b'NumberOfPoints="300"' in vtu
+    assert not [p for p in out.rglob(".*") if p.is_file()], "no temporary files left"
+    assert oct(os.stat(out / "summary.json").st_mode & 0o777) != "0o600"
+
+
+def test_validate_and_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    good = tmp_path / "good.toml"
+    good.write_text("[bounding_box]\nn = 100\n")
+    assert main(["validate", str(good)]) == 0
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[run]\nend_tme = 1.0\n")
+    assert main(["validate", str(bad)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "end_tme" in err
+    assert main(["run", "--restitution", "1.5", "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err
+    assert "restitution = 1.5" in err and "(0, 1]" in err
+    assert not (tmp_path / "x").exists(), "no work, no files before the input is checked"
+    assert main(["run", "--end-time", "nan", "--n", "10"]) == 2
+    assert "end_time" in capsys.readouterr().err
+
+
+def test_load_case_round_trips_defaults(tmp_path: Path) -> None:
+    p = tmp_path / "c.toml"
+    p.write_text("")
+    case = hd.load_case(p)
+    assert case["bounding_box"]["n"] == 4000 and case["run"]["scheme"] == "soft"
+    assert hd.validate_case(case) == case

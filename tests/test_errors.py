@@ -1,0 +1,129 @@
+"""Every class of bad input gets a ConfigError naming the parameter, before any work; a run that
+turns non-finite raises NumericalError naming the particle and the step."""
+
+from __future__ import annotations
+
+import hybrid_dem as hd
+import numpy as np
+import pytest
+
+X2 = [[0.01, 0.01, 0.01], [0.015, 0.01, 0.01]]
+V2 = [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]
+GOOD = dict(
+    positions=X2,
+    velocities=V2,
+    radius=1e-3,
+    density=2500.0,
+    stiffness=1e4,
+    restitution=0.9,
+    box=(0.03, 0.03, 0.03),
+)
+
+
+def bad_sim(match: str, **changes: object) -> None:
+    kwargs = {**GOOD, **changes}
+    with pytest.raises(hd.ConfigError, match=match) as info:
+        hd.Simulation(**kwargs)  # type: ignore[arg-type]
+    assert isinstance(info.value, hd.HybridDemError) and isinstance(info.value, ValueError)
+
+
+@pytest.mark.parametrize(
+    ("changes", "match"),
+    [
+        ({"restitution": 0.0}, r"restitution = 0.*\(0, 1\]"),
+        ({"restitution": 1.2}, r"restitution = 1.2.*\(0, 1\]"),
+        ({"restitution": float("nan")}, r"restitution = NaN.*finite"),
+        ({"stiffness": -1.0}, r"stiffness = -1.*> 0"),
+        ({"stiffness": float("inf")}, r"stiffness = inf.*finite"),
+        ({"radius": 0.0}, r"radius\[0\] = 0.*> 0"),
+        ({"radius": [1e-3, -1e-3]}, r"radius\[1\] = -0.001.*> 0"),
+        ({"density": 0.0}, r"density\[0\] = 0.*> 0"),
+        ({"dt_factor": 0.5}, r"dt_factor = 0.5.*>= 1"),
+        ({"friction": -0.1}, r"friction = -0.1.*>= 0"),
+        ({"positions": [[0.01, 0.01]]}, r"positions.*shape \[1, 2\].*\(N, 3\)"),
+        ({"velocities": [[0, 0, 0]]}, r"velocities.*shape \[1, 3\].*\(2, 3\)"),
+        ({"radius": [1e-3, 1e-3, 1e-3]}, r"radius.*\(2,\)"),
+        ({"positions": [[0.01, 0.01, 0.01], [0.0115, 0.01, 0.01]]}, r"overlap"),
+        (
+            {"positions": [[0.0005, 0.01, 0.01], [0.015, 0.01, 0.01]]},
+            r"positions\[0\].*inside the walls",
+        ),
+        (
+            {"positions": [[np.nan, 0.01, 0.01], [0.015, 0.01, 0.01]]},
+            r"positions\[0\]\[0\].*finite",
+        ),
+        ({"box": None, "periodic": (True, False, False)}, r"periodic.*needs a box"),
+        ({"box": (0.03, 0.003, 0.03), "periodic": (False, True, False)}, r"box\[1\].*periodic"),
+        ({"scheme": "fast"}, r"scheme.*\"soft\""),
+        ({"threads": 0}, r"threads = 0"),
+        ({"stiffness": "stiff"}, r"stiffness = 'stiff'.*number"),
+        ({"gravity": (0, 0)}, r"gravity.*3 values"),
+    ],
+)
+def test_bad_simulation_input(changes: dict[str, object], match: str) -> None:
+    bad_sim(match, **changes)
+
+
+@pytest.mark.parametrize(
+    ("changes", "match"),
+    [
+        ({"n": 0}, r"n = 0.*>= 1"),
+        ({"n": -4}, r"n = -4.*>= 1"),
+        ({"n": 2.5}, r"n = 2.5.*integer"),
+        ({"solids_fraction": 0.7}, r"solids_fraction = 0.7.*\(0, 0.6\]"),
+        ({"solids_fraction": 0.0}, r"solids_fraction = 0.*\(0, 0.6\]"),
+        ({"restitution": 1.01}, r"restitution"),
+        ({"diameter": -3e-3}, r"diameter"),
+        ({"density": float("nan")}, r"density = NaN"),
+        ({"max_velocity": -1.0}, r"max_velocity"),
+        ({"seed": -1}, r"seed = -1"),
+    ],
+)
+def test_bad_bounding_box(changes: dict[str, object], match: str) -> None:
+    with pytest.raises(hd.ConfigError, match=match):
+        hd.BoundingBox(**changes)  # type: ignore[arg-type]
+
+
+def test_bad_run_arguments(small_box: hd.BoundingBox) -> None:
+    sim = hd.Simulation.from_case(small_box)
+    with pytest.raises(hd.ConfigError, match=r"end_time = -1.*> 0"):
+        sim.run(-1.0)
+    with pytest.raises(hd.ConfigError, match=r"end_time = NaN"):
+        sim.run(float("nan"))
+    with pytest.raises(hd.ConfigError, match=r"sample_every = 0"):
+        sim.run(0.001, sample_every=0.0)
+    assert sim.steps == 0, "nothing may run before the input is checked"
+
+
+def test_case_file_errors(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    p = tmp_path / "case.toml"
+    p.write_text("[bounding_box]\nn = 100\ncolour = 'red'\n")
+    with pytest.raises(hd.ConfigError, match=r"line 3.*unknown field `colour`"):
+        hd.load_case(p)
+    p.write_text("[run]\nend_time = 'soon'\n")
+    with pytest.raises(hd.ConfigError, match=r"end_time"):
+        hd.load_case(p)
+    p.write_text("[bounding_box]\nsolids_fraction = 0.9\n")
+    with pytest.raises(hd.ConfigError, match=r"solids_fraction = 0.9"):
+        hd.load_case(p)
+    with pytest.raises(hd.ConfigError, match=r"cannot be read"):
+        hd.load_case(tmp_path / "missing.toml")
+
+
+def test_non_finite_run_raises_numerical_error() -> None:
+    # A particle shot at a soft wall far faster than the stiffness can stop: it leaves the box.
+    sim = hd.Simulation(
+        positions=[[0.01, 0.01, 0.01]],
+        velocities=[[-1e4, 0.0, 0.0]],
+        radius=1e-3,
+        density=2500.0,
+        stiffness=1e-3,
+        restitution=1.0,
+        box=(0.02, 0.02, 0.02),
+        dt_factor=1e6,
+    )
+    with pytest.raises(hd.NumericalError, match=r"particle 0.*left the box") as info:
+        sim.run(1e-5)
+    err = info.value
+    assert err.particle == 0 and err.step is not None and err.step > 0
+    assert len(sim.trace) >= 1, "the trace up to the failure stays readable"
