@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-import hybrid_dem as hd
 import pytest
+
+import hybrid_dem as hd
 
 
 @pytest.fixture(scope="session")

@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import math
 
-import hybrid_dem as hd
 import numpy as np
 import pytest
+
+import hybrid_dem as hd
 
 
 def test_bounding_box_is_the_papers_case() -> None:

@@ -11,8 +11,9 @@ import sys
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
-import hybrid_dem as hd
 import pytest
+
+import hybrid_dem as hd
 from hybrid_dem.cli import main
 
 SUMMARY_KEYS = {

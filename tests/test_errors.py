@@ -3,9 +3,10 @@ turns non-finite raises NumericalError naming the particle and the step."""
 
 from __future__ import annotations
 
-import hybrid_dem as hd
 import numpy as np
 import pytest
+
+import hybrid_dem as hd
 
 X2 = [[0.01, 0.01, 0.01], [0.015, 0.01, 0.01]]
 V2 = [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]

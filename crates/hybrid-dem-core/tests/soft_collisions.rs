@@ -112,6 +112,7 @@ fn check_restitution(kind: &str, f: fn(f64, f64, f64) -> (f64, u64, f64)) {
     for &(e, tol10) in &[(1.0, 0.03), (0.9, 0.03), (0.5, 0.10)] {
         for &(factor, tol) in &[(10.0, tol10), (100.0, 0.01)] {
             let mut sum = 0.0;
+            let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
             for &ph in &phases {
                 let (rebound, steps, t_coll_steps) = f(e, factor, ph);
                 assert!(
@@ -125,9 +126,13 @@ fn check_restitution(kind: &str, f: fn(f64, f64, f64) -> (f64, u64, f64)) {
                     "{kind} e={e} dt=t/{factor}: contact {steps} steps vs t_coll {t_coll_steps} steps"
                 );
                 sum += rebound;
+                lo = lo.min(rebound);
+                hi = hi.max(rebound);
             }
             let mean = sum / phases.len() as f64;
-            println!("{kind} e={e} dt=t_coll/{factor}: phase-averaged restitution {mean:.4}");
+            println!(
+                "{kind} e={e} dt=t_coll/{factor}: restitution {lo:.4}..{hi:.4}, phase average {mean:.4}"
+            );
             if factor == 10.0 {
                 let tol_mean = if e >= 0.9 { 0.01 } else { 0.025 };
                 assert!(
