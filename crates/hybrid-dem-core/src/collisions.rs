@@ -107,6 +107,18 @@ pub struct CollisionStatistics {
     pub multibody_contact_share: f64,
     /// Events still open (counted above as they stand now).
     pub open_events: u64,
+    /// Hybrid only (zero for the soft scheme): binary collisions solved analytically.
+    pub analytic_binaries: u64,
+    /// Hybrid only: clusters integrated (one per cluster and step).
+    pub clusters: u64,
+    /// Hybrid only: share of particle-steps spent in clusters [-].
+    pub cluster_particle_step_share: f64,
+    /// Hybrid only: particle sub-steps integrated in clusters.
+    pub sub_steps: u64,
+    /// Hybrid only: cluster restarts caused by the closure test.
+    pub closure_restarts: u64,
+    /// Hybrid only: tentative binaries demoted to clusters by the same-step re-check.
+    pub demotions: u64,
 }
 
 impl CollisionTracker {
@@ -237,6 +249,17 @@ impl CollisionTracker {
         }
     }
 
+    /// Applies contact changes in the given order (the caller sorts them by time).
+    pub fn apply_ordered(&mut self, changes: impl IntoIterator<Item = ContactChange>) {
+        for c in changes {
+            if c.started {
+                self.contact_started(c.particle, c.other);
+            } else {
+                self.contact_ended(c.particle, c.other);
+            }
+        }
+    }
+
     /// Open particle-particle and particle-wall contacts.
     pub fn open_contacts(&self) -> (u64, u64) {
         (self.open_pp, self.open_pw)
@@ -281,6 +304,12 @@ impl CollisionTracker {
             binary_share: binary as f64 / events,
             multibody_contact_share: (mb_contacts as f64 / contacts).min(1.0),
             open_events: open,
+            analytic_binaries: 0,
+            clusters: 0,
+            cluster_particle_step_share: 0.0,
+            sub_steps: 0,
+            closure_restarts: 0,
+            demotions: 0,
         }
     }
 }

@@ -15,13 +15,14 @@
 //! equilibration_sweeps = 1000
 //!
 //! [run]                   # every key optional
-//! scheme = "soft"
+//! scheme = "soft"        # or "hybrid"
 //! dt_factor = 10.0        # soft-sphere steps per collision time [-], >= 1
 //! end_time = 0.1          # [s]
 //! sample_every = 5e-4     # [s]; default end_time / 200
 //! gravity = [0.0, 0.0, 0.0]  # [m/s^2]
 //! threads = 2             # default: all cores
 //! vtk_every = 0.01        # [s]; default: no VTK output
+//! n_sub = 10              # hybrid: sub-steps per step in multi-body clusters [-]
 //! ```
 //!
 //! Unknown keys and wrong types are refused with the key path (serde `deny_unknown_fields`).
@@ -52,6 +53,8 @@ pub struct RunConfig {
     pub skin: Option<f64>,
     /// Period of VTK particle output [s]; `None` = none.
     pub vtk_every: Option<f64>,
+    /// Hybrid: soft-sphere sub-steps per step in multi-body clusters [-], >= 1.
+    pub n_sub: usize,
 }
 
 impl Default for RunConfig {
@@ -65,6 +68,7 @@ impl Default for RunConfig {
             threads: None,
             skin: None,
             vtk_every: None,
+            n_sub: crate::integrate::hybrid::DEFAULT_N_SUB,
         }
     }
 }
@@ -84,6 +88,9 @@ impl RunConfig {
         }
         if let Some(s) = self.skin {
             check("skin", s).positive("m")?;
+        }
+        if self.n_sub == 0 {
+            return Err(Error::config("n_sub", 0, "must be >= 1"));
         }
         if self.threads == Some(0) {
             return Err(Error::config("threads", 0, "must be >= 1"));
@@ -143,6 +150,7 @@ impl CaseFile {
             dt_factor: self.run.dt_factor,
             skin: self.run.skin,
             threads: self.run.threads,
+            n_sub: self.run.n_sub,
         }
     }
 }

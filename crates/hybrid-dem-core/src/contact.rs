@@ -151,10 +151,17 @@ pub fn soft_contact(
     let g_n = vec3::dot(g, n);
     let eta_n = law.damping(m_eff);
     let f_n_mag = law.stiffness * delta + eta_n * g_n;
+    // The dashpot force, evaluated with the half-step velocity, acts in the two half kicks around
+    // the full step, where the relative normal speed is g_full (the mean of the two half-step
+    // speeds; for an isolated pair exactly this prediction): its work is eta g_n g_full h.
+    // Booking eta g_n^2 h instead overstates the loss by 2 % (e = 0.9) to 8 % (e = 0.5) per
+    // collision at dt = t_coll/10. What remains of total + dissipated - E0 is then the
+    // integrator's own error (the discrete spring work of damped contacts).
+    let g_full = g_n - 0.5 * h * f_n_mag / m_eff;
     let mut out = ContactForce {
         force: vec3::scale(n, -f_n_mag),
         tangential: vec3::ZERO,
-        dissipated_normal: eta_n * g_n * g_n * h,
+        dissipated_normal: eta_n * g_n * g_full * h,
         dissipated_tangential: 0.0,
     };
     if law.friction > 0.0 {

@@ -6,6 +6,7 @@ use crate::contact::{effective_mass, ContactLaw};
 use crate::diagnostics::Sample;
 use crate::domain::Domain;
 use crate::error::{check, Error, Result};
+use crate::integrate::hybrid::{self, HybridState, StepContext};
 use crate::integrate::soft::{self, ForceInputs, ForceOutputs, Load};
 use crate::integrate::Scheme;
 use crate::neighbor::NeighborList;
@@ -27,10 +28,12 @@ pub struct SimulationParams {
     pub scheme: Scheme,
     /// Soft-sphere steps per collision time [-], >= 1: `dt = t_coll / dt_factor`.
     pub dt_factor: f64,
-    /// Verlet-list skin [m]; `None` = 0.1 mean diameter.
+    /// Verlet-list skin [m]; `None` = 0.1 mean diameter (soft) or 0.2 (hybrid).
     pub skin: Option<f64>,
     /// Worker threads; `None` = all cores. Results do not depend on it.
     pub threads: Option<usize>,
+    /// Hybrid: soft-sphere sub-steps per step in multi-body clusters [-], >= 1.
+    pub n_sub: usize,
 }
 
 impl Default for SimulationParams {
@@ -44,6 +47,7 @@ impl Default for SimulationParams {
             dt_factor: 10.0,
             skin: None,
             threads: None,
+            n_sub: hybrid::DEFAULT_N_SUB,
         }
     }
 }
@@ -73,6 +77,10 @@ pub struct Simulation {
     wall_xi: Vec<[Vec3; 3]>,
     change_buffers: Vec<Vec<ContactChange>>,
     tracker: CollisionTracker,
+    /// State of the hybrid scheme (`None` for the soft scheme).
+    hybrid: Option<HybridState>,
+    /// Contact events of the last hybrid step, with their times.
+    events: Vec<(f64, ContactChange)>,
     threads: std::sync::Arc<par::Threads>,
     samples: Vec<Sample>,
 }
@@ -97,8 +105,28 @@ impl Simulation {
                 ));
             }
         }
+        if params.scheme == Scheme::Hybrid {
+            if params.n_sub < 1 {
+                return Err(Error::config("n_sub", params.n_sub, "must be >= 1"));
+            }
+            if params.friction != 0.0 {
+                return Err(Error::config(
+                    "friction",
+                    params.friction,
+                    "the hybrid scheme is frictionless in this version (friction = 0); use scheme \"soft\" for frictional particles",
+                ));
+            }
+            if params.gravity != [0.0; 3] {
+                return Err(Error::config(
+                    "gravity",
+                    format!("{:?}", params.gravity),
+                    "the hybrid scheme runs without gravity in this version (gravity = (0, 0, 0)); use scheme \"soft\" with gravity",
+                ));
+            }
+        }
         let mean_d = 2.0 * particles.radii.iter().sum::<f64>() / particles.len() as f64;
-        let skin = params.skin.unwrap_or(0.1 * mean_d);
+        let default_skin = if params.scheme == Scheme::Hybrid { 0.2 } else { 0.1 };
+        let skin = params.skin.unwrap_or(default_skin * mean_d);
         check("skin", skin).positive("m")?;
         let mut particles = particles;
         validate_geometry(&mut particles, &domain, skin)?;
@@ -106,6 +134,8 @@ impl Simulation {
         let collision_time = shortest_collision_time(&particles, &law);
         let dt = match params.scheme {
             Scheme::Soft => collision_time / params.dt_factor,
+            // The step is one contact duration (spec A10): the shortest pair type.
+            Scheme::Hybrid => collision_time,
         };
         let n = particles.len();
         let friction = law.friction > 0.0;
@@ -122,6 +152,8 @@ impl Simulation {
             },
             change_buffers: Vec::new(),
             tracker: CollisionTracker::new(n),
+            hybrid: (params.scheme == Scheme::Hybrid).then(|| HybridState::new(n, params.n_sub)),
+            events: Vec::new(),
             threads: std::sync::Arc::new(par::Threads::new(params.threads)?),
             neighbors: NeighborList::new(skin),
             samples: Vec::new(),
@@ -140,7 +172,9 @@ impl Simulation {
         let threads = sim.threads.clone();
         threads.install(|| {
             sim.rebuild_neighbors();
-            sim.compute_forces(0.0);
+            if sim.scheme == Scheme::Soft {
+                sim.compute_forces(0.0);
+            }
         });
         Ok(sim)
     }
@@ -181,7 +215,23 @@ impl Simulation {
         &self.samples
     }
     pub fn collision_statistics(&self) -> CollisionStatistics {
-        self.tracker.statistics()
+        let mut s = self.tracker.statistics();
+        if let Some(h) = &self.hybrid {
+            let c = &h.counters;
+            s.analytic_binaries = c.binaries_pp + c.binaries_pw;
+            s.clusters = c.clusters;
+            let particle_steps = (self.step * self.particles.len() as u64).max(1);
+            s.cluster_particle_step_share = c.cluster_particle_steps as f64 / particle_steps as f64;
+            s.sub_steps = c.sub_steps;
+            s.closure_restarts = c.closure_restarts;
+            s.demotions = c.demotions;
+        }
+        s
+    }
+
+    /// Work counters of the hybrid scheme (`None` for the soft scheme).
+    pub fn hybrid_counters(&self) -> Option<hybrid::HybridCounters> {
+        self.hybrid.as_ref().map(|h| h.counters)
     }
 
     /// Steps needed to reach `end_time` [s] from now (the last step may end just past it).
@@ -256,6 +306,7 @@ impl Simulation {
     fn step_once(&mut self) -> Result<()> {
         match self.scheme {
             Scheme::Soft => self.soft_step(),
+            Scheme::Hybrid => self.hybrid_step(),
         }
     }
 
@@ -271,6 +322,74 @@ impl Simulation {
         self.compute_forces(h);
         self.pending_kick = true;
         self.step += 1;
+        Ok(())
+    }
+
+    /// One step of the hybrid scheme (see [`hybrid`]).
+    fn hybrid_step(&mut self) -> Result<()> {
+        let dt = self.dt;
+        // The Verlet list must hold every pair that can touch within this step on the stored
+        // lines, the virtual paths and the window margins: gap < 2 v_max dt + 2 lambda_max, with
+        // lambda <= 0.2 (2 v_max) sqrt(2) dt (E28); 4 v_max dt covers it. A pair outside the list
+        // had a gap >= skin at the build and has closed it by at most 2 D since.
+        let p = &self.particles;
+        let v_max = p.velocities.iter().map(|v| vec3::norm2(*v)).fold(0.0, f64::max).sqrt();
+        let need = 4.0 * v_max * dt;
+        if need > 0.5 * self.neighbors.skin {
+            self.neighbors.skin = 2.0 * need;
+            self.rebuild_neighbors();
+        } else {
+            let d = self.neighbors.max_displacement2(&self.particles.positions).sqrt();
+            if 2.0 * d + need > self.neighbors.skin {
+                self.rebuild_neighbors();
+            }
+        }
+        let ctx = StepContext {
+            law: &self.law,
+            domain: &self.domain,
+            shifts: &self.shifts,
+            t_n: self.time(),
+            dt,
+        };
+        let mut events = std::mem::take(&mut self.events);
+        events.clear();
+        let state = self.hybrid.as_mut().expect("hybrid state");
+        state.step(&mut self.particles, &self.neighbors, &ctx, &mut events);
+        // Feed the contact events in time order; at equal times ends first (they never coexisted).
+        events.sort_by(|a, b| {
+            a.0.total_cmp(&b.0)
+                .then(a.1.started.cmp(&b.1.started))
+                .then(a.1.particle.cmp(&b.1.particle))
+                .then(a.1.other.cmp(&b.1.other))
+        });
+        self.tracker.apply_ordered(events.iter().map(|e| e.1));
+        self.events = events;
+        self.step += 1;
+        self.check_health()
+    }
+
+    /// Fails on a non-finite position or a particle beyond a wall by more than its radius.
+    fn check_health(&self) -> Result<()> {
+        let (lo, hi) = self.wall_planes();
+        let p = &self.particles;
+        for i in 0..p.len() {
+            let (x, r) = (p.positions[i], p.radii[i]);
+            let ok = (0..3).all(|k| x[k] > lo[k] - r && x[k] < hi[k] + r) && vec3::is_finite(p.velocities[i]);
+            if !ok {
+                let what = if vec3::is_finite(x) && vec3::is_finite(p.velocities[i]) {
+                    "left the box through a wall"
+                } else {
+                    "has a non-finite position or velocity"
+                };
+                return Err(Error::Numerical {
+                    step: self.step,
+                    time: self.time(),
+                    particle: p.ids[i],
+                    position: x,
+                    what: what.to_string(),
+                });
+            }
+        }
         Ok(())
     }
 
@@ -383,14 +502,20 @@ impl Simulation {
                 if !self.domain.periodic[k] {
                     continue;
                 }
-                for (x, img) in p.positions.iter_mut().zip(p.images.iter_mut()) {
+                for (i, (x, img)) in p.positions.iter_mut().zip(p.images.iter_mut()).enumerate() {
                     let shift = (x[k] / l[k]).floor();
                     if shift != 0.0 {
+                        let before = x[k];
                         x[k] -= shift * l[k];
                         if x[k] >= l[k] {
                             x[k] -= l[k];
                         }
                         img[k] += shift as i32;
+                        if let Some(h) = self.hybrid.as_mut() {
+                            let mut delta = [0.0; 3];
+                            delta[k] = x[k] - before;
+                            h.shift_particle(i, delta);
+                        }
                     }
                 }
             }
@@ -497,6 +622,29 @@ impl Simulation {
 
     /// Energies and contact counts of the current state.
     pub fn sample(&self) -> Sample {
+        if let Some(h) = &self.hybrid {
+            // Stored velocities are post-collision for open binaries (kinetic energy of an
+            // elastic gas stays flat); their loss is booked at once; elastic energy is that of the
+            // persistent soft contacts of clusters.
+            let p = &self.particles;
+            let mut kin = 0.0;
+            for i in 0..p.len() {
+                kin += 0.5 * p.masses[i] * vec3::norm2(p.velocities[i]);
+            }
+            let (pp, pw) = self.tracker.open_contacts();
+            return Sample {
+                step: self.step,
+                time: self.time(),
+                kinetic_translational: kin,
+                kinetic_rotational: 0.0,
+                elastic: h.elastic_energy(p, &self.law, &self.domain),
+                potential: 0.0,
+                dissipated_normal: h.dissipated,
+                dissipated_tangential: 0.0,
+                particle_contacts: pp,
+                wall_contacts: pw,
+            };
+        }
         let p = &self.particles;
         let ranges: Vec<(usize, usize)> = self.cuts.windows(2).map(|w| (w[0], w[1])).collect();
         let k_t = self.law.tangential_stiffness();

@@ -1,0 +1,1227 @@
+//! The hybrid soft-sphere / hard-sphere collision integration scheme of Buist, Seelen, Deen,
+//! Padding & Kuipers (CFD2017; Chem. Eng. Sci. 153 (2016) 363), as worked out in the spec
+//! `hybrid-scheme.md` sections 3-7.
+//!
+//! The global step is `dt = t_coll` of the lightest particle pair, the duration of one linear
+//! spring-dashpot contact. A binary collision is then solved once, analytically; every contact that
+//! overlaps in time with another contact of the same body (a multi-body collision, MBC) is
+//! integrated with the soft-sphere law in `n_sub` velocity-Verlet sub-steps, for the particles of
+//! that cluster only.
+//!
+//! ```text
+//! step(t_n):                                              (spec section 7)
+//!   one pass over the Verlet list (rebuilt when the margin below is used up):
+//!     FREE-FREE pairs: swept contact on the stored lines, t_c in [0, dt)        E14-E15
+//!       (a pair already overlapping at t_n, other than window partners -> cluster)
+//!     pairs with an open window: swept test with sigma + lambda_a + lambda_b
+//!       before the window ends -> conflict                                        E28, 5.2-2
+//!     pairs with a SOFT particle: overlap or swept contact -> cluster             5.2-4
+//!     walls: E16 for FREE particles, inflated by lambda for open windows
+//!   union-find over particles; window partners of cluster particles join         5.2-5
+//!   classify: 2 FREE particles + 1 predicted contact -> binary pp;
+//!             1 FREE particle + 1 wall contact -> binary pw; anything else -> cluster  5.3
+//!   tentative outcome of every binary: impulse (E18-E21), virtual path (E25)
+//!   pass 2: re-test the neighbours of each tentative binary against its virtual path
+//!           (and walls); a hit demotes the binary and the hit body into a cluster    5.2-3
+//!   clusters: start from the exact state (E27 for open windows), velocity Verlet with
+//!           h = dt / n_sub (KDK), closure against the paths of the other particles at
+//!           every sub-step; on a hit absorb that body and restart from t_n          section 6
+//!           end: particles still overlapping become SOFT (contacts persist), the rest FREE
+//!   commit binaries: v+, w+, x(t_n+1) from E25, window record (section 4.4)
+//!   free flight x += v dt for everyone else
+//! ```
+//!
+//! Energy: stored velocities of a binary are post-collision at once (so the kinetic energy of an
+//! elastic gas stays flat, as the paper's Figure 2); the loss of E22 is booked when the binary is
+//! committed. When an open binary is absorbed into a cluster, its state is reconstructed (E27) and
+//! the part of the loss that the exact contact has not yet dissipated is taken back, so
+//! kinetic + elastic + dissipated stays continuous.
+//!
+//! Scope: frictionless (mu = 0) and without gravity; both are refused at construction with a
+//! message (binary friction needs the 3-parameter model matched to the tangential spring, spec
+//! A12; gravity bends the free flight into parabolas).
+
+use crate::collisions::{Body, ContactChange};
+use crate::contact::{effective_mass, soft_contact, ContactLaw};
+use crate::domain::Domain;
+use crate::neighbor::NeighborList;
+use crate::state::Particles;
+use crate::vec3::{self, Vec3};
+use std::collections::BTreeMap;
+
+/// Constant of the window deviation bound lambda = c_lambda u0 t_coll (E28); the measured maximum
+/// of |delta - delta_virtual| / (u0 t_coll) is 0.182 at e = 1.
+pub const C_LAMBDA: f64 = 0.2;
+/// Default number of soft-sphere sub-steps per step in a cluster.
+pub const DEFAULT_N_SUB: usize = 10;
+
+const NONE: u32 = u32::MAX;
+const NO_WALL: u8 = u8::MAX;
+
+/// The record of an open binary collision of one particle (spec 4.4).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Window {
+    /// Partner particle (storage index), or `NONE` for a wall.
+    pub partner: u32,
+    /// Wall index, or `NO_WALL` for a particle partner.
+    pub wall: u8,
+    /// Contact start and end [s] (absolute simulated time).
+    pub tau_c: f64,
+    pub tau_e: f64,
+    /// Contact normal from this particle to the partner [-].
+    pub normal: Vec3,
+    /// Position of this particle at the contact start [m].
+    pub x_c: Vec3,
+    /// Pre-collision velocity of this particle [m/s].
+    pub v_minus: Vec3,
+    /// Normal approach speed at contact [m/s].
+    pub u0: f64,
+    /// Bound on the deviation of the stored line from the true position [m] (E28).
+    pub lambda: f64,
+}
+
+impl Window {
+    const CLOSED: Window = Window {
+        partner: NONE,
+        wall: NO_WALL,
+        tau_c: 0.0,
+        tau_e: f64::NEG_INFINITY,
+        normal: [0.0; 3],
+        x_c: [0.0; 3],
+        v_minus: [0.0; 3],
+        u0: 0.0,
+        lambda: 0.0,
+    };
+    #[inline]
+    fn open_at(&self, t: f64) -> bool {
+        self.tau_e > t
+    }
+}
+
+/// Particle status entering a step (spec 5.1).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Status {
+    Free,
+    Soft,
+}
+
+/// Counters of the hybrid's work (spec V9).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct HybridCounters {
+    /// Binary collisions solved analytically, particle-particle and particle-wall.
+    pub binaries_pp: u64,
+    pub binaries_pw: u64,
+    /// Clusters integrated (one per cluster per step).
+    pub clusters: u64,
+    /// Particle-steps spent in clusters.
+    pub cluster_particle_steps: u64,
+    /// Particle sub-steps integrated in clusters.
+    pub sub_steps: u64,
+    /// Cluster restarts caused by the closure test.
+    pub closure_restarts: u64,
+    /// Binaries demoted to clusters by the same-step re-check (pass 2).
+    pub demotions: u64,
+    /// Open binaries absorbed into clusters (reconstructed with E27).
+    pub absorbed_windows: u64,
+}
+
+/// A persistent soft contact (across steps) and its tangential spring [m].
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+struct SoftContact {
+    xi: Vec3,
+}
+
+/// The path of a particle over the current step, relative to t_n: a straight line, or the virtual
+/// path of a binary (pre-collision line until `t_break`, then the post-collision line).
+#[derive(Debug, Clone, Copy)]
+struct Path {
+    x0: Vec3,
+    v1: Vec3,
+    t_break: f64,
+    v2: Vec3,
+}
+
+impl Path {
+    fn line(x0: Vec3, v: Vec3) -> Path {
+        Path {
+            x0,
+            v1: v,
+            t_break: f64::INFINITY,
+            v2: v,
+        }
+    }
+    #[inline]
+    fn at(&self, t: f64) -> Vec3 {
+        if t <= self.t_break {
+            vec3::axpy(self.x0, t, self.v1)
+        } else {
+            vec3::axpy(vec3::axpy(self.x0, self.t_break, self.v1), t - self.t_break, self.v2)
+        }
+    }
+    #[inline]
+    fn velocity(&self, t: f64) -> Vec3 {
+        if t < self.t_break {
+            self.v1
+        } else {
+            self.v2
+        }
+    }
+}
+
+/// First time in `[t0, t1)` at which `|r + w t| = sigma` while approaching (E14-E15, in the
+/// cancellation-free form), or `t0` if the pair already overlaps at `t0`.
+#[inline]
+fn contact_time(r: Vec3, w: Vec3, sigma: f64, t0: f64, t1: f64) -> Option<f64> {
+    let r0 = vec3::axpy(r, t0, w);
+    let c = vec3::norm2(r0) - sigma * sigma;
+    if c <= 0.0 {
+        return Some(t0);
+    }
+    let b = vec3::dot(r0, w);
+    if b >= 0.0 {
+        return None;
+    }
+    let a = vec3::norm2(w);
+    let disc = b * b - a * c;
+    if disc < 0.0 {
+        return None;
+    }
+    let t = t0 + c / (-b + disc.sqrt());
+    (t < t1).then_some(t)
+}
+
+/// First contact time of two paths in `[t0, t1)` at distance `sigma` (`d` = minimum-image offset
+/// added to b's coordinates).
+fn path_contact(a: &Path, b: &Path, d: Vec3, sigma: f64, t0: f64, t1: f64) -> Option<f64> {
+    let mut cuts = [t0, a.t_break, b.t_break, t1];
+    cuts[1..3].sort_by(|x, y| x.partial_cmp(y).expect("finite or infinite times"));
+    let mut lo = t0;
+    for &hi in cuts[1..].iter() {
+        let hi = hi.min(t1);
+        if hi <= lo {
+            continue;
+        }
+        let r = vec3::sub(a.at(lo), vec3::add(b.at(lo), d));
+        let w = vec3::sub(a.velocity(lo), b.velocity(lo));
+        if let Some(t) = contact_time(r, w, sigma, 0.0, hi - lo) {
+            return Some(lo + t);
+        }
+        lo = hi;
+        if lo >= t1 {
+            break;
+        }
+    }
+    None
+}
+
+/// First time in `[t0, t1)` at which a particle on path `p` with radius `r` reaches the wall
+/// plane (gap `< -0 + inflate`), E16 on each linear piece.
+fn path_wall_contact(p: &Path, r: f64, axis: usize, upper: bool, l: f64, inflate: f64, t0: f64, t1: f64) -> Option<f64> {
+    let gap_at = |t: f64| {
+        let x = p.at(t)[axis];
+        if upper {
+            l - x - r
+        } else {
+            x - r
+        }
+    };
+    let mut cuts = [t0, p.t_break.clamp(t0, t1), t1];
+    cuts.sort_by(|x, y| x.partial_cmp(y).expect("finite"));
+    for w in cuts.windows(2) {
+        let (lo, hi) = (w[0], w[1]);
+        if hi <= lo && lo != t0 {
+            continue;
+        }
+        let g = gap_at(lo) - inflate;
+        if g <= 0.0 {
+            return Some(lo);
+        }
+        let v = p.velocity(lo)[axis];
+        let approach = if upper { v } else { -v };
+        if approach > 0.0 {
+            let t = lo + g / approach;
+            if t < hi {
+                return Some(t);
+            }
+        }
+    }
+    None
+}
+
+/// Exact mid-collision state of an open pair window at time `t` (E27a-c, fixed-normal LSD with
+/// the geometry-consistent normal n'). Returns (x_a, v_a, x_b, v_b, delta) with positions in each
+/// particle's own coordinates.
+fn reconstruct_pair(
+    wa: &Window,
+    wb: &Window,
+    m_a: f64,
+    m_b: f64,
+    sigma: f64,
+    law: &ContactLaw,
+    t: f64,
+) -> (Vec3, Vec3, Vec3, Vec3, f64) {
+    let tau = t - wa.tau_c;
+    let m = m_a + m_b;
+    let m_eff = effective_mass(m_a, m_b);
+    let n = wa.normal;
+    let w_minus = vec3::sub(wa.v_minus, wb.v_minus);
+    let big_v = vec3::scale(vec3::add(vec3::scale(wa.v_minus, m_a), vec3::scale(wb.v_minus, m_b)), 1.0 / m);
+    let w_t = vec3::axpy(w_minus, -vec3::dot(w_minus, n), n);
+    let r_start = vec3::scale(n, -sigma);
+    let r0 = vec3::axpy(r_start, tau, w_t);
+    let n_p = vec3::scale(r0, -1.0 / vec3::norm(r0));
+    let delta = law.overlap_at(m_eff, wa.u0, tau);
+    let delta_dot = law.overlap_rate_at(m_eff, wa.u0, tau);
+    let r = vec3::scale(n_p, -(sigma - delta));
+    let wt_perp = vec3::axpy(w_t, -vec3::dot(w_t, n_p), n_p);
+    let wt_len = vec3::norm(w_t);
+    let wt_perp_len = vec3::norm(wt_perp);
+    let tangential = if wt_perp_len > 0.0 { vec3::scale(wt_perp, wt_len / wt_perp_len) } else { vec3::ZERO };
+    let r_dot = vec3::axpy(tangential, delta_dot, n_p);
+    let dr = vec3::sub(r, r_start);
+    let drift = vec3::scale(big_v, tau);
+    let x_a = vec3::add(vec3::axpy(wa.x_c, m_b / m, dr), drift);
+    let x_b = vec3::add(vec3::axpy(wb.x_c, -m_a / m, dr), drift);
+    let v_a = vec3::axpy(big_v, m_b / m, r_dot);
+    let v_b = vec3::axpy(big_v, -m_a / m, r_dot);
+    (x_a, v_a, x_b, v_b, delta)
+}
+
+/// Exact mid-collision state of an open wall window at `t` (E27d): (x, v, delta).
+fn reconstruct_wall(w: &Window, m: f64, law: &ContactLaw, t: f64) -> (Vec3, Vec3, f64) {
+    let tau = t - w.tau_c;
+    let n = w.normal;
+    let v_t = vec3::axpy(w.v_minus, -vec3::dot(w.v_minus, n), n);
+    let delta = law.overlap_at(m, w.u0, tau);
+    let delta_dot = law.overlap_rate_at(m, w.u0, tau);
+    let x = vec3::axpy(vec3::axpy(w.x_c, tau, v_t), delta, n);
+    let v = vec3::axpy(v_t, delta_dot, n);
+    (x, v, delta)
+}
+
+/// Union-find over particles.
+#[derive(Debug, Clone, Default)]
+struct UnionFind {
+    parent: Vec<u32>,
+}
+
+impl UnionFind {
+    fn reset(&mut self, n: usize) {
+        self.parent.clear();
+        self.parent.extend(0..n as u32);
+    }
+    fn find(&mut self, mut i: u32) -> u32 {
+        while self.parent[i as usize] != i {
+            let p = self.parent[i as usize];
+            self.parent[i as usize] = self.parent[p as usize];
+            i = p;
+        }
+        i
+    }
+    fn union(&mut self, a: u32, b: u32) {
+        let (ra, rb) = (self.find(a), self.find(b));
+        if ra != rb {
+            // The smaller index is the root: deterministic.
+            let (lo, hi) = if ra < rb { (ra, rb) } else { (rb, ra) };
+            self.parent[hi as usize] = lo;
+        }
+    }
+}
+
+/// A tentative analytic binary of this step.
+#[derive(Debug, Clone, Copy)]
+struct Binary {
+    a: u32,
+    /// Partner particle or `NONE` (wall).
+    b: u32,
+    wall: u8,
+    /// Contact time relative to t_n [s].
+    t_c: f64,
+    /// Contact normal from a to b (or to the wall).
+    n: Vec3,
+    v_plus_a: Vec3,
+    v_plus_b: Vec3,
+    /// Collision duration of this pair type [s] and impulse centroid s (E13).
+    t_coll: f64,
+    u0: f64,
+    lambda_a: f64,
+    lambda_b: f64,
+    /// Impulse centroid s = e / (1 + e) [-] (E13).
+    s: f64,
+    /// Energy lost [J] (E22).
+    loss: f64,
+}
+
+/// Per-step classification flags of a union-find component.
+#[derive(Debug, Clone, Copy, Default)]
+struct Component {
+    particles: u32,
+    predicted_pp: u32,
+    walls: u32,
+    /// A conflict, a SOFT particle or an existing overlap: always a cluster.
+    forced: bool,
+    /// The predicted contact of a pp binary (first found).
+    pair: (u32, u32, f64),
+    wall: (u32, u8, f64),
+}
+
+/// State of the hybrid scheme beyond the particle arrays.
+#[derive(Debug, Clone)]
+pub struct HybridState {
+    pub n_sub: usize,
+    status: Vec<Status>,
+    windows: Vec<Window>,
+    soft_pairs: BTreeMap<(u32, u32), SoftContact>,
+    soft_walls: BTreeMap<(u32, u8), SoftContact>,
+    pub counters: HybridCounters,
+    /// Energy dissipated so far, normal [J] (no friction in the hybrid yet).
+    pub dissipated: f64,
+    uf: UnionFind,
+    /// Per particle: binary index + 1, or 0.
+    binary_of: Vec<u32>,
+    /// Per particle: cluster index + 1, or 0.
+    cluster_of: Vec<u32>,
+    /// Per particle: local index inside the cluster being integrated.
+    local: Vec<u32>,
+}
+
+/// Everything a hybrid step reads besides the mutable state.
+pub struct StepContext<'a> {
+    pub law: &'a ContactLaw,
+    pub domain: &'a Domain,
+    pub shifts: &'a [Vec3; 27],
+    /// Start of the step [s] and the step [s].
+    pub t_n: f64,
+    pub dt: f64,
+}
+
+impl HybridState {
+    pub fn new(n: usize, n_sub: usize) -> Self {
+        HybridState {
+            n_sub,
+            status: vec![Status::Free; n],
+            windows: vec![Window::CLOSED; n],
+            soft_pairs: BTreeMap::new(),
+            soft_walls: BTreeMap::new(),
+            counters: HybridCounters::default(),
+            dissipated: 0.0,
+            uf: UnionFind::default(),
+            binary_of: vec![0; n],
+            cluster_of: vec![0; n],
+            local: vec![NONE; n],
+        }
+    }
+
+    /// Keeps the window records consistent when a particle's coordinates are shifted by a
+    /// periodic wrap.
+    pub fn shift_particle(&mut self, i: usize, delta: Vec3) {
+        let w = &mut self.windows[i];
+        if w.partner != NONE || w.wall != NO_WALL {
+            w.x_c = vec3::add(w.x_c, delta);
+        }
+    }
+
+    /// Deviation bound [m] of particle i's stored line from its true position at time t.
+    #[inline]
+    fn lambda(&self, i: usize, t: f64) -> f64 {
+        let w = &self.windows[i];
+        if w.open_at(t) {
+            w.lambda
+        } else {
+            0.0
+        }
+    }
+
+    /// Number of open soft contacts (pp, pw).
+    pub fn soft_contacts(&self) -> (usize, usize) {
+        (self.soft_pairs.len(), self.soft_walls.len())
+    }
+
+    /// Elastic energy of the persistent soft contacts at the current positions [J].
+    pub fn elastic_energy(&self, p: &Particles, law: &ContactLaw, domain: &Domain) -> f64 {
+        let l = domain.lengths.unwrap_or([0.0; 3]);
+        let mut e = 0.0;
+        for &(a, b) in self.soft_pairs.keys() {
+            let (a, b) = (a as usize, b as usize);
+            let d = min_image(vec3::sub(p.positions[b], p.positions[a]), domain);
+            let delta = p.radii[a] + p.radii[b] - vec3::norm(d);
+            if delta > 0.0 {
+                e += 0.5 * law.stiffness * delta * delta;
+            }
+        }
+        for &(a, w) in self.soft_walls.keys() {
+            let a = a as usize;
+            let axis = (w / 2) as usize;
+            let gap = if w % 2 == 1 { l[axis] - p.positions[a][axis] - p.radii[a] } else { p.positions[a][axis] - p.radii[a] };
+            if gap < 0.0 {
+                e += 0.5 * law.stiffness * gap * gap;
+            }
+        }
+        e
+    }
+
+    /// One hybrid step of length `ctx.dt` from `ctx.t_n` (module docs). Contact starts and ends
+    /// are appended to `events` with their times, in no particular order.
+    pub fn step(
+        &mut self,
+        p: &mut Particles,
+        nl: &NeighborList,
+        ctx: &StepContext,
+        events: &mut Vec<(f64, ContactChange)>,
+    ) {
+        let n = p.len();
+        let dt = ctx.dt;
+        let t_n = ctx.t_n;
+        let law = ctx.law;
+        let lengths = ctx.domain.lengths.unwrap_or([0.0; 3]);
+        let walled = [0, 1, 2].map(|k| ctx.domain.walled(k));
+
+        // 1. Contact graph of the step.
+        self.uf.reset(n);
+        let mut forced = vec![false; n];
+        let mut pp_edges: Vec<(u32, u32, f64, u8)> = Vec::new();
+        let mut wall_edges: Vec<(u32, u8, f64)> = Vec::new();
+        for i in 0..n {
+            let wi = self.windows[i];
+            let open_i = wi.open_at(t_n);
+            for e in nl.of(i) {
+                let j = e.j as usize;
+                if j <= i {
+                    continue;
+                }
+                let wj = self.windows[j];
+                let open_j = wj.open_at(t_n);
+                let partners = open_i && open_j && wi.partner == j as u32 && wj.partner == i as u32;
+                if partners {
+                    continue;
+                }
+                let shift = ctx.shifts[e.image as usize];
+                let r = vec3::sub(p.positions[i], vec3::add(p.positions[j], shift));
+                let w = vec3::sub(p.velocities[i], p.velocities[j]);
+                let sigma = p.radii[i] + p.radii[j];
+                let soft = self.status[i] == Status::Soft || self.status[j] == Status::Soft;
+                if soft {
+                    if contact_time(r, w, sigma, 0.0, dt).is_some() || self.soft_pairs.contains_key(&(i as u32, j as u32)) {
+                        self.uf.union(i as u32, j as u32);
+                        forced[i] = true;
+                        forced[j] = true;
+                    }
+                    continue;
+                }
+                if open_i || open_j {
+                    let inflate = self.lambda(i, t_n) + self.lambda(j, t_n);
+                    let until = (wi.tau_e.max(wj.tau_e) - t_n).min(dt);
+                    if contact_time(r, w, sigma + inflate, 0.0, until).is_some() {
+                        self.uf.union(i as u32, j as u32);
+                        forced[i] = true;
+                        forced[j] = true;
+                        continue;
+                    }
+                }
+                if let Some(t_c) = contact_time(r, w, sigma, 0.0, dt) {
+                    self.uf.union(i as u32, j as u32);
+                    if vec3::norm2(r) <= sigma * sigma {
+                        // An overlap that is not a window's virtual one: resolve it softly.
+                        forced[i] = true;
+                        forced[j] = true;
+                    } else {
+                        pp_edges.push((i as u32, j as u32, t_c, e.image));
+                    }
+                }
+            }
+            // Walls.
+            for axis in 0..3 {
+                if !walled[axis] {
+                    continue;
+                }
+                for upper in [false, true] {
+                    let widx = (2 * axis + upper as usize) as u8;
+                    let x = p.positions[i][axis];
+                    let gap = if upper { lengths[axis] - x - p.radii[i] } else { x - p.radii[i] };
+                    let vn = if upper { p.velocities[i][axis] } else { -p.velocities[i][axis] };
+                    if self.status[i] == Status::Soft {
+                        if gap < 0.0 || (vn > 0.0 && gap < vn * dt) || self.soft_walls.contains_key(&(i as u32, widx)) {
+                            forced[i] = true;
+                            wall_edges.push((i as u32, widx, 0.0));
+                        }
+                        continue;
+                    }
+                    if open_i && wi.wall == widx {
+                        continue; // leaving that wall virtually
+                    }
+                    if open_i {
+                        let until = (wi.tau_e - t_n).min(dt);
+                        let g = gap - wi.lambda;
+                        if g <= 0.0 || (vn > 0.0 && g < vn * until) {
+                            forced[i] = true;
+                            wall_edges.push((i as u32, widx, 0.0));
+                            continue;
+                        }
+                    }
+                    if gap <= 0.0 {
+                        forced[i] = true;
+                        wall_edges.push((i as u32, widx, 0.0));
+                    } else if vn > 0.0 && gap < vn * dt {
+                        wall_edges.push((i as u32, widx, gap / vn));
+                    }
+                }
+            }
+        }
+
+        // 2. Components; window partners of particles in clusters join them (5.2-5).
+        let mut comps: BTreeMap<u32, Component> = BTreeMap::new();
+        loop {
+            comps.clear();
+            for i in 0..n {
+                if forced[i] {
+                    let root = self.uf.find(i as u32);
+                    comps.entry(root).or_default().forced = true;
+                }
+            }
+            for &(a, b, t_c, _) in &pp_edges {
+                let c = comps.entry(self.uf.find(a)).or_default();
+                c.predicted_pp += 1;
+                c.pair = (a, b, t_c);
+            }
+            for &(a, w, t_c) in &wall_edges {
+                let c = comps.entry(self.uf.find(a)).or_default();
+                c.walls += 1;
+                c.wall = (a, w, t_c);
+            }
+            for i in 0..n {
+                let root = self.uf.find(i as u32);
+                if let Some(c) = comps.get_mut(&root) {
+                    c.particles += 1;
+                }
+            }
+            let mut changed = false;
+            for i in 0..n {
+                let w = self.windows[i];
+                if !w.open_at(t_n) || w.partner == NONE {
+                    continue;
+                }
+                let ri = self.uf.find(i as u32);
+                if comps.get(&ri).is_some_and(|c| !is_binary(c)) && self.uf.find(w.partner) != ri {
+                    self.uf.union(i as u32, w.partner);
+                    changed = true;
+                }
+            }
+            if !changed {
+                break;
+            }
+        }
+
+        // 3. Tentative binaries; every other component is a cluster.
+        let mut binaries: Vec<Binary> = Vec::new();
+        let mut in_cluster = vec![false; n];
+        for c in comps.values() {
+            if !is_binary(c) {
+                continue;
+            }
+            binaries.push(if c.predicted_pp == 1 {
+                let (a, b, t_c) = c.pair;
+                let image = pp_edges.iter().find(|e| e.0 == a && e.1 == b).map(|e| e.3).expect("edge");
+                self.binary_pp(p, law, a, b, t_c, ctx.shifts[image as usize])
+            } else {
+                let (a, w, t_c) = c.wall;
+                self.binary_pw(p, law, a, w, t_c)
+            });
+        }
+        for i in 0..n {
+            let root = self.uf.find(i as u32);
+            in_cluster[i] = comps.get(&root).is_some_and(|c| !is_binary(c));
+        }
+        self.index_binaries(&binaries);
+
+        // 4. Pass 2 (5.2-3): the neighbours of each tentative binary against its virtual path
+        // over [t_c, dt), with the deviation margins; walls too.
+        let mut demote: Vec<(usize, Vec<u32>)> = Vec::new();
+        for (k, bin) in binaries.iter().enumerate() {
+            let mut hit = false;
+            let mut extra = Vec::new();
+            for (who, lam) in [(bin.a, bin.lambda_a), (bin.b, bin.lambda_b)] {
+                if who == NONE {
+                    continue;
+                }
+                let wi = who as usize;
+                let path_w = self.path_of(p, &binaries, wi);
+                for e in nl.of(wi) {
+                    let q = e.j;
+                    if q == bin.a || q == bin.b {
+                        continue;
+                    }
+                    let path_q = self.path_of(p, &binaries, q as usize);
+                    let sigma = p.radii[wi] + p.radii[q as usize] + lam + self.margin(q as usize, t_n, &binaries);
+                    if path_contact(&path_w, &path_q, ctx.shifts[e.image as usize], sigma, bin.t_c, dt).is_some() {
+                        hit = true;
+                        extra.push(q);
+                    }
+                }
+                for axis in (0..3).filter(|&k| walled[k]) {
+                    for upper in [false, true] {
+                        let widx = (2 * axis + upper as usize) as u8;
+                        if bin.b == NONE && bin.wall == widx {
+                            continue;
+                        }
+                        let r = p.radii[wi];
+                        if path_wall_contact(&path_w, r, axis, upper, lengths[axis], lam, bin.t_c, dt).is_some() {
+                            hit = true;
+                        }
+                    }
+                }
+            }
+            if hit {
+                demote.push((k, extra));
+            }
+        }
+        self.counters.demotions += demote.len() as u64;
+        for (k, extra) in &demote {
+            let bin = binaries[*k];
+            for &q in std::iter::once(&bin.a).chain(std::iter::once(&bin.b)).chain(extra) {
+                if q != NONE {
+                    self.uf.union(bin.a, q);
+                    in_cluster[q as usize] = true;
+                }
+            }
+        }
+        // Close the cluster sets: window partners, and binaries touching a cluster, join.
+        loop {
+            let mut changed = false;
+            for i in 0..n {
+                if !in_cluster[i] {
+                    continue;
+                }
+                let w = self.windows[i];
+                if w.open_at(t_n) && w.partner != NONE && !in_cluster[w.partner as usize] {
+                    self.uf.union(i as u32, w.partner);
+                    in_cluster[w.partner as usize] = true;
+                    changed = true;
+                }
+                if let kb @ 1.. = self.binary_of[i] {
+                    let bin = binaries[kb as usize - 1];
+                    for q in [bin.a, bin.b] {
+                        if q != NONE && !in_cluster[q as usize] {
+                            self.uf.union(i as u32, q);
+                            in_cluster[q as usize] = true;
+                            changed = true;
+                        }
+                    }
+                }
+            }
+            if !changed {
+                break;
+            }
+        }
+        binaries.retain(|b| !in_cluster[b.a as usize]);
+        self.index_binaries(&binaries);
+        let mut groups: BTreeMap<u32, Vec<u32>> = BTreeMap::new();
+        for i in 0..n {
+            if in_cluster[i] {
+                groups.entry(self.uf.find(i as u32)).or_default().push(i as u32);
+            }
+        }
+        let mut clusters: Vec<Vec<u32>> = groups.into_values().collect();
+
+        // 5. Clusters with closure restarts; nothing is committed until every cluster has
+        // converged, so absorbing an already integrated cluster only discards its outcome.
+        let mut outcomes: Vec<Option<ClusterOutcome>> = vec![None; clusters.len()];
+        self.cluster_of.iter_mut().for_each(|x| *x = 0);
+        for (k, c) in clusters.iter().enumerate() {
+            for &i in c {
+                self.cluster_of[i as usize] = k as u32 + 1;
+            }
+        }
+        let mut k = 0;
+        while k < clusters.len() {
+            if outcomes[k].is_some() || clusters[k].is_empty() {
+                k += 1;
+                continue;
+            }
+            match self.integrate_cluster(p, nl, ctx, &clusters[k], &binaries) {
+                Ok(outcome) => {
+                    outcomes[k] = Some(outcome);
+                    k += 1;
+                }
+                Err(hits) => {
+                    self.counters.closure_restarts += 1;
+                    let mut add: Vec<u32> = hits;
+                    let mut i = 0;
+                    while i < add.len() {
+                        let q = add[i] as usize;
+                        i += 1;
+                        let w = self.windows[q];
+                        if w.open_at(t_n) && w.partner != NONE && !add.contains(&w.partner) {
+                            add.push(w.partner);
+                        }
+                        if let kb @ 1.. = self.binary_of[q] {
+                            let bin = &mut binaries[kb as usize - 1];
+                            for r in [bin.a, bin.b] {
+                                if r != NONE && !add.contains(&r) {
+                                    add.push(r);
+                                }
+                            }
+                            self.binary_of[bin.a as usize] = 0;
+                            if bin.b != NONE {
+                                self.binary_of[bin.b as usize] = 0;
+                            }
+                            bin.a = NONE;
+                        }
+                        if let kc @ 1.. = self.cluster_of[q] {
+                            let kc = kc as usize - 1;
+                            if kc != k {
+                                for r in std::mem::take(&mut clusters[kc]) {
+                                    if !add.contains(&r) {
+                                        add.push(r);
+                                    }
+                                }
+                                outcomes[kc] = None;
+                            }
+                        }
+                    }
+                    let c = &mut clusters[k];
+                    c.extend(add);
+                    c.sort_unstable();
+                    c.dedup();
+                    for &q in c.iter() {
+                        self.cluster_of[q as usize] = k as u32 + 1;
+                    }
+                }
+            }
+        }
+        for outcome in outcomes.into_iter().flatten() {
+            self.commit_cluster(p, outcome, events);
+        }
+
+        // 6. Commit binaries, free flight for everyone else.
+        for bin in &binaries {
+            if bin.a != NONE {
+                self.commit_binary(p, bin, t_n, dt, events);
+            }
+        }
+        for i in 0..n {
+            if self.cluster_of[i] == 0 && self.binary_of[i] == 0 {
+                p.positions[i] = vec3::axpy(p.positions[i], dt, p.velocities[i]);
+            }
+        }
+        // 7. Windows that end within this step close their contact.
+        let t_end = t_n + dt;
+        for i in 0..n {
+            if self.windows[i].tau_e <= t_end {
+                self.close_window(i, events);
+            }
+        }
+    }
+
+    /// Closes particle i's window record; the pair's end event is reported by the lower index
+    /// (or by the particle for a wall), at the window's end time.
+    fn close_window(&mut self, i: usize, events: &mut Vec<(f64, ContactChange)>) {
+        let w = self.windows[i];
+        if w.partner == NONE && w.wall == NO_WALL {
+            return;
+        }
+        let (report, other) = if w.partner != NONE {
+            ((i as u32) < w.partner, Body::Particle(w.partner))
+        } else {
+            (true, Body::Wall(w.wall))
+        };
+        if report {
+            events.push((w.tau_e, ContactChange { particle: i as u32, other, started: false }));
+        }
+        self.windows[i] = Window::CLOSED;
+    }
+
+    fn index_binaries(&mut self, binaries: &[Binary]) {
+        self.binary_of.iter_mut().for_each(|x| *x = 0);
+        for (k, b) in binaries.iter().enumerate() {
+            self.binary_of[b.a as usize] = k as u32 + 1;
+            if b.b != NONE {
+                self.binary_of[b.b as usize] = k as u32 + 1;
+            }
+        }
+    }
+
+    /// Deviation margin [m] of particle q's path this step: its open window's lambda, or its
+    /// tentative binary's.
+    fn margin(&self, q: usize, t_n: f64, binaries: &[Binary]) -> f64 {
+        self.lambda(q, t_n)
+            + match self.binary_of[q] {
+                0 => 0.0,
+                kb => {
+                    let b = &binaries[kb as usize - 1];
+                    if b.a as usize == q {
+                        b.lambda_a
+                    } else {
+                        b.lambda_b
+                    }
+                }
+            }
+    }
+
+    /// The path of particle `i` over this step: its virtual path if it is a tentative binary,
+    /// else its stored line (positions at t_n in its own coordinates).
+    fn path_of(&self, p: &Particles, binaries: &[Binary], i: usize) -> Path {
+        match self.binary_of[i] {
+            0 => Path::line(p.positions[i], p.velocities[i]),
+            k => {
+                let b = &binaries[k as usize - 1];
+                let v2 = if b.a as usize == i { b.v_plus_a } else { b.v_plus_b };
+                Path {
+                    x0: p.positions[i],
+                    v1: p.velocities[i],
+                    t_break: b.t_c + b.s * b.t_coll,
+                    v2,
+                }
+            }
+        }
+    }
+
+    /// Outcome of a particle-particle binary with contact at `t_c` after t_n (E18-E22, mu = 0).
+    fn binary_pp(&self, p: &Particles, law: &ContactLaw, a: u32, b: u32, t_c: f64, shift: Vec3) -> Binary {
+        let (ia, ib) = (a as usize, b as usize);
+        let xa = vec3::axpy(p.positions[ia], t_c, p.velocities[ia]);
+        let xb = vec3::axpy(vec3::add(p.positions[ib], shift), t_c, p.velocities[ib]);
+        let d = vec3::sub(xb, xa);
+        let n = vec3::scale(d, 1.0 / vec3::norm(d));
+        let g = vec3::sub(p.velocities[ia], p.velocities[ib]);
+        let g_n = vec3::dot(g, n);
+        let (ma, mb) = (p.masses[ia], p.masses[ib]);
+        let m_eff = effective_mass(ma, mb);
+        let e = law.restitution;
+        // E18: J_n on a; with mu = 0 the tangential impulse vanishes (E20).
+        let j = vec3::scale(n, -(1.0 + e) * m_eff * g_n);
+        let t_coll = law.collision_time(m_eff);
+        Binary {
+            a,
+            b,
+            wall: NO_WALL,
+            t_c,
+            n,
+            v_plus_a: vec3::axpy(p.velocities[ia], 1.0 / ma, j),
+            v_plus_b: vec3::axpy(p.velocities[ib], -1.0 / mb, j),
+            t_coll,
+            u0: g_n,
+            lambda_a: C_LAMBDA * (mb / (ma + mb)) * g_n * t_coll,
+            lambda_b: C_LAMBDA * (ma / (ma + mb)) * g_n * t_coll,
+            s: e / (1.0 + e),
+            loss: 0.5 * m_eff * (1.0 - e * e) * g_n * g_n,
+        }
+    }
+
+    /// Outcome of a particle-wall binary (E16, E18 with m_b -> infinity).
+    fn binary_pw(&self, p: &Particles, law: &ContactLaw, a: u32, wall: u8, t_c: f64) -> Binary {
+        let ia = a as usize;
+        let axis = (wall / 2) as usize;
+        let mut n = vec3::ZERO;
+        n[axis] = if wall % 2 == 1 { 1.0 } else { -1.0 };
+        let m = p.masses[ia];
+        let g_n = vec3::dot(p.velocities[ia], n);
+        let e = law.restitution;
+        let j = vec3::scale(n, -(1.0 + e) * m * g_n);
+        let t_coll = law.collision_time(m);
+        Binary {
+            a,
+            b: NONE,
+            wall,
+            t_c,
+            n,
+            v_plus_a: vec3::axpy(p.velocities[ia], 1.0 / m, j),
+            v_plus_b: vec3::ZERO,
+            t_coll,
+            u0: g_n,
+            lambda_a: C_LAMBDA * g_n * t_coll,
+            lambda_b: 0.0,
+            s: e / (1.0 + e),
+            loss: 0.5 * m * (1.0 - e * e) * g_n * g_n,
+        }
+    }
+
+    /// Applies a binary: v+, x(t_n+1) on the virtual path (E25), the window records (4.4).
+    fn commit_binary(&mut self, p: &mut Particles, bin: &Binary, t_n: f64, dt: f64, events: &mut Vec<(f64, ContactChange)>) {
+        let t_star = bin.t_c + bin.s * bin.t_coll;
+        let tau_c = t_n + bin.t_c;
+        for (who, v_plus, normal, lambda, partner) in [
+            (bin.a, bin.v_plus_a, bin.n, bin.lambda_a, bin.b),
+            (bin.b, bin.v_plus_b, vec3::neg(bin.n), bin.lambda_b, bin.a),
+        ] {
+            if who == NONE {
+                continue;
+            }
+            let i = who as usize;
+            // A legitimate sequential binary: the previous window ended before this contact.
+            self.close_window(i, events);
+            let v_minus = p.velocities[i];
+            let x_c = vec3::axpy(p.positions[i], bin.t_c, v_minus);
+            p.positions[i] = vec3::axpy(vec3::axpy(p.positions[i], t_star, v_minus), dt - t_star, v_plus);
+            p.velocities[i] = v_plus;
+            self.windows[i] = Window {
+                partner,
+                wall: if partner == NONE { bin.wall } else { NO_WALL },
+                tau_c,
+                tau_e: tau_c + bin.t_coll,
+                normal,
+                x_c,
+                v_minus,
+                u0: bin.u0,
+                lambda,
+            };
+        }
+        self.dissipated += bin.loss;
+        let other = if bin.b == NONE { Body::Wall(bin.wall) } else { Body::Particle(bin.b.max(bin.a)) };
+        let first = if bin.b == NONE { bin.a } else { bin.a.min(bin.b) };
+        events.push((tau_c, ContactChange { particle: first, other, started: true }));
+        if bin.b == NONE {
+            self.counters.binaries_pw += 1;
+        } else {
+            self.counters.binaries_pp += 1;
+        }
+    }
+
+    /// Integrates one cluster over the step (spec section 6) from the stored state (the exact
+    /// one, reconstructed with E27 for open windows). On a closure hit returns the bodies hit
+    /// (the caller absorbs them and restarts); otherwise the outcome, to be committed.
+    fn integrate_cluster(
+        &mut self,
+        p: &Particles,
+        nl: &NeighborList,
+        ctx: &StepContext,
+        members: &[u32],
+        binaries: &[Binary],
+    ) -> std::result::Result<ClusterOutcome, Vec<u32>> {
+        let law = ctx.law;
+        let t_n = ctx.t_n;
+        let n_sub = self.n_sub;
+        let h = ctx.dt / n_sub as f64;
+        let lengths = ctx.domain.lengths.unwrap_or([0.0; 3]);
+        let walled = [0, 1, 2].map(|k| ctx.domain.walled(k));
+        let m = members.len();
+        for (k, &g) in members.iter().enumerate() {
+            self.local[g as usize] = k as u32;
+        }
+        let mut x: Vec<Vec3> = members.iter().map(|&g| p.positions[g as usize]).collect();
+        let mut v: Vec<Vec3> = members.iter().map(|&g| p.velocities[g as usize]).collect();
+        let masses: Vec<f64> = members.iter().map(|&g| p.masses[g as usize]).collect();
+        let radii: Vec<f64> = members.iter().map(|&g| p.radii[g as usize]).collect();
+        let mut touching_pairs: BTreeMap<(u32, u32), SoftContact> = BTreeMap::new();
+        let mut touching_walls: BTreeMap<(u32, u8), SoftContact> = BTreeMap::new();
+        // Energy the exact contacts of absorbed windows have yet to dissipate [J].
+        let mut loss_correction = 0.0;
+        let mut absorbed = 0;
+        for (k, &g) in members.iter().enumerate() {
+            let gi = g as usize;
+            let w = self.windows[gi];
+            if !w.open_at(t_n) {
+                continue;
+            }
+            let stored_a = 0.5 * masses[k] * vec3::norm2(v[k]);
+            if w.partner != NONE {
+                if g > w.partner {
+                    continue;
+                }
+                let pb = w.partner as usize;
+                let kb = self.local[pb] as usize;
+                let stored = stored_a + 0.5 * masses[kb] * vec3::norm2(v[kb]);
+                let sigma = radii[k] + radii[kb];
+                let (xa, va, xb, vb, delta) =
+                    reconstruct_pair(&w, &self.windows[pb], masses[k], masses[kb], sigma, law, t_n);
+                (x[k], v[k], x[kb], v[kb]) = (xa, va, xb, vb);
+                let phys = 0.5 * masses[k] * vec3::norm2(va) + 0.5 * masses[kb] * vec3::norm2(vb);
+                loss_correction += phys + 0.5 * law.stiffness * delta * delta - stored;
+                touching_pairs.insert((g, w.partner), SoftContact::default());
+            } else {
+                let (xa, va, delta) = reconstruct_wall(&w, masses[k], law, t_n);
+                (x[k], v[k]) = (xa, va);
+                let phys = 0.5 * masses[k] * vec3::norm2(va);
+                loss_correction += phys + 0.5 * law.stiffness * delta * delta - stored_a;
+                touching_walls.insert((g, w.wall), SoftContact::default());
+            }
+            absorbed += 1;
+        }
+        // Persistent soft contacts of SOFT members (keys have the lower index first).
+        for &g in members {
+            for (&key, c) in self.soft_pairs.range((g, 0)..=(g, u32::MAX)) {
+                touching_pairs.insert(key, *c);
+            }
+            for (&key, c) in self.soft_walls.range((g, 0)..=(g, u8::MAX)) {
+                touching_walls.insert(key, *c);
+            }
+        }
+        // Member pairs from the Verlet list (lower index first) and outside neighbours.
+        let mut pairs: Vec<(u32, u32, Vec3)> = Vec::new();
+        let mut outside: Vec<(u32, u32, Vec3)> = Vec::new();
+        for (k, &g) in members.iter().enumerate() {
+            for e in nl.of(g as usize) {
+                let shift = ctx.shifts[e.image as usize];
+                if members.binary_search(&e.j).is_ok() {
+                    if e.j > g {
+                        pairs.push((k as u32, self.local[e.j as usize], shift));
+                    }
+                } else {
+                    outside.push((k as u32, e.j, shift));
+                }
+            }
+        }
+        let paths: Vec<(Path, f64)> = outside
+            .iter()
+            .map(|&(_, j, _)| (self.path_of(p, binaries, j as usize), self.margin(j as usize, t_n, binaries)))
+            .collect();
+        for &g in members {
+            self.local[g as usize] = NONE;
+        }
+        let mut events: Vec<(f64, ContactChange)> = Vec::new();
+        let mut dissipated = 0.0;
+        let mut forces = |x: &[Vec3], v: &[Vec3], time: f64, hstep: f64, f: &mut Vec<Vec3>| {
+            f.iter_mut().for_each(|fk| *fk = vec3::ZERO);
+            for &(la, lb, shift) in &pairs {
+                let (la, lb) = (la as usize, lb as usize);
+                let key = (members[la], members[lb]);
+                let d = vec3::sub(vec3::add(x[lb], shift), x[la]);
+                let sigma = radii[la] + radii[lb];
+                let dist2 = vec3::norm2(d);
+                if dist2 < sigma * sigma {
+                    let dist = dist2.sqrt();
+                    let n = vec3::scale(d, 1.0 / dist);
+                    let m_eff = effective_mass(masses[la], masses[lb]);
+                    let mut xi = vec3::ZERO;
+                    let cf = soft_contact(law, n, sigma - dist, vec3::sub(v[la], v[lb]), m_eff, &mut xi, hstep);
+                    f[la] = vec3::add(f[la], cf.force);
+                    f[lb] = vec3::sub(f[lb], cf.force);
+                    dissipated += cf.dissipated_normal;
+                    if touching_pairs.insert(key, SoftContact { xi }).is_none() {
+                        let c = ContactChange { particle: key.0, other: Body::Particle(key.1), started: true };
+                        events.push((time, c));
+                    }
+                } else if touching_pairs.remove(&key).is_some() {
+                    let c = ContactChange { particle: key.0, other: Body::Particle(key.1), started: false };
+                    events.push((time, c));
+                }
+            }
+            for (k, &g) in members.iter().enumerate() {
+                for axis in (0..3).filter(|&a| walled[a]) {
+                    for upper in [false, true] {
+                        let widx = (2 * axis + upper as usize) as u8;
+                        let gap = if upper { lengths[axis] - x[k][axis] - radii[k] } else { x[k][axis] - radii[k] };
+                        let key = (g, widx);
+                        if gap < 0.0 {
+                            let mut n = vec3::ZERO;
+                            n[axis] = if upper { 1.0 } else { -1.0 };
+                            let mut xi = vec3::ZERO;
+                            let cf = soft_contact(law, n, -gap, v[k], masses[k], &mut xi, hstep);
+                            f[k] = vec3::add(f[k], cf.force);
+                            dissipated += cf.dissipated_normal;
+                            if touching_walls.insert(key, SoftContact { xi }).is_none() {
+                                let c = ContactChange { particle: g, other: Body::Wall(widx), started: true };
+                                events.push((time, c));
+                            }
+                        } else if touching_walls.remove(&key).is_some() {
+                            let c = ContactChange { particle: g, other: Body::Wall(widx), started: false };
+                            events.push((time, c));
+                        }
+                    }
+                }
+            }
+        };
+        let mut f = vec![vec3::ZERO; m];
+        forces(&x, &v, t_n, 0.0, &mut f);
+        let mut hits: Vec<u32> = Vec::new();
+        for s in 0..n_sub {
+            // Velocity Verlet, kick-drift-kick (spec 6.3): no half-step velocities at hand-over.
+            for k in 0..m {
+                v[k] = vec3::axpy(v[k], 0.5 * h / masses[k], f[k]);
+                x[k] = vec3::axpy(x[k], h, v[k]);
+            }
+            let tau = (s + 1) as f64 * h;
+            for (o, &(k, j, shift)) in outside.iter().enumerate() {
+                let (path, lam) = &paths[o];
+                let xj = vec3::add(path.at(tau), shift);
+                let sigma = radii[k as usize] + p.radii[j as usize] + lam;
+                if vec3::norm2(vec3::sub(xj, x[k as usize])) < sigma * sigma {
+                    hits.push(j);
+                }
+            }
+            if !hits.is_empty() {
+                hits.sort_unstable();
+                hits.dedup();
+                return Err(hits);
+            }
+            forces(&x, &v, t_n + tau, h, &mut f);
+            for k in 0..m {
+                v[k] = vec3::axpy(v[k], 0.5 * h / masses[k], f[k]);
+            }
+        }
+        Ok(ClusterOutcome {
+            members: members.to_vec(),
+            x,
+            v,
+            touching_pairs,
+            touching_walls,
+            dissipated: dissipated - loss_correction,
+            absorbed,
+            events,
+        })
+    }
+
+    /// Writes a converged cluster's end state: contacts still open persist (SOFT), the other
+    /// members are FREE with their exact state and no window (spec 6.5).
+    fn commit_cluster(&mut self, p: &mut Particles, o: ClusterOutcome, events: &mut Vec<(f64, ContactChange)>) {
+        self.dissipated += o.dissipated;
+        self.counters.absorbed_windows += o.absorbed;
+        self.counters.clusters += 1;
+        self.counters.cluster_particle_steps += o.members.len() as u64;
+        self.counters.sub_steps += (o.members.len() * self.n_sub) as u64;
+        for (k, &g) in o.members.iter().enumerate() {
+            let gi = g as usize;
+            p.positions[gi] = o.x[k];
+            p.velocities[gi] = o.v[k];
+            self.windows[gi] = Window::CLOSED;
+            self.status[gi] = Status::Free;
+            let keys: Vec<(u32, u32)> = self.soft_pairs.range((g, 0)..=(g, u32::MAX)).map(|(k, _)| *k).collect();
+            for key in keys {
+                self.soft_pairs.remove(&key);
+            }
+            let keys: Vec<(u32, u8)> = self.soft_walls.range((g, 0)..=(g, u8::MAX)).map(|(k, _)| *k).collect();
+            for key in keys {
+                self.soft_walls.remove(&key);
+            }
+        }
+        for (key, c) in o.touching_pairs {
+            self.status[key.0 as usize] = Status::Soft;
+            self.status[key.1 as usize] = Status::Soft;
+            self.soft_pairs.insert(key, c);
+        }
+        for (key, c) in o.touching_walls {
+            self.status[key.0 as usize] = Status::Soft;
+            self.soft_walls.insert(key, c);
+        }
+        events.extend(o.events);
+    }
+}
+
+/// The result of integrating one cluster over a step, not yet committed.
+#[derive(Debug, Clone)]
+struct ClusterOutcome {
+    members: Vec<u32>,
+    x: Vec<Vec3>,
+    v: Vec<Vec3>,
+    touching_pairs: BTreeMap<(u32, u32), SoftContact>,
+    touching_walls: BTreeMap<(u32, u8), SoftContact>,
+    /// Energy dissipated in the cluster minus the loss already booked for absorbed windows [J].
+    dissipated: f64,
+    absorbed: u64,
+    events: Vec<(f64, ContactChange)>,
+}
+
+fn is_binary(c: &Component) -> bool {
+    !c.forced && ((c.particles == 2 && c.predicted_pp == 1 && c.walls == 0) || (c.particles == 1 && c.walls == 1 && c.predicted_pp == 0))
+}
+
+/// Minimum-image difference on periodic axes.
+fn min_image(mut d: Vec3, domain: &Domain) -> Vec3 {
+    if let Some(l) = domain.lengths {
+        for k in 0..3 {
+            if domain.periodic[k] {
+                d[k] -= l[k] * (d[k] / l[k]).round();
+            }
+        }
+    }
+    d
+}
