@@ -11,18 +11,36 @@ fn main() {
     let end: f64 = get(6, "0.1").parse().unwrap();
     let n_sub: usize = get(7, "10").parse().unwrap();
     let seed: u64 = get(8, "1").parse().unwrap();
-    let b = setup::BoundingBox { n, solids_fraction: phi, restitution: e, seed, ..Default::default() };
+    let b = setup::BoundingBox {
+        n,
+        solids_fraction: phi,
+        restitution: e,
+        seed,
+        ..Default::default()
+    };
     let c = b.generate().unwrap();
     let p = Particles::new(c.positions, c.velocities, c.radii, c.densities).unwrap();
-    let params = SimulationParams { threads: Some(threads), scheme, restitution: e, n_sub, ..Default::default() };
+    let params = SimulationParams {
+        threads: Some(threads),
+        scheme,
+        restitution: e,
+        n_sub,
+        ..Default::default()
+    };
     let mut sim = Simulation::new(p, c.domain, &params).unwrap();
     let t = std::time::Instant::now();
     sim.run_until(end, Some(end / 100.0)).unwrap();
     let wall = t.elapsed().as_secs_f64();
     let s = sim.samples();
     let e0 = s[0].total();
-    let maxdev = s.iter().map(|x| (x.total() / e0 - 1.0).abs()).fold(0.0, f64::max);
-    let kmin = s.iter().map(|x| x.kinetic() / s[0].kinetic()).fold(9.0, f64::min);
+    let maxdev = s
+        .iter()
+        .map(|x| (x.total() / e0 - 1.0).abs())
+        .fold(0.0, f64::max);
+    let kmin = s
+        .iter()
+        .map(|x| x.kinetic() / s[0].kinetic())
+        .fold(9.0, f64::min);
     let last = s.last().unwrap();
     println!(
         "{} steps {} wall {:.3}s ps/s {:.3e} builds {} max|dE|/E {:.2e} KEmin {:.4} E_end/E0 {:.5} (E+D)/E0 {:.5}",

@@ -125,7 +125,11 @@ impl Simulation {
             }
         }
         let mean_d = 2.0 * particles.radii.iter().sum::<f64>() / particles.len() as f64;
-        let default_skin = if params.scheme == Scheme::Hybrid { 0.2 } else { 0.1 };
+        let default_skin = if params.scheme == Scheme::Hybrid {
+            0.2
+        } else {
+            0.1
+        };
         let skin = params.skin.unwrap_or(default_skin * mean_d);
         check("skin", skin).positive("m")?;
         let mut particles = particles;
@@ -333,13 +337,21 @@ impl Simulation {
         // lambda <= 0.2 (2 v_max) sqrt(2) dt (E28); 4 v_max dt covers it. A pair outside the list
         // had a gap >= skin at the build and has closed it by at most 2 D since.
         let p = &self.particles;
-        let v_max = p.velocities.iter().map(|v| vec3::norm2(*v)).fold(0.0, f64::max).sqrt();
+        let v_max = p
+            .velocities
+            .iter()
+            .map(|v| vec3::norm2(*v))
+            .fold(0.0, f64::max)
+            .sqrt();
         let need = 4.0 * v_max * dt;
         if need > 0.5 * self.neighbors.skin {
             self.neighbors.skin = 2.0 * need;
             self.rebuild_neighbors();
         } else {
-            let d = self.neighbors.max_displacement2(&self.particles.positions).sqrt();
+            let d = self
+                .neighbors
+                .max_displacement2(&self.particles.positions)
+                .sqrt();
             if 2.0 * d + need > self.neighbors.skin {
                 self.rebuild_neighbors();
             }
@@ -374,7 +386,8 @@ impl Simulation {
         let p = &self.particles;
         for i in 0..p.len() {
             let (x, r) = (p.positions[i], p.radii[i]);
-            let ok = (0..3).all(|k| x[k] > lo[k] - r && x[k] < hi[k] + r) && vec3::is_finite(p.velocities[i]);
+            let ok = (0..3).all(|k| x[k] > lo[k] - r && x[k] < hi[k] + r)
+                && vec3::is_finite(p.velocities[i]);
             if !ok {
                 let what = if vec3::is_finite(x) && vec3::is_finite(p.velocities[i]) {
                     "left the box through a wall"

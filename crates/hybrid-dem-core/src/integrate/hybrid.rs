@@ -155,7 +155,11 @@ impl Path {
         if t <= self.t_break {
             vec3::axpy(self.x0, t, self.v1)
         } else {
-            vec3::axpy(vec3::axpy(self.x0, self.t_break, self.v1), t - self.t_break, self.v2)
+            vec3::axpy(
+                vec3::axpy(self.x0, self.t_break, self.v1),
+                t - self.t_break,
+                self.v2,
+            )
         }
     }
     #[inline]
@@ -168,18 +172,25 @@ impl Path {
     }
 }
 
+/// Relative tolerance on |r|^2 - sigma^2 below which a pair counts as touching rather than
+/// overlapping: a binary ends with the pair at exactly sigma (E23), up to round-off.
+const TOUCH: f64 = 1e-12;
+
 /// First time in `[t0, t1)` at which `|r + w t| = sigma` while approaching (E14-E15, in the
-/// cancellation-free form), or `t0` if the pair already overlaps at `t0`.
+/// cancellation-free form); `t0` if the pair already overlaps at `t0`, or touches and approaches.
 #[inline]
 fn contact_time(r: Vec3, w: Vec3, sigma: f64, t0: f64, t1: f64) -> Option<f64> {
     let r0 = vec3::axpy(r, t0, w);
     let c = vec3::norm2(r0) - sigma * sigma;
-    if c <= 0.0 {
+    let b = vec3::dot(r0, w);
+    if c < -TOUCH * sigma * sigma {
         return Some(t0);
     }
-    let b = vec3::dot(r0, w);
     if b >= 0.0 {
         return None;
+    }
+    if c <= TOUCH * sigma * sigma {
+        return Some(t0);
     }
     let a = vec3::norm2(w);
     let disc = b * b - a * c;
@@ -216,7 +227,16 @@ fn path_contact(a: &Path, b: &Path, d: Vec3, sigma: f64, t0: f64, t1: f64) -> Op
 
 /// First time in `[t0, t1)` at which a particle on path `p` with radius `r` reaches the wall
 /// plane (gap `< -0 + inflate`), E16 on each linear piece.
-fn path_wall_contact(p: &Path, r: f64, axis: usize, upper: bool, l: f64, inflate: f64, t0: f64, t1: f64) -> Option<f64> {
+fn path_wall_contact(
+    p: &Path,
+    r: f64,
+    axis: usize,
+    upper: bool,
+    l: f64,
+    inflate: f64,
+    t0: f64,
+    t1: f64,
+) -> Option<f64> {
     let gap_at = |t: f64| {
         let x = p.at(t)[axis];
         if upper {
@@ -265,7 +285,10 @@ fn reconstruct_pair(
     let m_eff = effective_mass(m_a, m_b);
     let n = wa.normal;
     let w_minus = vec3::sub(wa.v_minus, wb.v_minus);
-    let big_v = vec3::scale(vec3::add(vec3::scale(wa.v_minus, m_a), vec3::scale(wb.v_minus, m_b)), 1.0 / m);
+    let big_v = vec3::scale(
+        vec3::add(vec3::scale(wa.v_minus, m_a), vec3::scale(wb.v_minus, m_b)),
+        1.0 / m,
+    );
     let w_t = vec3::axpy(w_minus, -vec3::dot(w_minus, n), n);
     let r_start = vec3::scale(n, -sigma);
     let r0 = vec3::axpy(r_start, tau, w_t);
@@ -276,7 +299,11 @@ fn reconstruct_pair(
     let wt_perp = vec3::axpy(w_t, -vec3::dot(w_t, n_p), n_p);
     let wt_len = vec3::norm(w_t);
     let wt_perp_len = vec3::norm(wt_perp);
-    let tangential = if wt_perp_len > 0.0 { vec3::scale(wt_perp, wt_len / wt_perp_len) } else { vec3::ZERO };
+    let tangential = if wt_perp_len > 0.0 {
+        vec3::scale(wt_perp, wt_len / wt_perp_len)
+    } else {
+        vec3::ZERO
+    };
     let r_dot = vec3::axpy(tangential, delta_dot, n_p);
     let dr = vec3::sub(r, r_start);
     let drift = vec3::scale(big_v, tau);
@@ -452,7 +479,11 @@ impl HybridState {
         for &(a, w) in self.soft_walls.keys() {
             let a = a as usize;
             let axis = (w / 2) as usize;
-            let gap = if w % 2 == 1 { l[axis] - p.positions[a][axis] - p.radii[a] } else { p.positions[a][axis] - p.radii[a] };
+            let gap = if w % 2 == 1 {
+                l[axis] - p.positions[a][axis] - p.radii[a]
+            } else {
+                p.positions[a][axis] - p.radii[a]
+            };
             if gap < 0.0 {
                 e += 0.5 * law.stiffness * gap * gap;
             }
@@ -501,7 +532,9 @@ impl HybridState {
                 let sigma = p.radii[i] + p.radii[j];
                 let soft = self.status[i] == Status::Soft || self.status[j] == Status::Soft;
                 if soft {
-                    if contact_time(r, w, sigma, 0.0, dt).is_some() || self.soft_pairs.contains_key(&(i as u32, j as u32)) {
+                    if contact_time(r, w, sigma, 0.0, dt).is_some()
+                        || self.soft_pairs.contains_key(&(i as u32, j as u32))
+                    {
                         self.uf.union(i as u32, j as u32);
                         forced[i] = true;
                         forced[j] = true;
@@ -520,7 +553,7 @@ impl HybridState {
                 }
                 if let Some(t_c) = contact_time(r, w, sigma, 0.0, dt) {
                     self.uf.union(i as u32, j as u32);
-                    if vec3::norm2(r) <= sigma * sigma {
+                    if vec3::norm2(r) < sigma * sigma * (1.0 - TOUCH) {
                         // An overlap that is not a window's virtual one: resolve it softly.
                         forced[i] = true;
                         forced[j] = true;
@@ -537,10 +570,21 @@ impl HybridState {
                 for upper in [false, true] {
                     let widx = (2 * axis + upper as usize) as u8;
                     let x = p.positions[i][axis];
-                    let gap = if upper { lengths[axis] - x - p.radii[i] } else { x - p.radii[i] };
-                    let vn = if upper { p.velocities[i][axis] } else { -p.velocities[i][axis] };
+                    let gap = if upper {
+                        lengths[axis] - x - p.radii[i]
+                    } else {
+                        x - p.radii[i]
+                    };
+                    let vn = if upper {
+                        p.velocities[i][axis]
+                    } else {
+                        -p.velocities[i][axis]
+                    };
                     if self.status[i] == Status::Soft {
-                        if gap < 0.0 || (vn > 0.0 && gap < vn * dt) || self.soft_walls.contains_key(&(i as u32, widx)) {
+                        if gap < 0.0
+                            || (vn > 0.0 && gap < vn * dt)
+                            || self.soft_walls.contains_key(&(i as u32, widx))
+                        {
                             forced[i] = true;
                             wall_edges.push((i as u32, widx, 0.0));
                         }
@@ -558,7 +602,7 @@ impl HybridState {
                             continue;
                         }
                     }
-                    if gap <= 0.0 {
+                    if gap < 0.0 {
                         forced[i] = true;
                         wall_edges.push((i as u32, widx, 0.0));
                     } else if vn > 0.0 && gap < vn * dt {
@@ -620,7 +664,11 @@ impl HybridState {
             }
             binaries.push(if c.predicted_pp == 1 {
                 let (a, b, t_c) = c.pair;
-                let image = pp_edges.iter().find(|e| e.0 == a && e.1 == b).map(|e| e.3).expect("edge");
+                let image = pp_edges
+                    .iter()
+                    .find(|e| e.0 == a && e.1 == b)
+                    .map(|e| e.3)
+                    .expect("edge");
                 self.binary_pp(p, law, a, b, t_c, ctx.shifts[image as usize])
             } else {
                 let (a, w, t_c) = c.wall;
@@ -651,8 +699,20 @@ impl HybridState {
                         continue;
                     }
                     let path_q = self.path_of(p, &binaries, q as usize);
-                    let sigma = p.radii[wi] + p.radii[q as usize] + lam + self.margin(q as usize, t_n, &binaries);
-                    if path_contact(&path_w, &path_q, ctx.shifts[e.image as usize], sigma, bin.t_c, dt).is_some() {
+                    let sigma = p.radii[wi]
+                        + p.radii[q as usize]
+                        + lam
+                        + self.margin(q as usize, t_n, &binaries);
+                    if path_contact(
+                        &path_w,
+                        &path_q,
+                        ctx.shifts[e.image as usize],
+                        sigma,
+                        bin.t_c,
+                        dt,
+                    )
+                    .is_some()
+                    {
                         hit = true;
                         extra.push(q);
                     }
@@ -664,7 +724,18 @@ impl HybridState {
                             continue;
                         }
                         let r = p.radii[wi];
-                        if path_wall_contact(&path_w, r, axis, upper, lengths[axis], lam, bin.t_c, dt).is_some() {
+                        if path_wall_contact(
+                            &path_w,
+                            r,
+                            axis,
+                            upper,
+                            lengths[axis],
+                            lam,
+                            bin.t_c,
+                            dt,
+                        )
+                        .is_some()
+                        {
                             hit = true;
                         }
                     }
@@ -677,7 +748,10 @@ impl HybridState {
         self.counters.demotions += demote.len() as u64;
         for (k, extra) in &demote {
             let bin = binaries[*k];
-            for &q in std::iter::once(&bin.a).chain(std::iter::once(&bin.b)).chain(extra) {
+            for &q in std::iter::once(&bin.a)
+                .chain(std::iter::once(&bin.b))
+                .chain(extra)
+            {
                 if q != NONE {
                     self.uf.union(bin.a, q);
                     in_cluster[q as usize] = true;
@@ -717,7 +791,10 @@ impl HybridState {
         let mut groups: BTreeMap<u32, Vec<u32>> = BTreeMap::new();
         for i in 0..n {
             if in_cluster[i] {
-                groups.entry(self.uf.find(i as u32)).or_default().push(i as u32);
+                groups
+                    .entry(self.uf.find(i as u32))
+                    .or_default()
+                    .push(i as u32);
             }
         }
         let mut clusters: Vec<Vec<u32>> = groups.into_values().collect();
@@ -825,7 +902,14 @@ impl HybridState {
             (true, Body::Wall(w.wall))
         };
         if report {
-            events.push((w.tau_e, ContactChange { particle: i as u32, other, started: false }));
+            events.push((
+                w.tau_e,
+                ContactChange {
+                    particle: i as u32,
+                    other,
+                    started: false,
+                },
+            ));
         }
         self.windows[i] = Window::CLOSED;
     }
@@ -864,7 +948,11 @@ impl HybridState {
             0 => Path::line(p.positions[i], p.velocities[i]),
             k => {
                 let b = &binaries[k as usize - 1];
-                let v2 = if b.a as usize == i { b.v_plus_a } else { b.v_plus_b };
+                let v2 = if b.a as usize == i {
+                    b.v_plus_a
+                } else {
+                    b.v_plus_b
+                };
                 Path {
                     x0: p.positions[i],
                     v1: p.velocities[i],
@@ -876,7 +964,15 @@ impl HybridState {
     }
 
     /// Outcome of a particle-particle binary with contact at `t_c` after t_n (E18-E22, mu = 0).
-    fn binary_pp(&self, p: &Particles, law: &ContactLaw, a: u32, b: u32, t_c: f64, shift: Vec3) -> Binary {
+    fn binary_pp(
+        &self,
+        p: &Particles,
+        law: &ContactLaw,
+        a: u32,
+        b: u32,
+        t_c: f64,
+        shift: Vec3,
+    ) -> Binary {
         let (ia, ib) = (a as usize, b as usize);
         let xa = vec3::axpy(p.positions[ia], t_c, p.velocities[ia]);
         let xb = vec3::axpy(vec3::add(p.positions[ib], shift), t_c, p.velocities[ib]);
@@ -936,7 +1032,14 @@ impl HybridState {
     }
 
     /// Applies a binary: v+, x(t_n+1) on the virtual path (E25), the window records (4.4).
-    fn commit_binary(&mut self, p: &mut Particles, bin: &Binary, t_n: f64, dt: f64, events: &mut Vec<(f64, ContactChange)>) {
+    fn commit_binary(
+        &mut self,
+        p: &mut Particles,
+        bin: &Binary,
+        t_n: f64,
+        dt: f64,
+        events: &mut Vec<(f64, ContactChange)>,
+    ) {
         let t_star = bin.t_c + bin.s * bin.t_coll;
         let tau_c = t_n + bin.t_c;
         for (who, v_plus, normal, lambda, partner) in [
@@ -951,7 +1054,11 @@ impl HybridState {
             self.close_window(i, events);
             let v_minus = p.velocities[i];
             let x_c = vec3::axpy(p.positions[i], bin.t_c, v_minus);
-            p.positions[i] = vec3::axpy(vec3::axpy(p.positions[i], t_star, v_minus), dt - t_star, v_plus);
+            p.positions[i] = vec3::axpy(
+                vec3::axpy(p.positions[i], t_star, v_minus),
+                dt - t_star,
+                v_plus,
+            );
             p.velocities[i] = v_plus;
             self.windows[i] = Window {
                 partner,
@@ -966,9 +1073,24 @@ impl HybridState {
             };
         }
         self.dissipated += bin.loss;
-        let other = if bin.b == NONE { Body::Wall(bin.wall) } else { Body::Particle(bin.b.max(bin.a)) };
-        let first = if bin.b == NONE { bin.a } else { bin.a.min(bin.b) };
-        events.push((tau_c, ContactChange { particle: first, other, started: true }));
+        let other = if bin.b == NONE {
+            Body::Wall(bin.wall)
+        } else {
+            Body::Particle(bin.b.max(bin.a))
+        };
+        let first = if bin.b == NONE {
+            bin.a
+        } else {
+            bin.a.min(bin.b)
+        };
+        events.push((
+            tau_c,
+            ContactChange {
+                particle: first,
+                other,
+                started: true,
+            },
+        ));
         if bin.b == NONE {
             self.counters.binaries_pw += 1;
         } else {
@@ -1021,8 +1143,15 @@ impl HybridState {
                 let kb = self.local[pb] as usize;
                 let stored = stored_a + 0.5 * masses[kb] * vec3::norm2(v[kb]);
                 let sigma = radii[k] + radii[kb];
-                let (xa, va, xb, vb, delta) =
-                    reconstruct_pair(&w, &self.windows[pb], masses[k], masses[kb], sigma, law, t_n);
+                let (xa, va, xb, vb, delta) = reconstruct_pair(
+                    &w,
+                    &self.windows[pb],
+                    masses[k],
+                    masses[kb],
+                    sigma,
+                    law,
+                    t_n,
+                );
                 (x[k], v[k], x[kb], v[kb]) = (xa, va, xb, vb);
                 let phys = 0.5 * masses[k] * vec3::norm2(va) + 0.5 * masses[kb] * vec3::norm2(vb);
                 loss_correction += phys + 0.5 * law.stiffness * delta * delta - stored;
@@ -1062,7 +1191,12 @@ impl HybridState {
         }
         let paths: Vec<(Path, f64)> = outside
             .iter()
-            .map(|&(_, j, _)| (self.path_of(p, binaries, j as usize), self.margin(j as usize, t_n, binaries)))
+            .map(|&(_, j, _)| {
+                (
+                    self.path_of(p, binaries, j as usize),
+                    self.margin(j as usize, t_n, binaries),
+                )
+            })
             .collect();
         for &g in members {
             self.local[g as usize] = NONE;
@@ -1082,16 +1216,32 @@ impl HybridState {
                     let n = vec3::scale(d, 1.0 / dist);
                     let m_eff = effective_mass(masses[la], masses[lb]);
                     let mut xi = vec3::ZERO;
-                    let cf = soft_contact(law, n, sigma - dist, vec3::sub(v[la], v[lb]), m_eff, &mut xi, hstep);
+                    let cf = soft_contact(
+                        law,
+                        n,
+                        sigma - dist,
+                        vec3::sub(v[la], v[lb]),
+                        m_eff,
+                        &mut xi,
+                        hstep,
+                    );
                     f[la] = vec3::add(f[la], cf.force);
                     f[lb] = vec3::sub(f[lb], cf.force);
                     dissipated += cf.dissipated_normal;
                     if touching_pairs.insert(key, SoftContact { xi }).is_none() {
-                        let c = ContactChange { particle: key.0, other: Body::Particle(key.1), started: true };
+                        let c = ContactChange {
+                            particle: key.0,
+                            other: Body::Particle(key.1),
+                            started: true,
+                        };
                         events.push((time, c));
                     }
                 } else if touching_pairs.remove(&key).is_some() {
-                    let c = ContactChange { particle: key.0, other: Body::Particle(key.1), started: false };
+                    let c = ContactChange {
+                        particle: key.0,
+                        other: Body::Particle(key.1),
+                        started: false,
+                    };
                     events.push((time, c));
                 }
             }
@@ -1099,7 +1249,11 @@ impl HybridState {
                 for axis in (0..3).filter(|&a| walled[a]) {
                     for upper in [false, true] {
                         let widx = (2 * axis + upper as usize) as u8;
-                        let gap = if upper { lengths[axis] - x[k][axis] - radii[k] } else { x[k][axis] - radii[k] };
+                        let gap = if upper {
+                            lengths[axis] - x[k][axis] - radii[k]
+                        } else {
+                            x[k][axis] - radii[k]
+                        };
                         let key = (g, widx);
                         if gap < 0.0 {
                             let mut n = vec3::ZERO;
@@ -1109,11 +1263,19 @@ impl HybridState {
                             f[k] = vec3::add(f[k], cf.force);
                             dissipated += cf.dissipated_normal;
                             if touching_walls.insert(key, SoftContact { xi }).is_none() {
-                                let c = ContactChange { particle: g, other: Body::Wall(widx), started: true };
+                                let c = ContactChange {
+                                    particle: g,
+                                    other: Body::Wall(widx),
+                                    started: true,
+                                };
                                 events.push((time, c));
                             }
                         } else if touching_walls.remove(&key).is_some() {
-                            let c = ContactChange { particle: g, other: Body::Wall(widx), started: false };
+                            let c = ContactChange {
+                                particle: g,
+                                other: Body::Wall(widx),
+                                started: false,
+                            };
                             events.push((time, c));
                         }
                     }
@@ -1162,7 +1324,12 @@ impl HybridState {
 
     /// Writes a converged cluster's end state: contacts still open persist (SOFT), the other
     /// members are FREE with their exact state and no window (spec 6.5).
-    fn commit_cluster(&mut self, p: &mut Particles, o: ClusterOutcome, events: &mut Vec<(f64, ContactChange)>) {
+    fn commit_cluster(
+        &mut self,
+        p: &mut Particles,
+        o: ClusterOutcome,
+        events: &mut Vec<(f64, ContactChange)>,
+    ) {
         self.dissipated += o.dissipated;
         self.counters.absorbed_windows += o.absorbed;
         self.counters.clusters += 1;
@@ -1174,11 +1341,19 @@ impl HybridState {
             p.velocities[gi] = o.v[k];
             self.windows[gi] = Window::CLOSED;
             self.status[gi] = Status::Free;
-            let keys: Vec<(u32, u32)> = self.soft_pairs.range((g, 0)..=(g, u32::MAX)).map(|(k, _)| *k).collect();
+            let keys: Vec<(u32, u32)> = self
+                .soft_pairs
+                .range((g, 0)..=(g, u32::MAX))
+                .map(|(k, _)| *k)
+                .collect();
             for key in keys {
                 self.soft_pairs.remove(&key);
             }
-            let keys: Vec<(u32, u8)> = self.soft_walls.range((g, 0)..=(g, u8::MAX)).map(|(k, _)| *k).collect();
+            let keys: Vec<(u32, u8)> = self
+                .soft_walls
+                .range((g, 0)..=(g, u8::MAX))
+                .map(|(k, _)| *k)
+                .collect();
             for key in keys {
                 self.soft_walls.remove(&key);
             }
@@ -1211,7 +1386,9 @@ struct ClusterOutcome {
 }
 
 fn is_binary(c: &Component) -> bool {
-    !c.forced && ((c.particles == 2 && c.predicted_pp == 1 && c.walls == 0) || (c.particles == 1 && c.walls == 1 && c.predicted_pp == 0))
+    !c.forced
+        && ((c.particles == 2 && c.predicted_pp == 1 && c.walls == 0)
+            || (c.particles == 1 && c.walls == 1 && c.predicted_pp == 0))
 }
 
 /// Minimum-image difference on periodic axes.
