@@ -1116,6 +1116,19 @@ impl HybridState {
         let lengths = ctx.domain.lengths.unwrap_or([0.0; 3]);
         let walled = [0, 1, 2].map(|k| ctx.domain.walled(k));
         let m = members.len();
+        // Both partners of an open window must be integrated together (5.2-5): a missing one is
+        // absorbed like a closure hit.
+        let missing: Vec<u32> = members
+            .iter()
+            .filter_map(|&g| {
+                let w = self.windows[g as usize];
+                (w.open_at(t_n) && w.partner != NONE && members.binary_search(&w.partner).is_err())
+                    .then_some(w.partner)
+            })
+            .collect();
+        if !missing.is_empty() {
+            return Err(missing);
+        }
         for (k, &g) in members.iter().enumerate() {
             self.local[g as usize] = k as u32;
         }
