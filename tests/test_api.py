@@ -37,11 +37,15 @@ def test_same_seed_same_state_other_seed_other_state() -> None:
     )
 
 
-def test_simulation_from_case_and_trace(small_box: hd.BoundingBox) -> None:
-    sim = hd.Simulation.from_case(small_box, threads=1)
+@pytest.mark.parametrize("scheme", ["hybrid", "soft"])
+def test_simulation_from_case_and_trace(small_box: hd.BoundingBox, scheme: str) -> None:
+    sim = hd.Simulation.from_case(small_box, scheme=scheme, threads=1)
     m_eff = 2500.0 * math.pi * (3e-3) ** 3 / 6 / 2
     assert sim.collision_time == pytest.approx(math.pi / math.sqrt(2e4 / m_eff), rel=1e-12)
-    assert sim.dt == pytest.approx(sim.collision_time / 10, rel=1e-12)
+    # The soft scheme steps t_coll / dt_factor, the hybrid one contact duration (spec A10).
+    expected_dt = sim.collision_time / 10 if scheme == "soft" else sim.collision_time
+    assert sim.dt == pytest.approx(expected_dt, rel=1e-12)
+    assert sim.scheme == scheme
     trace = sim.run(0.005, sample_every=1e-3)
     assert sim.time == pytest.approx(0.005, abs=sim.dt)
     for name in (
@@ -71,18 +75,23 @@ def test_simulation_from_case_and_trace(small_box: hd.BoundingBox) -> None:
     assert sum(stats["order_histogram"][2:]) == stats["binary"] + stats["multibody"]
 
 
-def test_run_continues_and_chunking_does_not_change_results(small_box: hd.BoundingBox) -> None:
-    a = hd.Simulation.from_case(small_box, threads=1)
+@pytest.mark.parametrize("scheme", ["hybrid", "soft"])
+def test_run_continues_and_chunking_does_not_change_results(
+    small_box: hd.BoundingBox, scheme: str
+) -> None:
+    a = hd.Simulation.from_case(small_box, scheme=scheme, threads=1)
     a.run(0.004)
-    b = hd.Simulation.from_case(small_box, threads=2)
+    b = hd.Simulation.from_case(small_box, scheme=scheme, threads=2)
     b.run(0.001)
     b.run(0.004)
     assert np.array_equal(a.positions, b.positions)
     assert np.array_equal(a.velocities, b.velocities)
 
 
-def test_explicit_particles_head_on_collision() -> None:
-    """Two spheres from the API: restitution and momentum (the core tests sample the phase)."""
+@pytest.mark.parametrize(("scheme", "tolerance"), [("hybrid", 1e-12), ("soft", 0.01)])
+def test_explicit_particles_head_on_collision(scheme: str, tolerance: float) -> None:
+    """Two spheres from the API: restitution (exact for the hybrid's analytic binary, 1 % for
+    the soft scheme at t_coll/100) and momentum. The core tests sample the contact phase."""
     d = 2e-3
     sim = hd.Simulation(
         positions=[[0.01, 0.01, 0.01], [0.01 + 1.2 * d, 0.01, 0.01]],
@@ -93,11 +102,12 @@ def test_explicit_particles_head_on_collision() -> None:
         restitution=0.8,
         box=(0.02, 0.02, 0.02),
         dt_factor=100,
+        scheme=scheme,
     )
     p0 = sim.momentum()
     sim.run(0.005)  # contact at 2 ms, over by 2.1 ms
     v = sim.velocities
-    assert (v[1, 0] - v[0, 0]) / 0.2 == pytest.approx(0.8, rel=0.01)
+    assert (v[1, 0] - v[0, 0]) / 0.2 == pytest.approx(0.8, rel=tolerance)
     np.testing.assert_allclose(sim.momentum(), p0, atol=1e-18)
     assert sim.trace.dissipated_energy[-1] > 0
 
@@ -113,6 +123,7 @@ def test_polydisperse_radius_array_and_gravity() -> None:
         restitution=0.5,
         box=(0.02, 0.02, 0.03),
         gravity=(0, 0, -9.81),
+        scheme="soft",
     )
     np.testing.assert_array_equal(sim.radii, radii)
     sim.run(0.01)
@@ -120,3 +131,23 @@ def test_polydisperse_radius_array_and_gravity() -> None:
     assert sim.velocities[1, 2] == pytest.approx(-9.81 * sim.time, rel=1e-9)
     e = sim.trace.total_energy
     assert e[-1] == pytest.approx(e[0], rel=1e-6)
+
+
+def test_hybrid_statistics_and_limits(small_box: hd.BoundingBox) -> None:
+    sim = hd.Simulation.from_case(small_box, scheme="hybrid", n_sub=20)
+    sim.run(0.01)
+    stats = sim.collision_statistics()
+    assert stats["analytic_binaries"] > 0
+    assert 0 <= stats["cluster_particle_step_share"] < 0.2
+    assert stats["sub_steps"] == 20 * round(
+        stats["cluster_particle_step_share"] * sim.n * sim.steps
+    )
+    # Elastic box: the hybrid's total energy is conserved to the cluster integration error.
+    e = sim.trace.total_energy
+    assert abs(e[-1] / e[0] - 1) < 5e-3
+    with pytest.raises(hd.ConfigError, match=r"friction.*hybrid"):
+        hd.Simulation.from_case(hd.BoundingBox(n=50, friction=0.2, equilibration_sweeps=0))
+    with pytest.raises(hd.ConfigError, match=r"gravity.*hybrid"):
+        hd.Simulation.from_case(small_box, gravity=(0, 0, -9.81))
+    with pytest.raises(hd.ConfigError, match=r"n_sub = 0"):
+        hd.Simulation.from_case(small_box, n_sub=0)

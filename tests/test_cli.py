@@ -52,10 +52,14 @@ def test_default_run_is_the_papers_case(tmp_path: Path) -> None:
     assert summary["status"] == "completed"
     assert summary["n"] == 4000 and summary["solids_fraction"] == 0.4
     assert summary["restitution"] == 1.0 and summary["stiffness"] == 2e4
-    assert summary["steps"] == 10709 and summary["simulated_time"] == pytest.approx(0.1, abs=1e-5)
+    assert summary["scheme"] == "hybrid" and summary["n_sub"] == 10
+    # dt = t_coll = 9.3384e-5 s: 1071 steps (the soft scheme at t_coll/10 takes 10709).
+    assert summary["steps"] == 1071 and summary["simulated_time"] == pytest.approx(0.1, abs=1e-4)
     assert abs(summary["total_energy_final"] / summary["total_energy_initial"] - 1) < 5e-3
     assert {"binary", "multibody", "per_particle"} <= summary["collisions"].keys()
     assert 40 < summary["collisions"]["per_particle"] < 60
+    assert summary["collisions"]["analytic_binaries"] > 80_000
+    assert summary["collisions"]["cluster_particle_step_share"] < 0.05
     hist = summary["collision_order_histogram"]
     assert (
         sum(hist.values()) == summary["collisions"]["binary"] + summary["collisions"]["multibody"]
@@ -124,5 +128,27 @@ def test_load_case_round_trips_defaults(tmp_path: Path) -> None:
     p = tmp_path / "c.toml"
     p.write_text("")
     case = hd.load_case(p)
-    assert case["bounding_box"]["n"] == 4000 and case["run"]["scheme"] == "soft"
+    assert case["bounding_box"]["n"] == 4000 and case["run"]["scheme"] == "hybrid"
     assert hd.validate_case(case) == case
+
+
+def test_soft_scheme_from_the_cli(tmp_path: Path) -> None:
+    out = tmp_path / "soft"
+    code = main(
+        [
+            "run",
+            "--scheme",
+            "soft",
+            "--n",
+            "300",
+            "--end-time",
+            "0.003",
+            "--out",
+            str(out),
+            "--quiet",
+        ]
+    )
+    assert code == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["scheme"] == "soft" and summary["collisions"]["analytic_binaries"] == 0
+    assert summary["dt"] == pytest.approx(summary["collision_time"] / 10)

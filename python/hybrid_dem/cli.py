@@ -37,6 +37,7 @@ OVERRIDES = {
     "sample_every": ("run", "sample_every"),
     "threads": ("run", "threads"),
     "vtk_every": ("run", "vtk_every"),
+    "n_sub": ("run", "n_sub"),
 }
 
 
@@ -56,7 +57,12 @@ def _parser() -> argparse.ArgumentParser:
         "with --vtk-every) to --out.",
     )
     run.add_argument("case", nargs="?", type=Path, help="TOML case file (see docs/case-files.md)")
-    run.add_argument("--scheme", choices=["soft"], help="collision integration scheme")
+    run.add_argument(
+        "--scheme",
+        choices=["hybrid", "soft"],
+        help="collision integration scheme (default hybrid)",
+    )
+    run.add_argument("--n-sub", type=int, help="hybrid: sub-steps per step in clusters [-]")
     run.add_argument("--n", type=int, help="number of particles [-]")
     run.add_argument("--solids-fraction", type=float, help="solids fraction phi [-], (0, 0.6]")
     run.add_argument("--restitution", type=float, help="normal restitution e [-], (0, 1]")
@@ -85,7 +91,7 @@ def _parser() -> argparse.ArgumentParser:
         "on the machine.",
     )
     bench.add_argument("--n", default="4000", help="comma-separated particle counts")
-    bench.add_argument("--scheme", default="soft", help="comma-separated schemes")
+    bench.add_argument("--scheme", default="soft,hybrid", help="comma-separated schemes")
     bench.add_argument("--threads", default="1", help="comma-separated thread counts")
     bench.add_argument("--end-time", type=float, default=0.1, help="simulated time [s]")
     bench.add_argument("--solids-fraction", type=float, default=0.4)
@@ -130,6 +136,7 @@ def _summary(
         "seed": bb["seed"],
         "box": list(box.box),
         "dt_factor": sim.dt_factor,
+        "n_sub": sim.n_sub,
         "dt": sim.dt,
         "collision_time": sim.collision_time,
         "steps": steps,
@@ -156,6 +163,12 @@ def _summary(
             "particle_contacts": stats["particle_contacts"],
             "wall_contacts": stats["wall_contacts"],
             "open_events": stats["open_events"],
+            "analytic_binaries": stats["analytic_binaries"],
+            "clusters": stats["clusters"],
+            "cluster_particle_step_share": stats["cluster_particle_step_share"],
+            "sub_steps": stats["sub_steps"],
+            "closure_restarts": stats["closure_restarts"],
+            "demotions": stats["demotions"],
         },
         "collision_order_histogram": {
             str(k): v for k, v in enumerate(stats["order_histogram"]) if k >= 2
@@ -213,6 +226,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         threads=run["threads"],
         gravity=tuple(run["gravity"]),
         skin=run["skin"],
+        n_sub=run["n_sub"],
     )
     setup_time = time.perf_counter() - t0
     end = float(run["end_time"])
@@ -299,6 +313,18 @@ def cmd_bench(args: argparse.Namespace) -> int:
                     f"wall={sim.wall_time:8.3f} s  {ps:.3e} particle-steps/s",
                     flush=True,
                 )
+    for r in rows:
+        soft = [
+            q
+            for q in rows
+            if q["n"] == r["n"] and q["threads"] == r["threads"] and q["scheme"] == "soft"
+        ]
+        if r["scheme"] == "hybrid" and soft:
+            r["speedup_over_soft"] = soft[0]["wall_time"] / r["wall_time"]
+            print(
+                f"N={r['n']:>8}  threads={r['threads']}  hybrid/soft speed-up: "
+                f"{r['speedup_over_soft']:.2f}x (same initial state, same run)"
+            )
     if args.json:
         output.write_json(args.json, {"rows": rows})
     return 0

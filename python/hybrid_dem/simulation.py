@@ -10,7 +10,14 @@ from typing import Any
 import numpy as np
 
 from hybrid_dem import _core
-from hybrid_dem._convert import per_particle, to_array, to_float, to_optional_int, to_triple
+from hybrid_dem._convert import (
+    per_particle,
+    to_array,
+    to_float,
+    to_int,
+    to_optional_int,
+    to_triple,
+)
 from hybrid_dem.case import BoundingBox
 
 #: Samples per run when ``sample_every`` is not given.
@@ -108,13 +115,19 @@ class Simulation:
     gravity : (gx, gy, gz)
         Uniform gravity [m/s^2].
     scheme : str
-        ``"soft"``: classic soft sphere, velocity Verlet with dt = t_coll / dt_factor.
+        ``"hybrid"`` (default): the hybrid scheme of Buist et al., dt = t_coll, binary
+        collisions solved analytically, multi-body clusters in ``n_sub`` soft-sphere sub-steps
+        (frictionless and without gravity in this version). ``"soft"``: classic soft sphere,
+        velocity Verlet with dt = t_coll / dt_factor.
     dt_factor : float
         Soft-sphere steps per collision time [-], >= 1 (the paper's baseline: 10).
     threads : int, optional
         Worker threads; None = all cores. Results are bit-identical for any value.
     skin : float, optional
-        Verlet-list skin [m]; None = 0.1 mean diameter.
+        Verlet-list skin [m]; None = 0.1 mean diameter (soft), 0.2 (hybrid).
+    n_sub : int
+        Hybrid: soft-sphere sub-steps per step in multi-body clusters [-], >= 1 (default 10;
+        20-40 when energy accuracy matters).
     """
 
     def __init__(
@@ -129,11 +142,12 @@ class Simulation:
         periodic: tuple[bool, bool, bool] = (False, False, False),
         friction: float = 0.0,
         gravity: tuple[float, float, float] = (0.0, 0.0, 0.0),
-        scheme: str = "soft",
+        scheme: str = "hybrid",
         dt_factor: float = 10,
         threads: int | None = None,
         *,
         skin: float | None = None,
+        n_sub: int = 10,
     ) -> None:
         x = to_array("positions", positions)
         n = x.shape[0] if x.ndim >= 1 else 0
@@ -152,12 +166,14 @@ class Simulation:
             to_float("dt_factor", dt_factor),
             to_optional_int("threads", threads),
             None if skin is None else to_float("skin", skin),
+            to_int("n_sub", n_sub),
         )
         self.stiffness = float(stiffness)
         self.restitution = float(restitution)
         self.friction = float(friction)
         self.gravity = tuple(float(g) for g in gravity)
         self.dt_factor = float(dt_factor)
+        self.n_sub = int(n_sub)
         #: Wall-clock seconds spent in :meth:`run` so far [s].
         self.wall_time = 0.0
 
@@ -165,12 +181,13 @@ class Simulation:
     def from_case(
         cls,
         case: BoundingBox,
-        scheme: str = "soft",
+        scheme: str = "hybrid",
         dt_factor: float = 10,
         threads: int | None = None,
         *,
         gravity: tuple[float, float, float] = (0.0, 0.0, 0.0),
         skin: float | None = None,
+        n_sub: int = 10,
     ) -> Simulation:
         """A simulation of a generated case (e.g. :class:`BoundingBox`) with its material."""
         return cls(
@@ -188,6 +205,7 @@ class Simulation:
             dt_factor=dt_factor,
             threads=threads,
             skin=skin,
+            n_sub=n_sub,
         )
 
     def run(
@@ -247,7 +265,9 @@ class Simulation:
         ``order_histogram`` (index = number of bodies), ``collisions_per_particle`` (contact
         participations per particle), ``events_per_particle``, ``multibody_per_particle``,
         ``binary_share``, ``multibody_contact_share``, ``particle_contacts``, ``wall_contacts``,
-        ``open_events``."""
+        ``open_events``; for the hybrid also ``analytic_binaries``, ``clusters``,
+        ``cluster_particle_step_share``, ``sub_steps``, ``closure_restarts``, ``demotions``
+        (zero for the soft scheme)."""
         return json.loads(self._sim.collision_statistics_json())
 
     def kinetic_energy(self) -> float:

@@ -15,7 +15,7 @@
 //! equilibration_sweeps = 1000
 //!
 //! [run]                   # every key optional
-//! scheme = "soft"        # or "hybrid"
+//! scheme = "hybrid"      # or "soft"
 //! dt_factor = 10.0        # soft-sphere steps per collision time [-], >= 1
 //! end_time = 0.1          # [s]
 //! sample_every = 5e-4     # [s]; default end_time / 200
@@ -60,7 +60,7 @@ pub struct RunConfig {
 impl Default for RunConfig {
     fn default() -> Self {
         RunConfig {
-            scheme: Scheme::Soft,
+            scheme: Scheme::Hybrid,
             dt_factor: 10.0,
             end_time: 0.1,
             sample_every: None,

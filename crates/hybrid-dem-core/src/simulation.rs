@@ -43,7 +43,7 @@ impl Default for SimulationParams {
             restitution: 1.0,
             friction: 0.0,
             gravity: [0.0; 3],
-            scheme: Scheme::Soft,
+            scheme: Scheme::Hybrid,
             dt_factor: 10.0,
             skin: None,
             threads: None,

@@ -28,6 +28,7 @@ fn run(threads: usize) -> (Vectors, Vectors, Vectors, Sample) {
             friction: 0.3,
             gravity: [0.0, -9.81, 0.0],
             threads: Some(threads),
+            scheme: Scheme::Soft,
             ..Default::default()
         };
         let mut sim = Simulation::new(p, c.domain, &params).unwrap();

@@ -293,3 +293,47 @@ fn three_body_collisions_match_fine_soft_sphere() {
     );
     assert_close(&h, &s, "wall and neighbour");
 }
+
+#[test]
+fn momentum_is_conserved_in_a_periodic_box() {
+    // Spec V4: binaries have antisymmetric impulses and clusters pairwise forces, so total
+    // momentum changes only by summation round-off; periodic images and wrapping included.
+    let b = setup::BoundingBox {
+        n: 600,
+        solids_fraction: 0.35,
+        restitution: 0.8,
+        periodic: [true; 3],
+        equilibration_sweeps: 50,
+        ..Default::default()
+    };
+    let c = b.generate().unwrap();
+    let p = Particles::new(c.positions, c.velocities, c.radii, c.densities).unwrap();
+    let scale: f64 = p
+        .masses
+        .iter()
+        .zip(&p.velocities)
+        .map(|(m, v)| m * vec3::norm(*v))
+        .sum();
+    let p0 = p.momentum();
+    let params = SimulationParams {
+        restitution: 0.8,
+        threads: Some(1),
+        ..Default::default()
+    };
+    let mut sim = Simulation::new(p, c.domain, &params).unwrap();
+    sim.run_steps(400, 100).unwrap();
+    let stats = sim.collision_statistics();
+    assert!(
+        stats.analytic_binaries > 100 && stats.clusters > 10,
+        "{stats:?}"
+    );
+    let p1 = sim.particles.momentum();
+    for k in 0..3 {
+        assert!(
+            (p1[k] - p0[k]).abs() <= 1e-13 * scale,
+            "P[{k}] {} -> {}",
+            p0[k],
+            p1[k]
+        );
+    }
+}

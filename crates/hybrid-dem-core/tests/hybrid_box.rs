@@ -9,6 +9,7 @@
 //!   hybrid within 2 % (mean over seeds) and 5 % (each seed) of the soft-sphere scheme at
 //!   dt = t_coll/50 at every sample; binary share within 1 percentage point (spec V7: the
 //!   seed-to-seed spread is about 2 % at 0.1 s).
+//!
 //! Release mode (CI runs it so): about 1 minute on 2 cores, mostly the soft reference.
 
 use hybrid_dem_core::*;

@@ -15,7 +15,11 @@ fn paper_box_conserves_energy() {
     let case = setup::BoundingBox::default().generate().unwrap();
     assert!(case.packing.min_gap_over_diameter > 0.0);
     let p = Particles::new(case.positions, case.velocities, case.radii, case.densities).unwrap();
-    let mut sim = Simulation::new(p, case.domain, &SimulationParams::default()).unwrap();
+    let params = SimulationParams {
+        scheme: Scheme::Soft,
+        ..Default::default()
+    };
+    let mut sim = Simulation::new(p, case.domain, &params).unwrap();
     assert_eq!(sim.steps_until(0.1).unwrap(), 10709);
     sim.run_until(0.1, Some(1e-3)).unwrap();
     let s = sim.samples();

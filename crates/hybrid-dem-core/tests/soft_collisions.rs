@@ -28,6 +28,7 @@ fn params(e: f64, mu: f64, dt_factor: f64) -> SimulationParams {
         friction: mu,
         dt_factor,
         threads: Some(1),
+        scheme: Scheme::Soft,
         ..Default::default()
     }
 }

@@ -100,7 +100,7 @@ struct Simulation {
 impl Simulation {
     #[new]
     #[pyo3(signature = (positions, velocities, radius, density, stiffness, restitution, box_lengths,
-                        periodic, friction, gravity, scheme, dt_factor, threads, skin))]
+                        periodic, friction, gravity, scheme, dt_factor, threads, skin, n_sub))]
     fn new(
         py: Python<'_>,
         positions: PyReadonlyArrayDyn<f64>,
@@ -117,7 +117,11 @@ impl Simulation {
         dt_factor: f64,
         threads: Option<usize>,
         skin: Option<f64>,
+        n_sub: i64,
     ) -> PyResult<Self> {
+        if n_sub < 1 {
+            return Err(config_err("n_sub", n_sub, "must be >= 1"));
+        }
         let x = vectors("positions", &positions, None)?;
         let n = x.len();
         let v = vectors("velocities", &velocities, Some(n))?;
@@ -132,6 +136,7 @@ impl Simulation {
             dt_factor,
             skin,
             threads,
+            n_sub: n_sub as usize,
         };
         let domain = core::Domain::new(
             box_lengths.map(|b| [b.0, b.1, b.2]),
