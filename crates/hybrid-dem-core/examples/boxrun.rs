@@ -11,6 +11,7 @@ fn main() {
     let end: f64 = get(6, "0.1").parse().unwrap();
     let n_sub: usize = get(7, "10").parse().unwrap();
     let seed: u64 = get(8, "1").parse().unwrap();
+    let skin: Option<f64> = a.get(9).map(|s| s.parse::<f64>().unwrap() * 3e-3);
     let b = setup::BoundingBox {
         n,
         solids_fraction: phi,
@@ -24,6 +25,7 @@ fn main() {
         threads: Some(threads),
         scheme,
         restitution: e,
+        skin,
         n_sub,
         ..Default::default()
     };

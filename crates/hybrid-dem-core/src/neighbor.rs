@@ -209,6 +209,20 @@ impl NeighborList {
         shifts: &[Vec3; 27],
         with_springs: bool,
     ) {
+        self.build_with(positions, radii, domain, shifts, with_springs, true)
+    }
+
+    /// As [`NeighborList::build`]; `carry_history = false` skips carrying the per-entry contact
+    /// state over (for users of the list that keep their contacts elsewhere).
+    pub fn build_with(
+        &mut self,
+        positions: &[Vec3],
+        radii: &[f64],
+        domain: &Domain,
+        shifts: &[Vec3; 27],
+        with_springs: bool,
+        carry_history: bool,
+    ) {
         let n = positions.len();
         let r_max = radii.iter().cloned().fold(0.0, f64::max);
         let grid = CellGrid::new(positions, domain, 2.0 * r_max + self.skin);
@@ -259,7 +273,7 @@ impl NeighborList {
             Vec::new()
         };
 
-        if self.start.len() == n + 1 {
+        if carry_history && self.start.len() == n + 1 {
             // Carry the contact history over, matching partners by j.
             let old = &*self;
             let cuts_e: Vec<usize> = cuts.iter().map(|&i| start[i] as usize).collect();

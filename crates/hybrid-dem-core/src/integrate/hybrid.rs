@@ -410,6 +410,8 @@ pub struct HybridState {
     cluster_of: Vec<u32>,
     /// Per particle: local index inside the cluster being integrated.
     local: Vec<u32>,
+    /// Per union-find root: component index during classification (`NONE` otherwise).
+    slot: Vec<u32>,
 }
 
 /// Everything a hybrid step reads besides the mutable state.
@@ -436,6 +438,7 @@ impl HybridState {
             binary_of: vec![0; n],
             cluster_of: vec![0; n],
             local: vec![NONE; n],
+            slot: vec![NONE; n],
         }
     }
 
@@ -567,6 +570,13 @@ impl HybridState {
                 if !walled[axis] {
                     continue;
                 }
+                // Far from both walls of this axis for the whole step: nothing to test.
+                let (x, r) = (p.positions[i][axis], p.radii[i]);
+                let reach = p.velocities[i][axis].abs() * dt + wi.lambda.max(0.0);
+                if self.status[i] == Status::Free && x - r > reach && lengths[axis] - x - r > reach
+                {
+                    continue;
+                }
                 for upper in [false, true] {
                     let widx = (2 * axis + upper as usize) as u8;
                     let x = p.positions[i][axis];
@@ -612,53 +622,73 @@ impl HybridState {
             }
         }
 
-        // 2. Components; window partners of particles in clusters join them (5.2-5).
-        let mut comps: BTreeMap<u32, Component> = BTreeMap::new();
+        // 2. Components of the particles that have any edge; window partners of particles in
+        // clusters join them (5.2-5). Only involved particles are visited.
+        let mut involved: Vec<u32> = Vec::with_capacity(2 * pp_edges.len() + wall_edges.len());
+        for &(a, b, _, _) in &pp_edges {
+            involved.push(a);
+            involved.push(b);
+        }
+        involved.extend(wall_edges.iter().map(|e| e.0));
+        involved.extend((0..n as u32).filter(|&i| forced[i as usize]));
+        involved.sort_unstable();
+        involved.dedup();
+        let mut comps: Vec<Component> = Vec::new();
         loop {
             comps.clear();
-            for i in 0..n {
-                if forced[i] {
-                    let root = self.uf.find(i as u32);
-                    comps.entry(root).or_default().forced = true;
+            for &i in &involved {
+                let root = self.uf.find(i) as usize;
+                if self.slot[root] == NONE {
+                    self.slot[root] = comps.len() as u32;
+                    comps.push(Component::default());
                 }
+                let c = &mut comps[self.slot[root] as usize];
+                c.particles += 1;
+                c.forced |= forced[i as usize];
             }
             for &(a, b, t_c, _) in &pp_edges {
-                let c = comps.entry(self.uf.find(a)).or_default();
+                let c = &mut comps[self.slot[self.uf.find(a) as usize] as usize];
                 c.predicted_pp += 1;
                 c.pair = (a, b, t_c);
             }
             for &(a, w, t_c) in &wall_edges {
-                let c = comps.entry(self.uf.find(a)).or_default();
+                let c = &mut comps[self.slot[self.uf.find(a) as usize] as usize];
                 c.walls += 1;
                 c.wall = (a, w, t_c);
             }
-            for i in 0..n {
-                let root = self.uf.find(i as u32);
-                if let Some(c) = comps.get_mut(&root) {
-                    c.particles += 1;
-                }
-            }
-            let mut changed = false;
-            for i in 0..n {
-                let w = self.windows[i];
+            let mut joined = Vec::new();
+            for &i in &involved {
+                let w = self.windows[i as usize];
                 if !w.open_at(t_n) || w.partner == NONE {
                     continue;
                 }
-                let ri = self.uf.find(i as u32);
-                if comps.get(&ri).is_some_and(|c| !is_binary(c)) && self.uf.find(w.partner) != ri {
-                    self.uf.union(i as u32, w.partner);
-                    changed = true;
+                let ri = self.uf.find(i);
+                if !is_binary(&comps[self.slot[ri as usize] as usize])
+                    && self.uf.find(w.partner) != ri
+                {
+                    joined.push((i, w.partner));
                 }
             }
-            if !changed {
+            for &i in &involved {
+                let root = self.uf.find(i) as usize;
+                self.slot[root] = NONE;
+            }
+            if joined.is_empty() {
                 break;
+            }
+            // The partner's own component (if any) merges into the cluster.
+            for (i, q) in joined {
+                self.uf.union(i, q);
+                if involved.binary_search(&q).is_err() {
+                    let pos = involved.partition_point(|&x| x < q);
+                    involved.insert(pos, q);
+                }
             }
         }
 
         // 3. Tentative binaries; every other component is a cluster.
         let mut binaries: Vec<Binary> = Vec::new();
-        let mut in_cluster = vec![false; n];
-        for c in comps.values() {
+        for c in &comps {
             if !is_binary(c) {
                 continue;
             }
@@ -675,9 +705,12 @@ impl HybridState {
                 self.binary_pw(p, law, a, w, t_c)
             });
         }
-        for i in 0..n {
-            let root = self.uf.find(i as u32);
-            in_cluster[i] = comps.get(&root).is_some_and(|c| !is_binary(c));
+        // An involved particle is in a cluster unless its component is one of the binaries.
+        let mut in_cluster = vec![false; n];
+        let mut binary_roots: Vec<u32> = binaries.iter().map(|b| self.uf.find(b.a)).collect();
+        binary_roots.sort_unstable();
+        for &i in &involved {
+            in_cluster[i as usize] = binary_roots.binary_search(&self.uf.find(i)).is_err();
         }
         self.index_binaries(&binaries);
 
@@ -1216,15 +1249,31 @@ impl HybridState {
         }
         let mut events: Vec<(f64, ContactChange)> = Vec::new();
         let mut dissipated = 0.0;
+        // Touching state per member pair and per member wall, as local flags (the maps are only
+        // read here and rebuilt at the end).
+        let mut pair_touch: Vec<bool> = pairs
+            .iter()
+            .map(|&(la, lb, _)| {
+                touching_pairs.contains_key(&(members[la as usize], members[lb as usize]))
+            })
+            .collect();
+        let mut wall_touch: Vec<u8> = members
+            .iter()
+            .map(|&g| {
+                (0..6u8)
+                    .filter(|&w| touching_walls.contains_key(&(g, w)))
+                    .fold(0u8, |acc, w| acc | (1 << w))
+            })
+            .collect();
         let mut forces = |x: &[Vec3], v: &[Vec3], time: f64, hstep: f64, f: &mut Vec<Vec3>| {
             f.iter_mut().for_each(|fk| *fk = vec3::ZERO);
-            for &(la, lb, shift) in &pairs {
+            for (q, &(la, lb, shift)) in pairs.iter().enumerate() {
                 let (la, lb) = (la as usize, lb as usize);
-                let key = (members[la], members[lb]);
                 let d = vec3::sub(vec3::add(x[lb], shift), x[la]);
                 let sigma = radii[la] + radii[lb];
                 let dist2 = vec3::norm2(d);
-                if dist2 < sigma * sigma {
+                let touching = dist2 < sigma * sigma;
+                if touching {
                     let dist = dist2.sqrt();
                     let n = vec3::scale(d, 1.0 / dist);
                     let m_eff = effective_mass(masses[la], masses[lb]);
@@ -1241,53 +1290,42 @@ impl HybridState {
                     f[la] = vec3::add(f[la], cf.force);
                     f[lb] = vec3::sub(f[lb], cf.force);
                     dissipated += cf.dissipated_normal;
-                    if touching_pairs.insert(key, SoftContact { xi }).is_none() {
-                        let c = ContactChange {
-                            particle: key.0,
-                            other: Body::Particle(key.1),
-                            started: true,
-                        };
-                        events.push((time, c));
-                    }
-                } else if touching_pairs.remove(&key).is_some() {
+                }
+                if touching != pair_touch[q] {
+                    pair_touch[q] = touching;
                     let c = ContactChange {
-                        particle: key.0,
-                        other: Body::Particle(key.1),
-                        started: false,
+                        particle: members[la],
+                        other: Body::Particle(members[lb]),
+                        started: touching,
                     };
                     events.push((time, c));
                 }
             }
-            for (k, &g) in members.iter().enumerate() {
+            for k in 0..m {
                 for axis in (0..3).filter(|&a| walled[a]) {
                     for upper in [false, true] {
                         let widx = (2 * axis + upper as usize) as u8;
+                        let bit = 1u8 << widx;
                         let gap = if upper {
                             lengths[axis] - x[k][axis] - radii[k]
                         } else {
                             x[k][axis] - radii[k]
                         };
-                        let key = (g, widx);
-                        if gap < 0.0 {
+                        let touching = gap < 0.0;
+                        if touching {
                             let mut n = vec3::ZERO;
                             n[axis] = if upper { 1.0 } else { -1.0 };
                             let mut xi = vec3::ZERO;
                             let cf = soft_contact(law, n, -gap, v[k], masses[k], &mut xi, hstep);
                             f[k] = vec3::add(f[k], cf.force);
                             dissipated += cf.dissipated_normal;
-                            if touching_walls.insert(key, SoftContact { xi }).is_none() {
-                                let c = ContactChange {
-                                    particle: g,
-                                    other: Body::Wall(widx),
-                                    started: true,
-                                };
-                                events.push((time, c));
-                            }
-                        } else if touching_walls.remove(&key).is_some() {
+                        }
+                        if touching != (wall_touch[k] & bit != 0) {
+                            wall_touch[k] ^= bit;
                             let c = ContactChange {
-                                particle: g,
+                                particle: members[k],
                                 other: Body::Wall(widx),
-                                started: false,
+                                started: touching,
                             };
                             events.push((time, c));
                         }
@@ -1323,6 +1361,27 @@ impl HybridState {
                 v[k] = vec3::axpy(v[k], 0.5 * h / masses[k], f[k]);
             }
         }
+        // Contacts open at the end persist into the next step.
+        let touching_pairs: BTreeMap<(u32, u32), SoftContact> = pairs
+            .iter()
+            .zip(&pair_touch)
+            .filter(|(_, &t)| t)
+            .map(|(&(la, lb, _), _)| {
+                (
+                    (members[la as usize], members[lb as usize]),
+                    SoftContact::default(),
+                )
+            })
+            .collect();
+        let touching_walls: BTreeMap<(u32, u8), SoftContact> = members
+            .iter()
+            .zip(&wall_touch)
+            .flat_map(|(&g, &bits)| {
+                (0..6u8)
+                    .filter(move |w| bits & (1 << w) != 0)
+                    .map(move |w| ((g, w), SoftContact::default()))
+            })
+            .collect();
         Ok(ClusterOutcome {
             members: members.to_vec(),
             x,
