@@ -42,7 +42,7 @@ lint: setup
 	$(BIN)/mypy
 
 bench: setup
-	$(BIN)/hybrid-dem bench --n 4000 --scheme soft --threads 1
+	$(BIN)/hybrid-dem bench --n 4000 --scheme soft,hybrid --threads 1
 
 clean:
 	rm -rf $(VENV) target hybrid-dem-out
