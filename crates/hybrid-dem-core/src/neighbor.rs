@@ -135,6 +135,20 @@ impl CellGrid {
             (cell / self.dims[0]) % self.dims[1],
             cell / (self.dims[0] * self.dims[1]),
         ];
+        // Interior cell: the 27 neighbours are fixed index offsets, no wrap, no image.
+        if (0..3).all(|k| c[k] >= 1 && c[k] + 1 < self.dims[k]) {
+            let (sx, sy) = (1, self.dims[0]);
+            let sz = self.dims[0] * self.dims[1];
+            for oz in 0..3 {
+                for oy in 0..3 {
+                    let base = cell + oz * sz + oy * sy - sz - sy - sx;
+                    for ox in 0..3 {
+                        f(base + ox, IDENTITY_IMAGE);
+                    }
+                }
+            }
+            return;
+        }
         for oz in -1i32..=1 {
             for oy in -1i32..=1 {
                 'offset: for ox in -1i32..=1 {
@@ -180,6 +194,8 @@ pub struct NeighborList {
     pub entries: Vec<Entry>,
     /// Tangential spring of each entry [m] (empty when friction is off).
     pub xi: Vec<Vec3>,
+    /// End of the entries with j > i of particle i (they come first in its list).
+    pub upper_end: Vec<u32>,
     /// Positions at the last build [m].
     pub reference: Vec<Vec3>,
     /// Number of builds so far.
@@ -200,6 +216,18 @@ impl NeighborList {
         &self.entries[self.start[i] as usize..self.start[i + 1] as usize]
     }
 
+    /// Entries of particle i with j > i: each pair exactly once over all i. Only for a list
+    /// built with `partition`.
+    #[inline]
+    pub fn upper(&self, i: usize) -> &[Entry] {
+        debug_assert_eq!(
+            self.upper_end.len() + 1,
+            self.start.len(),
+            "list built without partition"
+        );
+        &self.entries[self.start[i] as usize..self.upper_end[i] as usize]
+    }
+
     /// Rebuilds the list from scratch and carries over `touching` and `xi` of existing pairs.
     pub fn build(
         &mut self,
@@ -209,11 +237,12 @@ impl NeighborList {
         shifts: &[Vec3; 27],
         with_springs: bool,
     ) {
-        self.build_with(positions, radii, domain, shifts, with_springs, true)
+        self.build_with(positions, radii, domain, shifts, with_springs, true, false)
     }
 
     /// As [`NeighborList::build`]; `carry_history = false` skips carrying the per-entry contact
-    /// state over (for users of the list that keep their contacts elsewhere).
+    /// state over (for users of the list that keep their contacts elsewhere); `partition` puts
+    /// each particle's entries with j > i first, for [`NeighborList::upper`].
     pub fn build_with(
         &mut self,
         positions: &[Vec3],
@@ -222,6 +251,7 @@ impl NeighborList {
         shifts: &[Vec3; 27],
         with_springs: bool,
         carry_history: bool,
+        partition: bool,
     ) {
         let n = positions.len();
         let r_max = radii.iter().cloned().fold(0.0, f64::max);
@@ -229,9 +259,10 @@ impl NeighborList {
         let skin = self.skin;
         let cuts = par::chunk_cuts(n);
         let ranges: Vec<(usize, usize)> = cuts.windows(2).map(|w| (w[0], w[1])).collect();
-        let per_chunk: Vec<(Vec<u32>, Vec<Entry>)> = par::map(ranges, |(a, b)| {
+        let per_chunk: Vec<(Vec<u32>, Vec<Entry>, Vec<u32>)> = par::map(ranges, |(a, b)| {
             let mut counts = Vec::with_capacity(b - a);
-            let mut entries = Vec::new();
+            let mut uppers = Vec::with_capacity(b - a);
+            let mut entries = Vec::with_capacity(16 * (b - a));
             for i in a..b {
                 let before = entries.len();
                 let xi = positions[i];
@@ -253,17 +284,33 @@ impl NeighborList {
                         }
                     }
                 });
+                // j > i first, each half in discovery order (stable, deterministic).
+                let seg = &mut entries[before..];
+                let upper = if partition {
+                    let mut tmp: Vec<Entry> =
+                        seg.iter().filter(|e| e.j as usize > i).copied().collect();
+                    let upper = tmp.len() as u32;
+                    tmp.extend(seg.iter().filter(|e| (e.j as usize) < i).copied());
+                    seg.copy_from_slice(&tmp);
+                    upper
+                } else {
+                    0
+                };
                 counts.push((entries.len() - before) as u32);
+                uppers.push(upper);
             }
-            (counts, entries)
+            (counts, entries, uppers)
         });
         let mut start = Vec::with_capacity(n + 1);
         start.push(0u32);
-        let total: usize = per_chunk.iter().map(|(_, e)| e.len()).sum();
+        let total: usize = per_chunk.iter().map(|(_, e, _)| e.len()).sum();
         let mut entries = Vec::with_capacity(total);
-        for (counts, e) in per_chunk {
-            for c in counts {
-                start.push(start.last().unwrap() + c);
+        let mut upper_end = Vec::with_capacity(n);
+        for (counts, e, uppers) in per_chunk {
+            for (c, u) in counts.into_iter().zip(uppers) {
+                let s0 = *start.last().unwrap();
+                upper_end.push(s0 + u);
+                start.push(s0 + c);
             }
             entries.extend_from_slice(&e);
         }
@@ -316,6 +363,7 @@ impl NeighborList {
             });
         }
         self.start = start;
+        self.upper_end = upper_end;
         self.entries = entries;
         self.xi = xi;
         self.reference = positions.to_vec();

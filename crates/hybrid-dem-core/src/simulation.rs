@@ -534,12 +534,17 @@ impl Simulation {
             }
         }
         let friction = self.law.friction > 0.0;
-        self.neighbors.build(
+        // The soft scheme keeps its contact history in the list; the hybrid keeps its soft
+        // contacts in its own maps and walks each pair once from the lower index (`upper`).
+        let soft = self.scheme == Scheme::Soft;
+        self.neighbors.build_with(
             &self.particles.positions,
             &self.particles.radii,
             &self.domain,
             &self.shifts,
             friction,
+            soft,
+            !soft,
         );
     }
 

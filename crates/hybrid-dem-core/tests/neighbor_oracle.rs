@@ -35,6 +35,15 @@ proptest! {
         let x: Vec<[f64; 3]> = (0..n).map(|_| [0, 1, 2].map(|k| rand() * lengths[k])).collect();
         let mut list = NeighborList::new(skin);
         list.build(&x, &radii, &domain, &domain.image_shifts(), false);
-        prop_assert_eq!(list.pairs(), brute_force_pairs(&x, &radii, &domain, skin));
+        let oracle = brute_force_pairs(&x, &radii, &domain, skin);
+        prop_assert_eq!(list.pairs(), oracle.clone());
+        // The partitioned list (hybrid): `upper(i)` holds exactly the pairs with j > i.
+        let mut part = NeighborList::new(skin);
+        part.build_with(&x, &radii, &domain, &domain.image_shifts(), false, false, true);
+        let mut upper: Vec<(u32, u32, u8)> = (0..n)
+            .flat_map(|i| part.upper(i).iter().map(move |e| (i as u32, e.j, e.image)))
+            .collect();
+        upper.sort_unstable();
+        prop_assert_eq!(upper, oracle);
     }
 }

@@ -412,6 +412,23 @@ pub struct HybridState {
     local: Vec<u32>,
     /// Per union-find root: component index during classification (`NONE` otherwise).
     slot: Vec<u32>,
+    /// Scratch: the per-particle record of the pair pass.
+    hot: Vec<Hot>,
+}
+
+/// The data of one particle that the pair pass reads, gathered once per step.
+#[derive(Debug, Clone, Copy)]
+struct Hot {
+    x: Vec3,
+    v: Vec3,
+    r: f64,
+    /// Deviation margin of an open window [m] (0 when none).
+    lambda: f64,
+    /// End of an open window [s] (-inf when none).
+    tau_e: f64,
+    /// Partner of an open window (`NONE` when none or a wall).
+    partner: u32,
+    soft: bool,
 }
 
 /// Everything a hybrid step reads besides the mutable state.
@@ -439,6 +456,7 @@ impl HybridState {
             cluster_of: vec![0; n],
             local: vec![NONE; n],
             slot: vec![NONE; n],
+            hot: Vec::with_capacity(n),
         }
     }
 
@@ -511,116 +529,7 @@ impl HybridState {
         let walled = [0, 1, 2].map(|k| ctx.domain.walled(k));
 
         // 1. Contact graph of the step.
-        self.uf.reset(n);
-        let mut forced = vec![false; n];
-        let mut pp_edges: Vec<(u32, u32, f64, u8)> = Vec::new();
-        let mut wall_edges: Vec<(u32, u8, f64)> = Vec::new();
-        for i in 0..n {
-            let wi = self.windows[i];
-            let open_i = wi.open_at(t_n);
-            for e in nl.of(i) {
-                let j = e.j as usize;
-                if j <= i {
-                    continue;
-                }
-                let wj = self.windows[j];
-                let open_j = wj.open_at(t_n);
-                let partners = open_i && open_j && wi.partner == j as u32 && wj.partner == i as u32;
-                if partners {
-                    continue;
-                }
-                let shift = ctx.shifts[e.image as usize];
-                let r = vec3::sub(p.positions[i], vec3::add(p.positions[j], shift));
-                let w = vec3::sub(p.velocities[i], p.velocities[j]);
-                let sigma = p.radii[i] + p.radii[j];
-                let soft = self.status[i] == Status::Soft || self.status[j] == Status::Soft;
-                if soft {
-                    if contact_time(r, w, sigma, 0.0, dt).is_some()
-                        || self.soft_pairs.contains_key(&(i as u32, j as u32))
-                    {
-                        self.uf.union(i as u32, j as u32);
-                        forced[i] = true;
-                        forced[j] = true;
-                    }
-                    continue;
-                }
-                if open_i || open_j {
-                    let inflate = self.lambda(i, t_n) + self.lambda(j, t_n);
-                    let until = (wi.tau_e.max(wj.tau_e) - t_n).min(dt);
-                    if contact_time(r, w, sigma + inflate, 0.0, until).is_some() {
-                        self.uf.union(i as u32, j as u32);
-                        forced[i] = true;
-                        forced[j] = true;
-                        continue;
-                    }
-                }
-                if let Some(t_c) = contact_time(r, w, sigma, 0.0, dt) {
-                    self.uf.union(i as u32, j as u32);
-                    if vec3::norm2(r) < sigma * sigma * (1.0 - TOUCH) {
-                        // An overlap that is not a window's virtual one: resolve it softly.
-                        forced[i] = true;
-                        forced[j] = true;
-                    } else {
-                        pp_edges.push((i as u32, j as u32, t_c, e.image));
-                    }
-                }
-            }
-            // Walls.
-            for axis in 0..3 {
-                if !walled[axis] {
-                    continue;
-                }
-                // Far from both walls of this axis for the whole step: nothing to test.
-                let (x, r) = (p.positions[i][axis], p.radii[i]);
-                let reach = p.velocities[i][axis].abs() * dt + wi.lambda.max(0.0);
-                if self.status[i] == Status::Free && x - r > reach && lengths[axis] - x - r > reach
-                {
-                    continue;
-                }
-                for upper in [false, true] {
-                    let widx = (2 * axis + upper as usize) as u8;
-                    let x = p.positions[i][axis];
-                    let gap = if upper {
-                        lengths[axis] - x - p.radii[i]
-                    } else {
-                        x - p.radii[i]
-                    };
-                    let vn = if upper {
-                        p.velocities[i][axis]
-                    } else {
-                        -p.velocities[i][axis]
-                    };
-                    if self.status[i] == Status::Soft {
-                        if gap < 0.0
-                            || (vn > 0.0 && gap < vn * dt)
-                            || self.soft_walls.contains_key(&(i as u32, widx))
-                        {
-                            forced[i] = true;
-                            wall_edges.push((i as u32, widx, 0.0));
-                        }
-                        continue;
-                    }
-                    if open_i && wi.wall == widx {
-                        continue; // leaving that wall virtually
-                    }
-                    if open_i {
-                        let until = (wi.tau_e - t_n).min(dt);
-                        let g = gap - wi.lambda;
-                        if g <= 0.0 || (vn > 0.0 && g < vn * until) {
-                            forced[i] = true;
-                            wall_edges.push((i as u32, widx, 0.0));
-                            continue;
-                        }
-                    }
-                    if gap < 0.0 {
-                        forced[i] = true;
-                        wall_edges.push((i as u32, widx, 0.0));
-                    } else if vn > 0.0 && gap < vn * dt {
-                        wall_edges.push((i as u32, widx, gap / vn));
-                    }
-                }
-            }
-        }
+        let (forced, pp_edges, wall_edges) = self.contact_graph(p, nl, ctx);
 
         // 2. Components of the particles that have any edge; window partners of particles in
         // clusters join them (5.2-5). Only involved particles are visited.
@@ -920,6 +829,150 @@ impl HybridState {
                 self.close_window(i, events);
             }
         }
+    }
+
+    /// The edges of the step's contact graph (spec 5.2-1, 5.2-2, 5.2-4) and the union-find over
+    /// them: particles that must be in a cluster, predicted pair contacts (a, b, t_c, image) and
+    /// wall contacts (a, wall, t_c).
+    #[inline(never)]
+    #[allow(clippy::type_complexity)]
+    fn contact_graph(
+        &mut self,
+        p: &Particles,
+        nl: &NeighborList,
+        ctx: &StepContext,
+    ) -> (Vec<bool>, Vec<(u32, u32, f64, u8)>, Vec<(u32, u8, f64)>) {
+        let n = p.len();
+        let dt = ctx.dt;
+        let t_n = ctx.t_n;
+        let lengths = ctx.domain.lengths.unwrap_or([0.0; 3]);
+        let walled = [0, 1, 2].map(|k| ctx.domain.walled(k));
+        self.uf.reset(n);
+        let mut forced = vec![false; n];
+        let mut pp_edges: Vec<(u32, u32, f64, u8)> = Vec::new();
+        let mut wall_edges: Vec<(u32, u8, f64)> = Vec::new();
+        // What the pair pass reads of each particle, in one contiguous record.
+        self.hot.clear();
+        self.hot.extend((0..n).map(|i| {
+            let w = &self.windows[i];
+            let open = w.open_at(t_n);
+            Hot {
+                x: p.positions[i],
+                v: p.velocities[i],
+                r: p.radii[i],
+                lambda: if open { w.lambda } else { 0.0 },
+                tau_e: if open { w.tau_e } else { f64::NEG_INFINITY },
+                partner: if open { w.partner } else { NONE },
+                soft: self.status[i] == Status::Soft,
+            }
+        }));
+        let hot = std::mem::take(&mut self.hot);
+        for i in 0..n {
+            let wi = self.windows[i];
+            let open_i = wi.open_at(t_n);
+            let hi = hot[i];
+            // Entries with j > i come first in each particle's list (`NeighborList::upper`).
+            for e in nl.upper(i) {
+                let j = e.j as usize;
+                let hj = hot[j];
+                let open_j = hj.tau_e > t_n;
+                if open_i && open_j && hi.partner == j as u32 && hj.partner == i as u32 {
+                    continue;
+                }
+                let shift = ctx.shifts[e.image as usize];
+                let r = vec3::sub(hi.x, vec3::add(hj.x, shift));
+                let w = vec3::sub(hi.v, hj.v);
+                let sigma = hi.r + hj.r;
+                if hi.soft || hj.soft {
+                    if contact_time(r, w, sigma, 0.0, dt).is_some()
+                        || self.soft_pairs.contains_key(&(i as u32, j as u32))
+                    {
+                        self.uf.union(i as u32, j as u32);
+                        forced[i] = true;
+                        forced[j] = true;
+                    }
+                    continue;
+                }
+                if open_i || open_j {
+                    let inflate = hi.lambda + hj.lambda;
+                    let until = (hi.tau_e.max(hj.tau_e) - t_n).min(dt);
+                    if contact_time(r, w, sigma + inflate, 0.0, until).is_some() {
+                        self.uf.union(i as u32, j as u32);
+                        forced[i] = true;
+                        forced[j] = true;
+                        continue;
+                    }
+                }
+                if let Some(t_c) = contact_time(r, w, sigma, 0.0, dt) {
+                    self.uf.union(i as u32, j as u32);
+                    if vec3::norm2(r) < sigma * sigma * (1.0 - TOUCH) {
+                        // An overlap that is not a window's virtual one: resolve it softly.
+                        forced[i] = true;
+                        forced[j] = true;
+                    } else {
+                        pp_edges.push((i as u32, j as u32, t_c, e.image));
+                    }
+                }
+            }
+            // Walls.
+            for axis in 0..3 {
+                if !walled[axis] {
+                    continue;
+                }
+                // Far from both walls of this axis for the whole step: nothing to test.
+                let (x, r) = (p.positions[i][axis], p.radii[i]);
+                let reach = p.velocities[i][axis].abs() * dt + wi.lambda.max(0.0);
+                if self.status[i] == Status::Free && x - r > reach && lengths[axis] - x - r > reach
+                {
+                    continue;
+                }
+                for upper in [false, true] {
+                    let widx = (2 * axis + upper as usize) as u8;
+                    let x = p.positions[i][axis];
+                    let gap = if upper {
+                        lengths[axis] - x - p.radii[i]
+                    } else {
+                        x - p.radii[i]
+                    };
+                    let vn = if upper {
+                        p.velocities[i][axis]
+                    } else {
+                        -p.velocities[i][axis]
+                    };
+                    if self.status[i] == Status::Soft {
+                        if gap < 0.0
+                            || (vn > 0.0 && gap < vn * dt)
+                            || self.soft_walls.contains_key(&(i as u32, widx))
+                        {
+                            forced[i] = true;
+                            wall_edges.push((i as u32, widx, 0.0));
+                        }
+                        continue;
+                    }
+                    if open_i && wi.wall == widx {
+                        continue; // leaving that wall virtually
+                    }
+                    if open_i {
+                        let until = (wi.tau_e - t_n).min(dt);
+                        let g = gap - wi.lambda;
+                        if g <= 0.0 || (vn > 0.0 && g < vn * until) {
+                            forced[i] = true;
+                            wall_edges.push((i as u32, widx, 0.0));
+                            continue;
+                        }
+                    }
+                    if gap < 0.0 {
+                        forced[i] = true;
+                        wall_edges.push((i as u32, widx, 0.0));
+                    } else if vn > 0.0 && gap < vn * dt {
+                        wall_edges.push((i as u32, widx, gap / vn));
+                    }
+                }
+            }
+        }
+
+        self.hot = hot;
+        (forced, pp_edges, wall_edges)
     }
 
     /// Closes particle i's window record; the pair's end event is reported by the lower index
