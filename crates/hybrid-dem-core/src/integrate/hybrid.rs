@@ -480,11 +480,6 @@ impl HybridState {
         }
     }
 
-    /// Number of open soft contacts (pp, pw).
-    pub fn soft_contacts(&self) -> (usize, usize) {
-        (self.soft_pairs.len(), self.soft_walls.len())
-    }
-
     /// Elastic energy of the persistent soft contacts at the current positions [J].
     pub fn elastic_energy(&self, p: &Particles, law: &ContactLaw, domain: &Domain) -> f64 {
         let l = domain.lengths.unwrap_or([0.0; 3]);
