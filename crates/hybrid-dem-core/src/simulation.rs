@@ -81,6 +81,9 @@ pub struct Simulation {
     hybrid: Option<HybridState>,
     /// Contact events of the last hybrid step, with their times.
     events: Vec<(f64, ContactChange)>,
+    /// Hybrid: (largest speed [m/s], largest displacement since the list build [m]) after the
+    /// last step; `None` before the first.
+    scan: Option<(f64, f64)>,
     threads: std::sync::Arc<par::Threads>,
     samples: Vec<Sample>,
 }
@@ -158,6 +161,7 @@ impl Simulation {
             tracker: CollisionTracker::new(n),
             hybrid: (params.scheme == Scheme::Hybrid).then(|| HybridState::new(n, params.n_sub)),
             events: Vec::new(),
+            scan: None,
             threads: std::sync::Arc::new(par::Threads::new(params.threads)?),
             neighbors: NeighborList::new(skin),
             samples: Vec::new(),
@@ -335,26 +339,18 @@ impl Simulation {
         // The Verlet list must hold every pair that can touch within this step on the stored
         // lines, the virtual paths and the window margins: gap < 2 v_max dt + 2 lambda_max, with
         // lambda <= 0.2 (2 v_max) sqrt(2) dt (E28); 4 v_max dt covers it. A pair outside the list
-        // had a gap >= skin at the build and has closed it by at most 2 D since.
-        let p = &self.particles;
-        let v_max = p
-            .velocities
-            .iter()
-            .map(|v| vec3::norm2(*v))
-            .fold(0.0, f64::max)
-            .sqrt();
+        // had a gap >= skin at the build and has closed it by at most 2 D since. v_max and D come
+        // from the scan at the end of the previous step (`scan_state`).
+        let (v_max, d) = match self.scan {
+            Some(s) => s,
+            None => self.scan_state()?,
+        };
         let need = 4.0 * v_max * dt;
         if need > 0.5 * self.neighbors.skin {
             self.neighbors.skin = 2.0 * need;
             self.rebuild_neighbors();
-        } else {
-            let d = self
-                .neighbors
-                .max_displacement2(&self.particles.positions)
-                .sqrt();
-            if 2.0 * d + need > self.neighbors.skin {
-                self.rebuild_neighbors();
-            }
+        } else if 2.0 * d + need > self.neighbors.skin {
+            self.rebuild_neighbors();
         }
         let ctx = StepContext {
             law: &self.law,
@@ -377,17 +373,30 @@ impl Simulation {
         self.tracker.apply_ordered(events.iter().map(|e| e.1));
         self.events = events;
         self.step += 1;
-        self.check_health()
+        self.scan = Some(self.scan_state()?);
+        Ok(())
     }
 
-    /// Fails on a non-finite position or a particle beyond a wall by more than its radius.
-    fn check_health(&self) -> Result<()> {
+    /// One pass over the particles after a hybrid step: the largest speed [m/s] and the largest
+    /// displacement since the last list build [m] for the next step's list check, and the health
+    /// check (non-finite values, a particle beyond a wall by more than its radius).
+    fn scan_state(&self) -> Result<(f64, f64)> {
         let (lo, hi) = self.wall_planes();
         let p = &self.particles;
+        let refs = &self.neighbors.reference;
+        let (mut v2_max, mut d2_max) = (0.0f64, 0.0f64);
         for i in 0..p.len() {
-            let (x, r) = (p.positions[i], p.radii[i]);
-            let ok = (0..3).all(|k| x[k] > lo[k] - r && x[k] < hi[k] + r)
-                && vec3::is_finite(p.velocities[i]);
+            let (x, r, v) = (p.positions[i], p.radii[i], p.velocities[i]);
+            v2_max = v2_max.max(vec3::norm2(v));
+            d2_max = d2_max.max(vec3::norm2(vec3::sub(x, refs[i])));
+            // NaN fails every comparison; open axes have infinite bounds.
+            let ok = (x[0] > lo[0] - r)
+                & (x[0] < hi[0] + r)
+                & (x[1] > lo[1] - r)
+                & (x[1] < hi[1] + r)
+                & (x[2] > lo[2] - r)
+                & (x[2] < hi[2] + r)
+                & vec3::is_finite(v);
             if !ok {
                 let what = if vec3::is_finite(x) && vec3::is_finite(p.velocities[i]) {
                     "left the box through a wall"
@@ -403,7 +412,7 @@ impl Simulation {
                 });
             }
         }
-        Ok(())
+        Ok((v2_max.sqrt(), d2_max.sqrt()))
     }
 
     /// Applies a pending second half kick, so that velocities are those at the current time.
