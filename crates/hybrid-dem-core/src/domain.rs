@@ -24,6 +24,26 @@ impl Wall {
             upper: index % 2 == 1,
         }
     }
+    /// Surface gap [m] between a sphere at `x` [m] of radius `r` [m] and this wall of a box with
+    /// edges `lengths` [m]; negative when they overlap.
+    #[inline]
+    pub fn gap(self, x: Vec3, r: f64, lengths: Vec3) -> f64 {
+        let a = self.axis as usize;
+        if self.upper {
+            lengths[a] - x[a] - r
+        } else {
+            x[a] - r
+        }
+    }
+
+    /// Unit contact normal from a particle towards this wall (minus the inward normal).
+    #[inline]
+    pub fn normal(self) -> Vec3 {
+        let mut n = [0.0; 3];
+        n[self.axis as usize] = if self.upper { 1.0 } else { -1.0 };
+        n
+    }
+
     pub fn name(self) -> &'static str {
         [
             "x_lower", "x_upper", "y_lower", "y_upper", "z_lower", "z_upper",

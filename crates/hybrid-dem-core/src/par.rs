@@ -60,24 +60,6 @@ where
     items.into_iter().map(f).collect()
 }
 
-/// Applies `f(global_index, item)` to every element of `data`, chunked.
-pub fn for_each_indexed<T, F>(data: &mut [T], f: F)
-where
-    T: Send,
-    F: Fn(usize, &mut T) + Sync + Send,
-{
-    #[cfg(feature = "parallel")]
-    data.par_chunks_mut(CHUNK).enumerate().for_each(|(c, s)| {
-        for (k, x) in s.iter_mut().enumerate() {
-            f(c * CHUNK + k, x)
-        }
-    });
-    #[cfg(not(feature = "parallel"))]
-    for (i, x) in data.iter_mut().enumerate() {
-        f(i, x)
-    }
-}
-
 /// Runs `f` inside `pool` if one is given (fixed thread count), else on the global pool.
 pub struct Threads {
     #[cfg(feature = "parallel")]

@@ -4,7 +4,7 @@
 use crate::collisions::{CollisionStatistics, CollisionTracker, ContactChange};
 use crate::contact::{effective_mass, ContactLaw};
 use crate::diagnostics::Sample;
-use crate::domain::Domain;
+use crate::domain::{Domain, Wall};
 use crate::error::{check, Error, Result};
 use crate::integrate::hybrid::{self, HybridState, StepContext};
 use crate::integrate::soft::{self, ForceInputs, ForceOutputs, Load};
@@ -708,11 +708,8 @@ impl Simulation {
                     for bit in 0..6u8 {
                         if t & (1 << bit) != 0 {
                             let axis = (bit / 2) as usize;
-                            let gap = if bit % 2 == 1 {
-                                lengths[axis] - p.positions[i][axis] - p.radii[i]
-                            } else {
-                                p.positions[i][axis] - p.radii[i]
-                            };
+                            let gap =
+                                Wall::from_index(bit).gap(p.positions[i], p.radii[i], lengths);
                             s[2] += 0.5 * k_n * gap * gap;
                             if !self.wall_xi.is_empty() {
                                 s[2] += 0.5 * k_t * vec3::norm2(self.wall_xi[i][axis]);

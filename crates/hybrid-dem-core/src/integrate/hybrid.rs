@@ -43,7 +43,7 @@
 
 use crate::collisions::{Body, ContactChange};
 use crate::contact::{effective_mass, soft_contact, ContactLaw};
-use crate::domain::Domain;
+use crate::domain::{Domain, Wall};
 use crate::neighbor::NeighborList;
 use crate::state::Particles;
 use crate::vec3::{self, Vec3};
@@ -225,26 +225,20 @@ fn path_contact(a: &Path, b: &Path, d: Vec3, sigma: f64, t0: f64, t1: f64) -> Op
     None
 }
 
-/// First time in `[t0, t1)` at which a particle on path `p` with radius `r` reaches the wall
-/// plane (gap `< -0 + inflate`), E16 on each linear piece.
+/// First time in `[t0, t1)` at which the gap between a particle on path `p` with radius `r` [m]
+/// and `wall` falls to `inflate` [m] (E16 on each linear piece).
 fn path_wall_contact(
     p: &Path,
     r: f64,
-    axis: usize,
-    upper: bool,
-    l: f64,
+    wall: Wall,
+    lengths: Vec3,
     inflate: f64,
     t0: f64,
     t1: f64,
 ) -> Option<f64> {
-    let gap_at = |t: f64| {
-        let x = p.at(t)[axis];
-        if upper {
-            l - x - r
-        } else {
-            x - r
-        }
-    };
+    let axis = wall.axis as usize;
+    let upper = wall.upper;
+    let gap_at = |t: f64| wall.gap(p.at(t), r, lengths);
     let mut cuts = [t0, p.t_break.clamp(t0, t1), t1];
     cuts.sort_by(|x, y| x.partial_cmp(y).expect("finite"));
     for w in cuts.windows(2) {
@@ -494,12 +488,7 @@ impl HybridState {
         }
         for &(a, w) in self.soft_walls.keys() {
             let a = a as usize;
-            let axis = (w / 2) as usize;
-            let gap = if w % 2 == 1 {
-                l[axis] - p.positions[a][axis] - p.radii[a]
-            } else {
-                p.positions[a][axis] - p.radii[a]
-            };
+            let gap = Wall::from_index(w).gap(p.positions[a], p.radii[a], l);
             if gap < 0.0 {
                 e += 0.5 * law.stiffness * gap * gap;
             }
@@ -656,22 +645,15 @@ impl HybridState {
                 }
                 for axis in (0..3).filter(|&k| walled[k]) {
                     for upper in [false, true] {
-                        let widx = (2 * axis + upper as usize) as u8;
-                        if bin.b == NONE && bin.wall == widx {
+                        let wall = Wall {
+                            axis: axis as u8,
+                            upper,
+                        };
+                        if bin.b == NONE && bin.wall == wall.index() {
                             continue;
                         }
-                        let r = p.radii[wi];
-                        if path_wall_contact(
-                            &path_w,
-                            r,
-                            axis,
-                            upper,
-                            lengths[axis],
-                            lam,
-                            bin.t_c,
-                            dt,
-                        )
-                        .is_some()
+                        if path_wall_contact(&path_w, p.radii[wi], wall, lengths, lam, bin.t_c, dt)
+                            .is_some()
                         {
                             hit = true;
                         }
@@ -922,13 +904,12 @@ impl HybridState {
                     continue;
                 }
                 for upper in [false, true] {
-                    let widx = (2 * axis + upper as usize) as u8;
-                    let x = p.positions[i][axis];
-                    let gap = if upper {
-                        lengths[axis] - x - p.radii[i]
-                    } else {
-                        x - p.radii[i]
+                    let wall = Wall {
+                        axis: axis as u8,
+                        upper,
                     };
+                    let widx = wall.index();
+                    let gap = wall.gap(p.positions[i], p.radii[i], lengths);
                     let vn = if upper {
                         p.velocities[i][axis]
                     } else {
@@ -1087,9 +1068,7 @@ impl HybridState {
     /// Outcome of a particle-wall binary (E16, E18 with m_b -> infinity).
     fn binary_pw(&self, p: &Particles, law: &ContactLaw, a: u32, wall: u8, t_c: f64) -> Binary {
         let ia = a as usize;
-        let axis = (wall / 2) as usize;
-        let mut n = vec3::ZERO;
-        n[axis] = if wall % 2 == 1 { 1.0 } else { -1.0 };
+        let n = Wall::from_index(wall).normal();
         let m = p.masses[ia];
         let g_n = vec3::dot(p.velocities[ia], n);
         let e = law.restitution;
@@ -1352,18 +1331,17 @@ impl HybridState {
             for k in 0..m {
                 for axis in (0..3).filter(|&a| walled[a]) {
                     for upper in [false, true] {
-                        let widx = (2 * axis + upper as usize) as u8;
-                        let bit = 1u8 << widx;
-                        let gap = if upper {
-                            lengths[axis] - x[k][axis] - radii[k]
-                        } else {
-                            x[k][axis] - radii[k]
+                        let wall = Wall {
+                            axis: axis as u8,
+                            upper,
                         };
+                        let widx = wall.index();
+                        let bit = 1u8 << widx;
+                        let gap = wall.gap(x[k], radii[k], lengths);
                         let touching = gap < 0.0;
                         if touching {
-                            let mut n = vec3::ZERO;
-                            n[axis] = if upper { 1.0 } else { -1.0 };
                             let mut xi = vec3::ZERO;
+                            let n = wall.normal();
                             let cf = soft_contact(law, n, -gap, v[k], masses[k], &mut xi, hstep);
                             f[k] = vec3::add(f[k], cf.force);
                             dissipated += cf.dissipated_normal;

@@ -19,6 +19,7 @@
 
 use crate::collisions::{Body, ContactChange};
 use crate::contact::{effective_mass, soft_contact, ContactLaw};
+use crate::domain::Wall;
 use crate::neighbor::Entry;
 use crate::vec3::{self, Vec3};
 
@@ -145,18 +146,20 @@ pub fn particle_forces(i: usize, inp: &ForceInputs, mut out: ForceOutputs) {
         if !(near || *out.wall_touching != 0) || !inp.walled[axis] {
             continue;
         }
-        let gaps = [xi_pos[axis] - r_i, inp.lengths[axis] - xi_pos[axis] - r_i];
         for upper in [false, true] {
-            let gap = gaps[upper as usize];
-            let bit = 1u8 << (2 * axis + upper as usize);
+            let plane = Wall {
+                axis: axis as u8,
+                upper,
+            };
+            let gap = plane.gap(xi_pos, r_i, inp.lengths);
+            let bit = 1u8 << plane.index();
             let was = *out.wall_touching & bit != 0;
             if gap >= 0.0 && !was {
                 continue;
             }
-            let wall = Body::Wall((2 * axis + upper as usize) as u8);
+            let wall = Body::Wall(plane.index());
             if gap < 0.0 {
-                let mut n = vec3::ZERO;
-                n[axis] = if upper { 1.0 } else { -1.0 };
+                let n = plane.normal();
                 let g = vec3::add(v_i, vec3::cross(vec3::scale(w_i, r_i), n));
                 let mut scratch = vec3::ZERO;
                 let spring = match out.wall_xi.as_deref_mut() {
