@@ -96,6 +96,18 @@ def _parser() -> argparse.ArgumentParser:
     bench.add_argument("--end-time", type=float, default=0.1, help="simulated time [s]")
     bench.add_argument("--solids-fraction", type=float, default=0.4)
     bench.add_argument("--json", type=Path, help="also write the table as JSON here")
+
+    paper = sub.add_parser(
+        "paper",
+        help="regenerate the paper's figures and the studies beyond it (REPORT.md)",
+        description="Runs the paper's studies (Figures 2 and 3, the scheme table) and two beyond "
+        "it (accuracy at equal cost, Haff's law) from the same initial states, and writes "
+        "DIR/REPORT.md with PNG figures, CSV files and results.json. Full mode takes about "
+        "15 minutes on 2 cores; --quick shrinks every study to finish in under two minutes.",
+    )
+    paper.add_argument("--quick", action="store_true", help="small sizes and short times (CI)")
+    paper.add_argument("--out", type=Path, default=Path("hybrid-dem-paper"), help="report folder")
+    paper.add_argument("--threads", type=int, help="worker threads (default: all cores)")
     return p
 
 
@@ -330,6 +342,14 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_paper(args: argparse.Namespace) -> int:
+    from hybrid_dem.paper import run_paper
+
+    results = run_paper(args.out, quick=args.quick, threads=args.threads)
+    print(f"hybrid-dem paper: report in {args.out / 'REPORT.md'} ({results['wall_time']:.1f} s)")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
@@ -337,6 +357,8 @@ def main(argv: list[str] | None = None) -> int:
             return cmd_run(args)
         if args.command == "validate":
             return cmd_validate(args)
+        if args.command == "paper":
+            return cmd_paper(args)
         return cmd_bench(args)
     except ConfigError as e:
         print(f"hybrid-dem: error: {e}", file=sys.stderr)
