@@ -14,11 +14,12 @@ from __future__ import annotations
 
 from hybrid_dem._core import __version__
 from hybrid_dem.case import BoundingBox, load_case, validate_case
-from hybrid_dem.errors import ConfigError, HybridDemError, NumericalError
+from hybrid_dem.errors import CheckpointError, ConfigError, HybridDemError, NumericalError
 from hybrid_dem.simulation import Simulation, Trace
 
 __all__ = [
     "BoundingBox",
+    "CheckpointError",
     "ConfigError",
     "HybridDemError",
     "NumericalError",

@@ -41,6 +41,10 @@ OVERRIDES = {
 }
 
 
+#: File name of the checkpoint in the output folder.
+CHECKPOINT = "checkpoint.hdem"
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="hybrid-dem",
@@ -79,6 +83,17 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--out", type=Path, default=Path("hybrid-dem-out"), help="output folder")
     run.add_argument("--vtk-every", type=float, help="write VTU/PVD particle files every T [s]")
     run.add_argument("--quiet", action="store_true", help="no progress bar and no table")
+    run.add_argument(
+        "--checkpoint-every",
+        type=float,
+        help=f"write OUT/{CHECKPOINT} every T simulated seconds [s] (always on Ctrl-C)",
+    )
+    run.add_argument(
+        "--restart",
+        type=Path,
+        metavar="FILE",
+        help="continue the run of a checkpoint (bit-identical to an uninterrupted run)",
+    )
 
     val = sub.add_parser("validate", help="check a case file without running it")
     val.add_argument("case", type=Path)
@@ -123,7 +138,7 @@ def _case_from_args(args: argparse.Namespace) -> dict[str, Any]:
 def _summary(
     sim: hd.Simulation,
     case: dict[str, Any],
-    box: hd.BoundingBox,
+    layout: dict[str, Any],
     setup_time: float,
     status: str,
 ) -> dict[str, Any]:
@@ -146,7 +161,7 @@ def _summary(
         "density": bb["density"],
         "max_velocity": bb["max_velocity"],
         "seed": bb["seed"],
-        "box": list(box.box),
+        "box": layout["box"],
         "dt_factor": sim.dt_factor,
         "n_sub": sim.n_sub,
         "dt": sim.dt,
@@ -185,7 +200,7 @@ def _summary(
         "collision_order_histogram": {
             str(k): v for k, v in enumerate(stats["order_histogram"]) if k >= 2
         },
-        "packing": box.packing,
+        "packing": layout["packing"],
         "machine": {"python": platform.python_version(), "platform": platform.platform()},
     }
 
@@ -226,10 +241,14 @@ def _table(summary: dict[str, Any]) -> str:
     return "\n".join(f"  {k:<{w}}  {v}" for k, v in rows)
 
 
-def cmd_run(args: argparse.Namespace) -> int:
+#: Options that ``--restart`` honours; every other option is refused (the checkpoint fixes it).
+RESTART_OPTIONS = {"end_time", "sample_every", "threads", "vtk_every", "checkpoint_every"}
+
+
+def _start(args: argparse.Namespace) -> tuple[hd.Simulation, dict[str, Any], dict[str, Any]]:
+    """A new simulation from the case and the options: (sim, case, layout)."""
     case = _case_from_args(args)
     run = case["run"]
-    t0 = time.perf_counter()
     box = hd.BoundingBox(**case["bounding_box"])
     sim = hd.Simulation.from_case(
         box,
@@ -240,17 +259,70 @@ def cmd_run(args: argparse.Namespace) -> int:
         skin=run["skin"],
         n_sub=run["n_sub"],
     )
+    return sim, case, {"box": list(box.box), "packing": box.packing}
+
+
+def _restart(args: argparse.Namespace) -> tuple[hd.Simulation, dict[str, Any], dict[str, Any]]:
+    """A simulation read back from ``--restart FILE`` with its case: (sim, case, layout)."""
+    fixed = [
+        f"--{opt.replace('_', '-')}"
+        for opt in [*OVERRIDES, "case"]
+        if opt not in RESTART_OPTIONS and getattr(args, opt, None) is not None
+    ]
+    if fixed:
+        raise ConfigError(
+            f"invalid {fixed[0]} with --restart: the checkpoint fixes the case; only "
+            "--end-time, --sample-every, --threads, --vtk-every, --checkpoint-every, --out and "
+            "--quiet may be given"
+        )
+    sim = hd.Simulation.load(args.restart, threads=args.threads)
+    meta = sim.metadata
+    if "case" not in meta:
+        raise ConfigError(
+            f"invalid --restart = {args.restart}: a checkpoint written by `hybrid-dem run` is "
+            "needed (this one has no case); load it with hybrid_dem.Simulation.load instead"
+        )
+    case = meta["case"]
+    for opt in ("end_time", "sample_every", "vtk_every"):
+        value = getattr(args, opt, None)
+        if value is not None:
+            case["run"][opt] = value
+    case = hd.validate_case(case, "command line")
+    return sim, case, meta["layout"]
+
+
+def _stops(now: float, end: float, every: float | None) -> list[float]:
+    """Multiples of ``every`` [s] after ``now`` and up to ``end``."""
+    if not every:
+        return []
+    k0 = int(np.floor(now / every + 1e-9)) + 1
+    k1 = int(np.floor(end / every + 1e-9))
+    return [k * every for k in range(k0, k1 + 1)]
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    t0 = time.perf_counter()
+    sim, case, layout = _restart(args) if args.restart else _start(args)
     setup_time = time.perf_counter() - t0
+    run = case["run"]
     end = float(run["end_time"])
+    if args.checkpoint_every is not None and not args.checkpoint_every > 0:
+        raise ConfigError(f"invalid --checkpoint-every = {args.checkpoint_every}: must be > 0 [s]")
+    if end < sim.time:
+        raise ConfigError(
+            f"invalid --end-time = {end}: the checkpoint is already at t = {sim.time:.6g} s"
+        )
     sample_every = run["sample_every"] or end / 200
-    vtk = output.VtkSeries(args.out / "vtk") if run["vtk_every"] else None
-    frame_times = (
-        list(np.arange(1, int(np.floor(end / run["vtk_every"] + 1e-9)) + 1) * run["vtk_every"])
-        if vtk
-        else []
+    ckpt = args.out / CHECKPOINT
+    meta = {"case": case, "layout": layout}
+    vtk = (
+        output.VtkSeries(args.out / "vtk", resume_until=sim.time if args.restart else None)
+        if run["vtk_every"]
+        else None
     )
-    if not frame_times or frame_times[-1] < end:
-        frame_times.append(end)
+    vtk_at = set(_stops(sim.time, end, run["vtk_every"]))
+    ckpt_at = set(_stops(sim.time, end, args.checkpoint_every))
+    stops = sorted(vtk_at | ckpt_at | {end})
     show = not args.quiet and sys.stderr.isatty()
     bar = None
     if show:
@@ -260,23 +332,32 @@ def cmd_run(args: argparse.Namespace) -> int:
     status = "completed"
     code = 0
     try:
-        if vtk:
+        if vtk and not args.restart:
             vtk.write(sim)
-        for t in frame_times:
-            sim.run(min(t, end), sample_every=sample_every, progress=bar or False)
-            if vtk and t <= end:
+        for t in stops:
+            sim.run(t, sample_every=sample_every, progress=bar or False)
+            if vtk and t in vtk_at:
                 vtk.write(sim)
+            if t in ckpt_at:
+                sim.save(ckpt, meta)
     except KeyboardInterrupt:
         status, code = "interrupted", 130
-        print("hybrid-dem: interrupted; writing the results so far", file=sys.stderr)
+        print(
+            f"hybrid-dem: interrupted at t = {sim.time:.6g} s; writing the results so far and "
+            f"a checkpoint ({ckpt}; continue with `hybrid-dem run --restart {ckpt}`)",
+            file=sys.stderr,
+        )
+        sim.save(ckpt, meta)
     except NumericalError as e:
         status, code = f"numerical error: {e}", 3
         print(f"hybrid-dem: error: {e}", file=sys.stderr)
     finally:
         if bar is not None:
             bar.close()
-    summary = _summary(sim, case, box, setup_time, status)
-    _write_results(args.out, sim, summary, f"{sim.scheme}, N = {sim.n}, e = {box.restitution}")
+    summary = _summary(sim, case, layout, setup_time, status)
+    if args.restart:
+        summary["restarted_from"] = str(args.restart)
+    _write_results(args.out, sim, summary, f"{sim.scheme}, N = {sim.n}, e = {sim.restitution}")
     if not args.quiet:
         print(_table(summary))
         print(f"  results in {args.out}/")

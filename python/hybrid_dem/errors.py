@@ -29,3 +29,7 @@ class NumericalError(HybridDemError, ArithmeticError):
     step: int | None = None
     time: float | None = None
     position: list[float] | None = None
+
+
+class CheckpointError(HybridDemError):
+    """A checkpoint file is not one, is truncated or damaged, or has another format version."""

@@ -131,16 +131,28 @@ class VtkSeries:
     (or a Glyph filter with sphere glyphs) to see the spheres.
     """
 
-    def __init__(self, folder: Path, name: str = "particles") -> None:
+    def __init__(
+        self, folder: Path, name: str = "particles", resume_until: float | None = None
+    ) -> None:
+        """``resume_until`` [s]: continue an existing series (a restarted run), keeping its
+        frames up to that time; later ones are dropped and rewritten."""
         self.folder = folder
         self.name = name
         self.frames: list[tuple[float, str]] = []
         folder.mkdir(parents=True, exist_ok=True)
+        pvd = folder / f"{name}.pvd"
+        if resume_until is not None and pvd.is_file():
+            import xml.etree.ElementTree as ET
+
+            for ds in ET.parse(pvd).getroot().iter("DataSet"):
+                t, f = float(ds.get("timestep", "nan")), Path(ds.get("file", "")).name
+                if t <= resume_until * (1 + 1e-12) and (folder / f).is_file():
+                    self.frames.append((t, f))
 
     def write(self, sim: Simulation) -> Path:
         from pyevtk.hl import pointsToVTK
 
-        k = len(self.frames)
+        k = 1 + max((int(f[-10:-4]) for _, f in self.frames), default=-1)
         final = self.folder / f"{self.name}_{k:06d}.vtu"
         x = sim.positions
         v = sim.velocities

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import time as _time
 from dataclasses import dataclass, fields
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -176,6 +177,8 @@ class Simulation:
         self.n_sub = int(n_sub)
         #: Wall-clock seconds spent in :meth:`run` so far [s].
         self.wall_time = 0.0
+        #: Metadata of the checkpoint this simulation was loaded from (else empty).
+        self.metadata: dict[str, Any] = {}
 
     @classmethod
     def from_case(
@@ -207,6 +210,54 @@ class Simulation:
             skin=skin,
             n_sub=n_sub,
         )
+
+    def save(self, path: str | Path, metadata: dict[str, Any] | None = None) -> None:
+        """Writes a checkpoint of the complete state to ``path``.
+
+        A run restarted from it with :meth:`load` continues bit-identically to an uninterrupted
+        one, for both schemes: particles, contact history, open binary-collision windows, soft
+        clusters, neighbour list, statistics, samples and the step counter are all stored. The
+        file is written atomically (temporary file, then rename), so a crash mid-write leaves
+        the previous checkpoint intact. ``metadata`` (JSON-serialisable) is stored with it and
+        comes back as ``Simulation.load(path).metadata``.
+        """
+        meta = {
+            "hybrid_dem": _core.__version__,
+            "simulation": {
+                "stiffness": self.stiffness,
+                "restitution": self.restitution,
+                "friction": self.friction,
+                "gravity": list(self.gravity),
+                "dt_factor": self.dt_factor,
+                "n_sub": self.n_sub,
+                "wall_time": self.wall_time,
+            },
+            "user": metadata or {},
+        }
+        self._sim.save(Path(path), json.dumps(meta, allow_nan=False))
+
+    @classmethod
+    def load(cls, path: str | Path, threads: int | None = None) -> Simulation:
+        """Reads a checkpoint written by :meth:`save`; ``threads`` as in the constructor.
+
+        Raises :class:`hybrid_dem.CheckpointError` for a file that is not a checkpoint, is
+        truncated or damaged, or has another format version (nothing is half-read).
+        """
+        inner, text = _core.Simulation.load(Path(path), to_optional_int("threads", threads))
+        meta = json.loads(text)
+        s = meta["simulation"]
+        sim = cls.__new__(cls)
+        sim._sim = inner
+        sim.stiffness = float(s["stiffness"])
+        sim.restitution = float(s["restitution"])
+        sim.friction = float(s["friction"])
+        sim.gravity = tuple(float(g) for g in s["gravity"])
+        sim.dt_factor = float(s["dt_factor"])
+        sim.n_sub = int(s["n_sub"])
+        sim.wall_time = float(s["wall_time"])
+        #: The ``metadata`` given to :meth:`save`.
+        sim.metadata = meta["user"]
+        return sim
 
     def run(
         self,

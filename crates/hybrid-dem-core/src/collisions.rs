@@ -15,7 +15,9 @@
 use serde::Serialize;
 
 /// The other body of a contact.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize,
+)]
 pub enum Body {
     /// A particle, by storage index.
     Particle(u32),
@@ -24,14 +26,14 @@ pub enum Body {
 }
 
 /// A contact that started or ended at the last force evaluation.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct ContactChange {
     pub particle: u32,
     pub other: Body,
     pub started: bool,
 }
 
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone, Default, serde::Serialize, serde::Deserialize)]
 struct Event {
     open_contacts: u32,
     /// Contacts that joined the event so far.
@@ -64,7 +66,7 @@ impl Event {
 }
 
 /// Online builder of collision events and their statistics.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone, Default, serde::Serialize, serde::Deserialize)]
 pub struct CollisionTracker {
     /// Open contacts of each particle.
     open_of: Vec<u32>,

@@ -31,7 +31,7 @@ use std::f64::consts::PI;
 pub const TANGENTIAL_STIFFNESS_RATIO: f64 = 2.0 / 7.0;
 
 /// Material parameters of the contact law, shared by particle-particle and particle-wall contacts.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ContactLaw {
     /// Normal spring stiffness k_n [N/m].
     pub stiffness: f64,

@@ -12,7 +12,7 @@
 use serde::Serialize;
 
 /// One diagnostics sample.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Default, serde::Deserialize)]
 pub struct Sample {
     /// Step counter.
     pub step: u64,

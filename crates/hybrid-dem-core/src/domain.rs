@@ -6,7 +6,9 @@ use crate::vec3::Vec3;
 
 /// One planar wall of the box: `axis` (0 = x, 1 = y, 2 = z) and side (lower wall at 0 or upper
 /// wall at L). Its inward normal is `+e_axis` for the lower wall and `-e_axis` for the upper one.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize,
+)]
 pub struct Wall {
     pub axis: u8,
     pub upper: bool,
@@ -51,7 +53,7 @@ impl Wall {
     }
 }
 
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Domain {
     /// Box edge lengths [m]; `None` = unbounded space.
     pub lengths: Option<Vec3>,

@@ -29,6 +29,9 @@ pub enum Error {
     /// A file could not be read or written.
     #[error("{path}: {message}")]
     Io { path: String, message: String },
+    /// A checkpoint file is not one, is damaged, truncated or of another format version.
+    #[error("{path}: not a usable checkpoint: {message}")]
+    Checkpoint { path: String, message: String },
 }
 
 impl Error {

@@ -37,6 +37,7 @@
 //! * [`config`] - case files (TOML) and their validation;
 //! * [`simulation`] - owns the parts and advances them.
 
+pub mod checkpoint;
 pub mod collisions;
 pub mod config;
 pub mod contact;

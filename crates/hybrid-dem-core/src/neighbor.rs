@@ -16,7 +16,7 @@ use crate::par;
 use crate::vec3::{self, Vec3};
 
 /// One neighbour of a particle.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 pub struct Entry {
     /// Storage index of the neighbour.
     pub j: u32,
@@ -185,7 +185,7 @@ impl CellGrid {
 }
 
 /// Full Verlet list in CSR form, with per-entry contact history.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone, Default, serde::Serialize, serde::Deserialize)]
 pub struct NeighborList {
     /// Surface-gap margin of the list [m].
     pub skin: f64,

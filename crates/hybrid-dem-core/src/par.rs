@@ -103,6 +103,13 @@ impl Threads {
     }
 }
 
+impl Default for Threads {
+    /// The global pool (all cores).
+    fn default() -> Self {
+        Threads::new(None).expect("the global pool needs no new threads")
+    }
+}
+
 impl std::fmt::Debug for Threads {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(f, "Threads({})", self.count)

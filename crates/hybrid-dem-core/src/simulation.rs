@@ -52,7 +52,7 @@ impl Default for SimulationParams {
     }
 }
 
-#[derive(Debug)]
+#[derive(Debug, serde::Serialize, serde::Deserialize)]
 pub struct Simulation {
     pub particles: Particles,
     pub domain: Domain,
@@ -84,6 +84,8 @@ pub struct Simulation {
     /// Hybrid: (largest speed [m/s], largest displacement since the list build [m]) after the
     /// last step; `None` before the first.
     scan: Option<(f64, f64)>,
+    /// Not part of a checkpoint: results do not depend on it, and a restart picks its own.
+    #[serde(skip)]
     threads: std::sync::Arc<par::Threads>,
     samples: Vec<Sample>,
 }
@@ -202,6 +204,18 @@ impl Simulation {
     /// Simulated time [s].
     pub fn time(&self) -> f64 {
         self.step as f64 * self.dt
+    }
+    /// Uses `threads` workers from now on (`None` = all cores); results do not depend on it.
+    pub fn set_threads(&mut self, threads: Option<usize>) -> Result<()> {
+        if threads == Some(0) {
+            return Err(Error::config(
+                "threads",
+                0,
+                "must be >= 1 (or None for all cores)",
+            ));
+        }
+        self.threads = std::sync::Arc::new(par::Threads::new(threads)?);
+        Ok(())
     }
     /// Number of worker threads in use.
     pub fn threads(&self) -> usize {

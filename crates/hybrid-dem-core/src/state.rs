@@ -8,7 +8,7 @@ use crate::error::{check, Error, Result};
 use crate::vec3::Vec3;
 use std::f64::consts::PI;
 
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Particles {
     /// Stable particle ids (the index in the user's input arrays).
     pub ids: Vec<u64>,

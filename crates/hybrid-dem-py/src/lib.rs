@@ -14,6 +14,7 @@ fn to_py_err(err: core::Error) -> PyErr {
             core::Error::Config { .. } => "ConfigError",
             core::Error::Numerical { .. } => "NumericalError",
             core::Error::Io { .. } => "HybridDemError",
+            core::Error::Checkpoint { .. } => "CheckpointError",
         };
         let build = || -> PyResult<PyErr> {
             let cls = py.import("hybrid_dem.errors")?.getattr(class)?;
@@ -40,7 +41,7 @@ fn to_py_err(err: core::Error) -> PyErr {
                     inst.setattr("particle", particle)?;
                     inst.setattr("position", position.to_vec())?;
                 }
-                core::Error::Io { .. } => {}
+                core::Error::Io { .. } | core::Error::Checkpoint { .. } => {}
             }
             Ok(PyErr::from_value(inst))
         };
@@ -98,6 +99,27 @@ struct Simulation {
 
 #[pymethods]
 impl Simulation {
+    /// Writes a checkpoint atomically; `metadata` is stored verbatim (UTF-8 text).
+    fn save(&self, py: Python<'_>, path: std::path::PathBuf, metadata: &str) -> PyResult<()> {
+        let inner = &self.inner;
+        py.detach(|| core::checkpoint::save(inner, metadata, &path))
+            .map_err(to_py_err)
+    }
+
+    /// Reads a checkpoint: (simulation, metadata).
+    #[staticmethod]
+    #[pyo3(signature = (path, threads=None))]
+    fn load(
+        py: Python<'_>,
+        path: std::path::PathBuf,
+        threads: Option<usize>,
+    ) -> PyResult<(Self, String)> {
+        let (inner, meta) = py
+            .detach(|| core::checkpoint::load(&path, threads))
+            .map_err(to_py_err)?;
+        Ok((Simulation { inner }, meta))
+    }
+
     #[new]
     #[pyo3(signature = (positions, velocities, radius, density, stiffness, restitution, box_lengths,
                         periodic, friction, gravity, scheme, dt_factor, threads, skin, n_sub))]

@@ -59,7 +59,7 @@ const NONE: u32 = u32::MAX;
 const NO_WALL: u8 = u8::MAX;
 
 /// The record of an open binary collision of one particle (spec 4.4).
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Window {
     /// Partner particle (storage index), or `NONE` for a wall.
     pub partner: u32,
@@ -99,14 +99,14 @@ impl Window {
 }
 
 /// Particle status entering a step (spec 5.1).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 enum Status {
     Free,
     Soft,
 }
 
 /// Counters of the hybrid's work (spec V9).
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct HybridCounters {
     /// Binary collisions solved analytically, particle-particle and particle-wall.
     pub binaries_pp: u64,
@@ -126,7 +126,7 @@ pub struct HybridCounters {
 }
 
 /// A persistent soft contact (across steps) and its tangential spring [m].
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 struct SoftContact {
     xi: Vec3,
 }
@@ -321,7 +321,7 @@ fn reconstruct_wall(w: &Window, m: f64, law: &ContactLaw, t: f64) -> (Vec3, Vec3
 }
 
 /// Union-find over particles.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone, Default, serde::Serialize, serde::Deserialize)]
 struct UnionFind {
     parent: Vec<u32>,
 }
@@ -387,7 +387,7 @@ struct Component {
 }
 
 /// State of the hybrid scheme beyond the particle arrays.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct HybridState {
     pub n_sub: usize,
     status: Vec<Status>,
@@ -411,7 +411,7 @@ pub struct HybridState {
 }
 
 /// The data of one particle that the pair pass reads, gathered once per step.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone, Copy, serde::Serialize, serde::Deserialize)]
 struct Hot {
     x: Vec3,
     v: Vec3,

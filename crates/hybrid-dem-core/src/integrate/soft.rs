@@ -24,7 +24,7 @@ use crate::neighbor::Entry;
 use crate::vec3::{self, Vec3};
 
 /// Force and torque on one particle [N], [N m].
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Load {
     pub force: Vec3,
     pub torque: Vec3,

@@ -1,0 +1,131 @@
+//! Checkpoint and restart: a run restarted from a checkpoint continues bit-identically to an
+//! uninterrupted one, for both schemes (contact history, open hybrid windows and soft clusters
+//! included); damaged, truncated and foreign files are refused before anything is decoded.
+
+use std::path::Path;
+
+use hybrid_dem_core::*;
+
+fn sim(scheme: Scheme, friction: f64, threads: usize) -> Simulation {
+    let b = setup::BoundingBox {
+        n: 800,
+        solids_fraction: 0.5,
+        restitution: 0.8,
+        friction,
+        periodic: [false, true, false],
+        equilibration_sweeps: 50,
+        ..Default::default()
+    };
+    let c = b.generate().unwrap();
+    let p = Particles::new(c.positions, c.velocities, c.radii, c.densities).unwrap();
+    let params = SimulationParams {
+        restitution: 0.8,
+        friction,
+        gravity: if scheme == Scheme::Soft {
+            [0.0, 0.0, -9.81]
+        } else {
+            [0.0; 3]
+        },
+        threads: Some(threads),
+        scheme,
+        ..Default::default()
+    };
+    Simulation::new(p, c.domain, &params).unwrap()
+}
+
+/// Everything a user can observe of a state, bit for bit.
+fn fingerprint(s: &mut Simulation) -> (Vec<u64>, String, u64) {
+    let sample = s.sample();
+    let p = &s.particles;
+    let bits = p
+        .positions
+        .iter()
+        .chain(&p.velocities)
+        .chain(&p.angular_velocities)
+        .flatten()
+        .map(|x| x.to_bits())
+        .collect();
+    let stats = serde_json::to_string(&s.collision_statistics()).unwrap();
+    (bits, format!("{sample:?} {stats}"), s.steps())
+}
+
+fn restart_is_bit_identical(scheme: Scheme, friction: f64, first: u64, second: u64) {
+    let mut straight = sim(scheme, friction, 2);
+    straight.run_steps(first + second, 7).unwrap();
+
+    let mut a = sim(scheme, friction, 2);
+    a.run_steps(first, 7).unwrap();
+    let bytes = checkpoint::encode(&a, "{\"note\": 1}").unwrap();
+    drop(a);
+    // Another thread count on restart: results must not depend on it.
+    let (mut b, meta) = checkpoint::decode(&bytes, Path::new("mem"), Some(1)).unwrap();
+    assert_eq!(meta, "{\"note\": 1}");
+    b.run_steps(second, 7).unwrap();
+    let (x, y) = (fingerprint(&mut straight), fingerprint(&mut b));
+    assert!(x.0 == y.0, "{scheme:?}: state differs after restart");
+    assert_eq!(x.1, y.1, "{scheme:?}: diagnostics differ after restart");
+    assert_eq!(x.2, y.2);
+    let samples = |s: &Simulation| format!("{:?}", s.samples());
+    assert_eq!(samples(&straight), samples(&b), "sample history differs");
+}
+
+#[test]
+fn soft_restart_with_friction_and_gravity() {
+    restart_is_bit_identical(Scheme::Soft, 0.3, 333, 400);
+}
+
+#[test]
+fn hybrid_restart_mid_run() {
+    // After 57 steps of a phi = 0.5 box many windows and soft contacts are open.
+    let mut probe = sim(Scheme::Hybrid, 0.0, 1);
+    probe.run_steps(57, 7).unwrap();
+    let c = probe.hybrid_counters().unwrap();
+    assert!(c.clusters > 0 && c.binaries_pp > 0, "{c:?}");
+    restart_is_bit_identical(Scheme::Hybrid, 0.0, 57, 120);
+}
+
+#[test]
+fn damaged_files_are_refused() {
+    let mut a = sim(Scheme::Hybrid, 0.0, 1);
+    a.run_steps(10, 5).unwrap();
+    let good = checkpoint::encode(&a, "meta").unwrap();
+    let p = Path::new("ck.bin");
+    let msg = |b: &[u8]| match checkpoint::decode(b, p, None) {
+        Err(Error::Checkpoint { message, .. }) => message,
+        Err(e) => panic!("wrong error {e}"),
+        Ok(_) => panic!("accepted a bad file"),
+    };
+    assert!(msg(&good[..good.len() - 1]).contains("truncated"));
+    assert!(msg(&good[..20]).contains("truncated") || msg(&good[..20]).contains("header"));
+    assert!(msg(b"not a checkpoint at all, just text").contains("header"));
+    let mut flipped = good.clone();
+    let k = flipped.len() / 2;
+    flipped[k] ^= 0x10;
+    assert!(msg(&flipped).contains("checksum"));
+    let mut other = good.clone();
+    other[8..12].copy_from_slice(&(checkpoint::FORMAT_VERSION + 1).to_le_bytes());
+    assert!(msg(&other).contains("format version"));
+    assert!(checkpoint::decode(&good, p, None).is_ok());
+}
+
+#[test]
+fn save_is_atomic_and_load_reads_it_back() {
+    let dir = std::env::temp_dir().join(format!("hdem-ck-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("run.ckpt");
+    let mut a = sim(Scheme::Soft, 0.0, 1);
+    a.run_steps(20, 5).unwrap();
+    checkpoint::save(&a, "first", &path).unwrap();
+    a.run_steps(20, 5).unwrap();
+    checkpoint::save(&a, "second", &path).unwrap();
+    let (b, meta) = checkpoint::load(&path, None).unwrap();
+    assert_eq!(meta, "second");
+    assert_eq!(b.steps(), 40);
+    // Only the checkpoint itself is left: no temporary files.
+    let names: Vec<_> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
+    assert_eq!(names.len(), 1, "{names:?}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
