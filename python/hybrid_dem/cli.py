@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 import hybrid_dem as hd
-from hybrid_dem import _core, output
+from hybrid_dem import _core, lammps, output
 from hybrid_dem.errors import ConfigError, HybridDemError, NumericalError
 
 #: CLI option -> (case-file section, key).
@@ -89,6 +89,24 @@ def _parser() -> argparse.ArgumentParser:
         help=f"write OUT/{CHECKPOINT} every T simulated seconds [s] (always on Ctrl-C)",
     )
     run.add_argument(
+        "--lammps-data",
+        type=Path,
+        metavar="FILE",
+        help="particles from a LAMMPS data file (atom_style sphere, units si) instead of the "
+        "generated box; material and run settings from the case and options",
+    )
+    run.add_argument(
+        "--dump-every",
+        type=float,
+        metavar="T",
+        help="write LAMMPS dump custom frames to OUT/dump/ every T simulated seconds [s]",
+    )
+    run.add_argument(
+        "--write-data",
+        action="store_true",
+        help="write the final state as a LAMMPS data file OUT/final.data",
+    )
+    run.add_argument(
         "--restart",
         type=Path,
         metavar="FILE",
@@ -153,12 +171,13 @@ def _summary(
         "version": hd.__version__,
         "scheme": sim.scheme,
         "n": sim.n,
-        "solids_fraction": bb["solids_fraction"],
+        "solids_fraction": layout.get("solids_fraction", bb["solids_fraction"]),
         "restitution": bb["restitution"],
         "stiffness": bb["stiffness"],
         "friction": bb["friction"],
-        "diameter": bb["diameter"],
-        "density": bb["density"],
+        "diameter": layout.get("diameter", bb["diameter"]),
+        "density": layout.get("density", bb["density"]),
+        "source": layout.get("source", "bounding_box"),
         "max_velocity": bb["max_velocity"],
         "seed": bb["seed"],
         "box": layout["box"],
@@ -242,13 +261,23 @@ def _table(summary: dict[str, Any]) -> str:
 
 
 #: Options that ``--restart`` honours; every other option is refused (the checkpoint fixes it).
-RESTART_OPTIONS = {"end_time", "sample_every", "threads", "vtk_every", "checkpoint_every"}
+RESTART_OPTIONS = {
+    "end_time",
+    "sample_every",
+    "threads",
+    "vtk_every",
+    "checkpoint_every",
+    "dump_every",
+    "write_data",
+}
 
 
 def _start(args: argparse.Namespace) -> tuple[hd.Simulation, dict[str, Any], dict[str, Any]]:
     """A new simulation from the case and the options: (sim, case, layout)."""
     case = _case_from_args(args)
     run = case["run"]
+    if args.lammps_data is not None:
+        return _from_lammps(args.lammps_data, case)
     box = hd.BoundingBox(**case["bounding_box"])
     sim = hd.Simulation.from_case(
         box,
@@ -262,6 +291,39 @@ def _start(args: argparse.Namespace) -> tuple[hd.Simulation, dict[str, Any], dic
     return sim, case, {"box": list(box.box), "packing": box.packing}
 
 
+def _from_lammps(
+    path: Path, case: dict[str, Any]
+) -> tuple[hd.Simulation, dict[str, Any], dict[str, Any]]:
+    """The particles of a LAMMPS data file with the case's material and run settings."""
+    bb, run = case["bounding_box"], case["run"]
+    sim = hd.Simulation.from_lammps_data(
+        path,
+        stiffness=bb["stiffness"],
+        restitution=bb["restitution"],
+        periodic=tuple(bb["periodic"]),
+        friction=bb["friction"],
+        gravity=tuple(run["gravity"]),
+        scheme=run["scheme"],
+        dt_factor=run["dt_factor"],
+        threads=run["threads"],
+        skin=run["skin"],
+        n_sub=run["n_sub"],
+    )
+    box = sim.box
+    assert box is not None
+    r, m = sim.radii, sim.masses
+    volume = 4.0 / 3.0 * np.pi * r**3
+    layout = {
+        "box": list(box),
+        "packing": {},
+        "source": f"lammps data file {path}",
+        "solids_fraction": float(np.sum(volume) / (box[0] * box[1] * box[2])),
+        "diameter": float(2.0 * np.mean(r)),
+        "density": float(np.sum(m) / np.sum(volume)),
+    }
+    return sim, case, layout
+
+
 def _restart(args: argparse.Namespace) -> tuple[hd.Simulation, dict[str, Any], dict[str, Any]]:
     """A simulation read back from ``--restart FILE`` with its case: (sim, case, layout)."""
     fixed = [
@@ -272,8 +334,8 @@ def _restart(args: argparse.Namespace) -> tuple[hd.Simulation, dict[str, Any], d
     if fixed:
         raise ConfigError(
             f"invalid {fixed[0]} with --restart: the checkpoint fixes the case; only "
-            "--end-time, --sample-every, --threads, --vtk-every, --checkpoint-every, --out and "
-            "--quiet may be given"
+            "--end-time, --sample-every, --threads, --vtk-every, --checkpoint-every, "
+            "--dump-every, --write-data, --out and --quiet may be given"
         )
     sim = hd.Simulation.load(args.restart, threads=args.threads)
     meta = sim.metadata
@@ -301,13 +363,17 @@ def _stops(now: float, end: float, every: float | None) -> list[float]:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    for opt in ("checkpoint_every", "dump_every"):
+        value = getattr(args, opt)
+        if value is not None and not (value > 0 and np.isfinite(value)):
+            raise ConfigError(f"invalid --{opt.replace('_', '-')} = {value}: must be > 0 [s]")
+    if args.restart and args.lammps_data:
+        raise ConfigError("invalid --lammps-data with --restart: the checkpoint has the particles")
     t0 = time.perf_counter()
     sim, case, layout = _restart(args) if args.restart else _start(args)
     setup_time = time.perf_counter() - t0
     run = case["run"]
     end = float(run["end_time"])
-    if args.checkpoint_every is not None and not args.checkpoint_every > 0:
-        raise ConfigError(f"invalid --checkpoint-every = {args.checkpoint_every}: must be > 0 [s]")
     if end < sim.time:
         raise ConfigError(
             f"invalid --end-time = {end}: the checkpoint is already at t = {sim.time:.6g} s"
@@ -322,7 +388,14 @@ def cmd_run(args: argparse.Namespace) -> int:
     )
     vtk_at = set(_stops(sim.time, end, run["vtk_every"]))
     ckpt_at = set(_stops(sim.time, end, args.checkpoint_every))
-    stops = sorted(vtk_at | ckpt_at | {end})
+    dump_at = set(_stops(sim.time, end, args.dump_every))
+    stops = sorted(vtk_at | ckpt_at | dump_at | {end})
+
+    def dump() -> None:
+        lammps.write_dump(
+            args.out / "dump" / f"particles.{sim.steps:010d}.lammpstrj", sim, sim.lammps_origin
+        )
+
     show = not args.quiet and sys.stderr.isatty()
     bar = None
     if show:
@@ -334,10 +407,14 @@ def cmd_run(args: argparse.Namespace) -> int:
     try:
         if vtk and not args.restart:
             vtk.write(sim)
+        if args.dump_every and not args.restart:
+            dump()
         for t in stops:
             sim.run(t, sample_every=sample_every, progress=bar or False)
             if vtk and t in vtk_at:
                 vtk.write(sim)
+            if t in dump_at:
+                dump()
             if t in ckpt_at:
                 sim.save(ckpt, meta)
     except KeyboardInterrupt:
@@ -358,6 +435,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.restart:
         summary["restarted_from"] = str(args.restart)
     _write_results(args.out, sim, summary, f"{sim.scheme}, N = {sim.n}, e = {sim.restitution}")
+    if args.write_data:
+        lammps.write_data(args.out / "final.data", sim, sim.lammps_origin)
     if not args.quiet:
         print(_table(summary))
         print(f"  results in {args.out}/")

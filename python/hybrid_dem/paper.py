@@ -170,6 +170,7 @@ def _energy_columns(sim: hd.Simulation) -> dict[str, np.ndarray]:
         "time [s]": tr.time,
         "kinetic/E0 [-]": tr.kinetic_energy / e0,
         "total/E0 [-]": tr.total_energy / e0,
+        "elastic/E0 [-]": tr.elastic_energy / e0,
         "total+dissipated/E0 [-]": (tr.total_energy + tr.dissipated_energy) / e0,
     }
 
@@ -332,9 +333,8 @@ def study_decay(sz: Sizes, out: Path, threads: int | None) -> dict[str, Any]:
         _write_csv(out / f"fig3_decay_{name}.csv", cols)
         row = _stats_row(sim)
         row["kinetic_energy_final"] = float(cols["kinetic/E0 [-]"][-1])
-        row["kinetic_energy_min_early"] = float(
-            np.min(cols["kinetic/E0 [-]"][cols["time [s]"] <= 0.05 * sz.decay_end + 1e-12])
-        )
+        # Energy parked in the springs: the paper's "sudden initial drop" of the relaxed scheme.
+        row["elastic_energy_max"] = float(np.max(cols["elastic/E0 [-]"]))
         res["schemes"][name] = row
         ax.plot(cols["time [s]"], cols["kinetic/E0 [-]"], label=f"{name}: kinetic")
     classic = res["schemes"]["classic"]["wall_time"]
@@ -748,8 +748,8 @@ def render_report(r: dict[str, Any]) -> str:
     def share(row: dict[str, Any]) -> str:
         return _f(100 * row["binary_share"], ".1f")
 
-    def early(row: dict[str, Any]) -> str:
-        return _f(row["kinetic_energy_min_early"], ".3f")
+    def parked(row: dict[str, Any]) -> str:
+        return _f(row["elastic_energy_max"], ".4f")
 
     add(
         f"\n*Caption.* N = {de['n']}, {de['end_time']} s. The paper reports that the hybrid "
@@ -758,7 +758,7 @@ def render_report(r: dict[str, Any]) -> str:
         "larger overlaps) and then dissipates more slowly, with only about 65 % binary collisions "
         "and about 2.5x speed-up. Here: binary share "
         f"{share(c)} % (classic), {share(hy)} % (hybrid), {share(rx)} % (relaxed); "
-        f"early kinetic-energy minimum {early(c)} / {early(hy)} / {early(rx)} of E0; "
+        f"largest elastic energy in contacts {parked(c)} / {parked(hy)} / {parked(rx)} of E0; "
         "KE at the end "
         f"{_f(c['kinetic_energy_final'], '.4f')} / {_f(hy['kinetic_energy_final'], '.4f')} / "
         f"{_f(rx['kinetic_energy_final'], '.4f')}; speed-up of the relaxed classic "

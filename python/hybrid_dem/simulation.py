@@ -129,6 +129,8 @@ class Simulation:
     n_sub : int
         Hybrid: soft-sphere sub-steps per step in multi-body clusters [-], >= 1 (default 10;
         20-40 when energy accuracy matters).
+    angular_velocities : array (N, 3), optional
+        Initial angular velocities [rad/s] (default: zero).
     """
 
     def __init__(
@@ -149,6 +151,7 @@ class Simulation:
         *,
         skin: float | None = None,
         n_sub: int = 10,
+        angular_velocities: Any = None,
     ) -> None:
         x = to_array("positions", positions)
         n = x.shape[0] if x.ndim >= 1 else 0
@@ -168,6 +171,9 @@ class Simulation:
             to_optional_int("threads", threads),
             None if skin is None else to_float("skin", skin),
             to_int("n_sub", n_sub),
+            None
+            if angular_velocities is None
+            else to_array("angular_velocities", angular_velocities),
         )
         self.stiffness = float(stiffness)
         self.restitution = float(restitution)
@@ -179,6 +185,8 @@ class Simulation:
         self.wall_time = 0.0
         #: Metadata of the checkpoint this simulation was loaded from (else empty).
         self.metadata: dict[str, Any] = {}
+        #: Box origin of the LAMMPS data file this simulation was read from [m].
+        self.lammps_origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     @classmethod
     def from_case(
@@ -211,6 +219,39 @@ class Simulation:
             n_sub=n_sub,
         )
 
+    @classmethod
+    def from_lammps_data(
+        cls,
+        path: str | Path,
+        stiffness: float,
+        restitution: float,
+        periodic: tuple[bool, bool, bool] = (False, False, False),
+        **kwargs: Any,
+    ) -> Simulation:
+        """A simulation of the particles of a LAMMPS data file (``atom_style sphere``, SI
+        units): positions, velocities, angular velocities, diameters and densities, in the
+        file's box (walls on the non-periodic axes). The material (``stiffness`` [N/m],
+        ``restitution`` [-]) and every other keyword are as in the constructor. The file's
+        angular velocities are kept; the file's box origin is in ``sim.lammps_origin`` [m].
+        See :mod:`hybrid_dem.lammps`."""
+        from hybrid_dem.lammps import read_data
+
+        d = read_data(path)
+        sim = cls(
+            d["positions"],
+            d["velocities"],
+            d["radii"],
+            d["densities"],
+            stiffness,
+            restitution,
+            box=d["box"],
+            periodic=periodic,
+            angular_velocities=d["angular_velocities"],
+            **kwargs,
+        )
+        sim.lammps_origin = d["origin"]
+        return sim
+
     def save(self, path: str | Path, metadata: dict[str, Any] | None = None) -> None:
         """Writes a checkpoint of the complete state to ``path``.
 
@@ -232,6 +273,7 @@ class Simulation:
                 "n_sub": self.n_sub,
                 "wall_time": self.wall_time,
             },
+            "lammps_origin": list(self.lammps_origin),
             "user": metadata or {},
         }
         self._sim.save(Path(path), json.dumps(meta, allow_nan=False))
@@ -255,6 +297,7 @@ class Simulation:
         sim.dt_factor = float(s["dt_factor"])
         sim.n_sub = int(s["n_sub"])
         sim.wall_time = float(s["wall_time"])
+        sim.lammps_origin = tuple(meta.get("lammps_origin", (0.0, 0.0, 0.0)))
         #: The ``metadata`` given to :meth:`save`.
         sim.metadata = meta["user"]
         return sim

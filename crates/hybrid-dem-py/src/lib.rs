@@ -122,7 +122,8 @@ impl Simulation {
 
     #[new]
     #[pyo3(signature = (positions, velocities, radius, density, stiffness, restitution, box_lengths,
-                        periodic, friction, gravity, scheme, dt_factor, threads, skin, n_sub))]
+                        periodic, friction, gravity, scheme, dt_factor, threads, skin, n_sub,
+                        angular_velocities=None))]
     fn new(
         py: Python<'_>,
         positions: PyReadonlyArrayDyn<f64>,
@@ -140,6 +141,7 @@ impl Simulation {
         threads: Option<usize>,
         skin: Option<f64>,
         n_sub: i64,
+        angular_velocities: Option<PyReadonlyArrayDyn<f64>>,
     ) -> PyResult<Self> {
         if n_sub < 1 {
             return Err(config_err("n_sub", n_sub, "must be >= 1"));
@@ -149,6 +151,19 @@ impl Simulation {
         let v = vectors("velocities", &velocities, Some(n))?;
         let r = scalars("radius", &radius, n)?;
         let rho = scalars("density", &density, n)?;
+        let w = match &angular_velocities {
+            Some(a) => Some(vectors("angular_velocities", a, Some(n))?),
+            None => None,
+        };
+        if let Some(w) = &w {
+            if let Some(i) = w.iter().position(|c| c.iter().any(|x| !x.is_finite())) {
+                return Err(config_err(
+                    &format!("angular_velocities[{i}]"),
+                    format!("{:?}", w[i]),
+                    "must be finite [rad/s]",
+                ));
+            }
+        }
         let params = core::SimulationParams {
             stiffness,
             restitution,
@@ -167,7 +182,10 @@ impl Simulation {
         .map_err(to_py_err)?;
         let inner = py
             .detach(|| {
-                let p = core::Particles::new(x, v, r, rho)?;
+                let mut p = core::Particles::new(x, v, r, rho)?;
+                if let Some(w) = w {
+                    p.angular_velocities = w;
+                }
                 core::Simulation::new(p, domain, &params)
             })
             .map_err(to_py_err)?;
