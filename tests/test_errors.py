@@ -128,3 +128,16 @@ def test_non_finite_run_raises_numerical_error() -> None:
     err = info.value
     assert err.particle == 0 and err.step is not None and err.step > 0
     assert len(sim.trace) >= 1, "the trace up to the failure stays readable"
+
+
+def test_too_soft_for_the_speeds_is_refused_and_soft_ish_warned() -> None:
+    x = [[0.002, 0.005, 0.005], [0.008, 0.005, 0.005]]
+    v = [[0.5, 0, 0], [-0.5, 0, 0]]
+    box = (0.01, 0.01, 0.01)
+    with pytest.raises(hd.ConfigError, match="stiffness") as err:
+        hd.Simulation(x, v, 1.5e-3, 2500.0, stiffness=1e-2, restitution=1.0, box=box)
+    assert err.value.parameter == "stiffness"
+    with pytest.warns(hd.HybridDemWarning, match="overlaps up to"):
+        hd.Simulation(x, v, 1.5e-3, 2500.0, stiffness=20.0, restitution=1.0, box=box)
+    with pytest.warns(hd.HybridDemWarning, match="skin"):
+        hd.Simulation(x, v, 1.5e-3, 2500.0, 2e4, 1.0, box=box, skin=1e-6)

@@ -14,7 +14,13 @@ from __future__ import annotations
 
 from hybrid_dem._core import __version__
 from hybrid_dem.case import BoundingBox, load_case, validate_case
-from hybrid_dem.errors import CheckpointError, ConfigError, HybridDemError, NumericalError
+from hybrid_dem.errors import (
+    CheckpointError,
+    ConfigError,
+    HybridDemError,
+    HybridDemWarning,
+    NumericalError,
+)
 from hybrid_dem.simulation import Simulation, Trace
 
 __all__ = [
@@ -22,6 +28,7 @@ __all__ = [
     "CheckpointError",
     "ConfigError",
     "HybridDemError",
+    "HybridDemWarning",
     "NumericalError",
     "Simulation",
     "Trace",

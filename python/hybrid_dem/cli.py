@@ -11,6 +11,7 @@ import json
 import platform
 import sys
 import time
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -18,7 +19,7 @@ import numpy as np
 
 import hybrid_dem as hd
 from hybrid_dem import _core, lammps, output
-from hybrid_dem.errors import ConfigError, HybridDemError, NumericalError
+from hybrid_dem.errors import ConfigError, HybridDemError, HybridDemWarning, NumericalError
 
 #: CLI option -> (case-file section, key).
 OVERRIDES = {
@@ -510,16 +511,23 @@ def cmd_paper(args: argparse.Namespace) -> int:
     return 0
 
 
+def _show_warning(message: Any, category: Any, *args: Any, **kwargs: Any) -> None:
+    print(f"hybrid-dem: warning: {message}", file=sys.stderr)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
-        if args.command == "run":
-            return cmd_run(args)
-        if args.command == "validate":
-            return cmd_validate(args)
-        if args.command == "paper":
-            return cmd_paper(args)
-        return cmd_bench(args)
+        with warnings.catch_warnings():
+            warnings.showwarning = _show_warning
+            warnings.simplefilter("always", HybridDemWarning)
+            if args.command == "run":
+                return cmd_run(args)
+            if args.command == "validate":
+                return cmd_validate(args)
+            if args.command == "paper":
+                return cmd_paper(args)
+            return cmd_bench(args)
     except ConfigError as e:
         print(f"hybrid-dem: error: {e}", file=sys.stderr)
         return 2

@@ -33,3 +33,8 @@ class NumericalError(HybridDemError, ArithmeticError):
 
 class CheckpointError(HybridDemError):
     """A checkpoint file is not one, is truncated or damaged, or has another format version."""
+
+
+class HybridDemWarning(UserWarning):
+    """A valid but doubtful input: e.g. a stiffness that lets contacts overlap by more than a
+    tenth of a radius at the speeds present, or a skin that is crossed in about one step."""

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import time as _time
+import warnings
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -20,6 +21,7 @@ from hybrid_dem._convert import (
     to_triple,
 )
 from hybrid_dem.case import BoundingBox
+from hybrid_dem.errors import HybridDemWarning
 
 #: Samples per run when ``sample_every`` is not given.
 DEFAULT_SAMPLES = 200
@@ -183,6 +185,8 @@ class Simulation:
         self.n_sub = int(n_sub)
         #: Wall-clock seconds spent in :meth:`run` so far [s].
         self.wall_time = 0.0
+        for text in self._sim.warnings:
+            warnings.warn(text, HybridDemWarning, stacklevel=2)
         #: Metadata of the checkpoint this simulation was loaded from (else empty).
         self.metadata: dict[str, Any] = {}
         #: Box origin of the LAMMPS data file this simulation was read from [m].

@@ -88,6 +88,8 @@ pub struct Simulation {
     #[serde(skip)]
     threads: std::sync::Arc<par::Threads>,
     samples: Vec<Sample>,
+    /// Cautions about the input found at construction (see [`Simulation::warnings`]).
+    warnings: Vec<String>,
 }
 
 impl Simulation {
@@ -135,17 +137,17 @@ impl Simulation {
         } else {
             0.1
         };
-        let skin = params.skin.unwrap_or(default_skin * mean_d);
-        check("skin", skin).positive("m")?;
-        let mut particles = particles;
-        validate_geometry(&mut particles, &domain, skin)?;
-
         let collision_time = shortest_collision_time(&particles, &law);
         let dt = match params.scheme {
             Scheme::Soft => collision_time / params.dt_factor,
             // The step is one contact duration (spec A10): the shortest pair type.
             Scheme::Hybrid => collision_time,
         };
+        let (skin, warnings) = speed_checks(&particles, &law, params, dt, default_skin * mean_d)?;
+        check("skin", skin).positive("m")?;
+        let mut particles = particles;
+        validate_geometry(&mut particles, &domain, skin)?;
+
         let n = particles.len();
         let friction = law.friction > 0.0;
         let mut sim = Simulation {
@@ -177,6 +179,7 @@ impl Simulation {
             collision_time,
             step: 0,
             pending_kick: false,
+            warnings,
         };
         sim.change_buffers = vec![Vec::new(); sim.cuts.len() - 1];
         let threads = sim.threads.clone();
@@ -216,6 +219,13 @@ impl Simulation {
         }
         self.threads = std::sync::Arc::new(par::Threads::new(threads)?);
         Ok(())
+    }
+    /// Cautions about the input, found at construction: contacts that overlap by more than a
+    /// tenth of a radius at the speeds present, or a Verlet skin that the speeds cross in a few
+    /// steps. The run is valid but slow or inaccurate; the Python layer turns them into
+    /// `HybridDemWarning`s.
+    pub fn warnings(&self) -> &[String] {
+        &self.warnings
     }
     /// Number of worker threads in use.
     pub fn threads(&self) -> usize {
@@ -757,6 +767,72 @@ impl Simulation {
 }
 
 /// t_coll [s] of the lightest particle pair (E6), or of the wall contact for a single particle.
+/// The skin to use and the cautions for the speeds present; refuses a stiffness so low that a
+/// head-on contact at the largest speeds would overlap by more than the smallest radius.
+fn speed_checks(
+    p: &Particles,
+    law: &ContactLaw,
+    params: &SimulationParams,
+    dt: f64,
+    default_skin: f64,
+) -> Result<(f64, Vec<String>)> {
+    let mut warnings = Vec::new();
+    let v_max = p
+        .velocities
+        .iter()
+        .map(|v| vec3::norm(*v))
+        .fold(0.0, f64::max);
+    let r_min = p.radii.iter().copied().fold(f64::INFINITY, f64::min);
+    let m_min = p.masses.iter().copied().fold(f64::INFINITY, f64::min);
+    // Undamped peak overlap of the lightest pair meeting head-on at 2 v_max (E7-E8):
+    // delta = g / omega_0 with omega_0 = sqrt(k / m_eff); damping only lowers it.
+    let omega0 = (law.stiffness / (0.5 * m_min)).sqrt();
+    let overlap = 2.0 * v_max / omega0;
+    if p.len() > 1 && overlap > r_min {
+        return Err(Error::config(
+            "stiffness",
+            law.stiffness,
+            format!(
+                "too soft for the speeds present: two of the lightest particles meeting head-on \
+                 at 2 x the largest speed ({v_max:.3e} m/s) would overlap by {overlap:.3e} m, more \
+                 than the smallest radius {r_min:.3e} m; raise the stiffness (N/m) or lower the \
+                 speeds"
+            ),
+        ));
+    }
+    if p.len() > 1 && overlap > 0.1 * r_min {
+        warnings.push(format!(
+            "stiffness = {} N/m is low for the speeds present: head-on overlaps up to {:.0} % \
+             of the smallest radius (keep below 10 % for the linear contact law to hold)",
+            law.stiffness,
+            100.0 * overlap / r_min
+        ));
+    }
+    // The list must hold every pair that can touch within one step (hybrid: 4 v_max dt,
+    // see `hybrid_step`; soft: a rebuild at skin/2 of displacement).
+    let reach = match params.scheme {
+        Scheme::Hybrid => 4.0 * v_max * dt,
+        Scheme::Soft => 2.0 * v_max * dt,
+    };
+    let skin = match params.skin {
+        Some(s) => {
+            if s <= 2.0 * reach && s > 0.0 {
+                warnings.push(format!(
+                    "skin = {s:.3e} m is small for the speeds present: the fastest particles \
+                     cross it in {:.1} steps, so the neighbour list is rebuilt about every step \
+                     (slow); a skin of at least {:.3e} m is advised",
+                    s / (v_max * dt).max(f64::MIN_POSITIVE),
+                    4.0 * reach
+                ));
+            }
+            s
+        }
+        // Without a user's choice, widen the default so a rebuild covers a few steps.
+        None => default_skin.max(4.0 * reach),
+    };
+    Ok((skin, warnings))
+}
+
 fn shortest_collision_time(p: &Particles, law: &ContactLaw) -> f64 {
     let mut m1 = f64::INFINITY;
     let mut m2 = f64::INFINITY;

@@ -99,6 +99,12 @@ struct Simulation {
 
 #[pymethods]
 impl Simulation {
+    /// Cautions about the input found at construction.
+    #[getter]
+    fn warnings(&self) -> Vec<String> {
+        self.inner.warnings().to_vec()
+    }
+
     /// Writes a checkpoint atomically; `metadata` is stored verbatim (UTF-8 text).
     fn save(&self, py: Python<'_>, path: std::path::PathBuf, metadata: &str) -> PyResult<()> {
         let inner = &self.inner;
