@@ -261,6 +261,12 @@ impl Simulation {
         s
     }
 
+    /// Hybrid: (particles in an open binary-collision window, persistent soft contacts of
+    /// clusters) at the current time; `None` for the soft scheme.
+    pub fn hybrid_open_records(&self) -> Option<(usize, usize)> {
+        self.hybrid.as_ref().map(|h| h.open_records(self.time()))
+    }
+
     /// Work counters of the hybrid scheme (`None` for the soft scheme).
     pub fn hybrid_counters(&self) -> Option<hybrid::HybridCounters> {
         self.hybrid.as_ref().map(|h| h.counters)

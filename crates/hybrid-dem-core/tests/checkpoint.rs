@@ -76,11 +76,12 @@ fn soft_restart_with_friction_and_gravity() {
 
 #[test]
 fn hybrid_restart_mid_run() {
-    // After 57 steps of a phi = 0.5 box many windows and soft contacts are open.
+    // The checkpoint falls in the middle of open binary collisions and of clusters: after 57
+    // steps of a phi = 0.5 box, windows and soft contacts are open across the step boundary.
     let mut probe = sim(Scheme::Hybrid, 0.0, 1);
     probe.run_steps(57, 7).unwrap();
-    let c = probe.hybrid_counters().unwrap();
-    assert!(c.clusters > 0 && c.binaries_pp > 0, "{c:?}");
+    let (windows, soft) = probe.hybrid_open_records().unwrap();
+    assert!(windows > 0 && soft > 0, "open windows {windows}, soft contacts {soft}");
     restart_is_bit_identical(Scheme::Hybrid, 0.0, 57, 120);
 }
 

@@ -436,6 +436,13 @@ pub struct StepContext<'a> {
 }
 
 impl HybridState {
+    /// Particles with a binary-collision window still open at time `t` [s], and persistent
+    /// soft contacts of clusters (pairs and walls) carried into the next step.
+    pub fn open_records(&self, t: f64) -> (usize, usize) {
+        let windows = self.windows.iter().filter(|w| w.open_at(t)).count();
+        (windows, self.soft_pairs.len() + self.soft_walls.len())
+    }
+
     pub fn new(n: usize, n_sub: usize) -> Self {
         HybridState {
             n_sub,
