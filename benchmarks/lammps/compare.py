@@ -1,0 +1,154 @@
+"""LAMMPS and hybrid-dem side by side on the same initial state of the paper's box.
+
+    bash benchmarks/lammps/setup.sh                      # once: LAMMPS from PyPI, own venv
+    .venv/bin/python benchmarks/lammps/compare.py [--n 4000] [--end-time 0.1]
+        [--solids-fraction 0.4] [--restitution 1.0] [--seed 1] [--out benchmarks/lammps/out]
+
+Exports the state as a LAMMPS data file, runs it in LAMMPS (gran/hooke with the same k_n,
+wall/gran on the six walls, nve/sphere, dt = t_coll/10, skin 0.1 d, one rank, one thread) and in
+hybrid-dem (soft sphere at dt = t_coll/10 and the hybrid, one thread each), and prints wall
+times, particle-steps/s and the ratios, measured in the same run. The kinetic-energy curves of
+all three go to OUT/kinetic_energy.png, the numbers to OUT/results.json. Not part of CI.
+
+Damping for e < 1: LAMMPS's gran/hooke force is -m_eff gamma_n v_n, so gamma_n = 2 zeta omega_0
+with omega_0 = sqrt(k_n / m_eff): particle pairs (m_eff = m/2) and walls (m_eff = m) need their
+own gamma_n, which the pair style and wall/gran take separately (monodisperse boxes only).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+import hybrid_dem as hd
+from hybrid_dem import lammps, output
+
+HERE = Path(__file__).resolve().parent
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--n", type=int, default=4000)
+    ap.add_argument("--end-time", type=float, default=0.1, help="[s]")
+    ap.add_argument("--solids-fraction", type=float, default=0.4)
+    ap.add_argument("--restitution", type=float, default=1.0)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--out", type=Path, default=HERE / "out")
+    a = ap.parse_args()
+    py = HERE / ".venv" / "bin" / "python"
+    if not py.exists():
+        sys.exit("benchmarks/lammps/.venv is missing: run `bash benchmarks/lammps/setup.sh` first")
+    a.out.mkdir(parents=True, exist_ok=True)
+
+    case = hd.BoundingBox(
+        n=a.n, solids_fraction=a.solids_fraction, restitution=a.restitution, seed=a.seed
+    )
+    k, d, rho = case.config["stiffness"], case.config["diameter"], case.config["density"]
+    soft = hd.Simulation.from_case(case, scheme="soft", threads=1)
+    dt, t_coll = soft.dt, soft.collision_time
+    steps = soft._sim.steps_until(a.end_time)
+    every = max(1, steps // 100)
+    data = a.out / "box.data"
+    lammps.write_data(data, soft)
+
+    m = rho * math.pi * d**3 / 6.0
+    e = a.restitution
+    zeta = 0.0 if e == 1.0 else -math.log(e) / math.sqrt(math.pi**2 + math.log(e) ** 2)
+    gamma_pp = 2 * zeta * math.sqrt(k / (m / 2))
+    gamma_w = 2 * zeta * math.sqrt(k / m)
+    env = {**os.environ, "LD_LIBRARY_PATH": str(HERE / ".venv" / "lib"), "OMP_NUM_THREADS": "1"}
+    lmp_json = a.out / "lammps.json"
+    print(f"LAMMPS: N = {a.n}, {steps} steps of dt = {dt:.4e} s ...", flush=True)
+    subprocess.run(
+        [
+            str(py),
+            str(HERE / "lammps_box.py"),
+            str(data),
+            repr(k),
+            repr(gamma_pp),
+            repr(gamma_w),
+            repr(dt),
+            str(steps),
+            str(every),
+            repr(case.box[0]),
+            repr(0.1 * d),
+            str(lmp_json),
+        ],
+        check=True,
+        env=env,
+    )
+    lmp = json.loads(lmp_json.read_text())
+
+    rows = {
+        "lammps": {"wall_time": lmp["wall_time"], "steps": lmp["steps"], "version": lmp["version"]}
+    }
+    curves = {"lammps": np.array(lmp["series"])}
+    for scheme in ("soft", "hybrid"):
+        print(f"hybrid-dem {scheme} ...", flush=True)
+        sim = (
+            soft if scheme == "soft" else hd.Simulation.from_case(case, scheme="hybrid", threads=1)
+        )
+        sim.run(a.end_time, sample_every=every * dt)
+        tr = sim.trace
+        rows[scheme] = {"wall_time": sim.wall_time, "steps": sim.steps}
+        curves[scheme] = np.column_stack([tr.time, tr.kinetic_energy])
+    for r in rows.values():
+        r["particle_steps_per_second"] = a.n * r["steps"] / r["wall_time"]
+        r["speedup_over_lammps"] = rows["lammps"]["wall_time"] / r["wall_time"]
+    rows["hybrid"]["speedup_over_soft"] = rows["soft"]["wall_time"] / rows["hybrid"]["wall_time"]
+
+    print(
+        f"\nN = {a.n}, phi = {a.solids_fraction}, e = {e}, {a.end_time} s, "
+        f"t_coll = {t_coll:.4e} s, one thread each (same initial state, same run)"
+    )
+    print(f"{'code':<18}{'steps':>8}{'wall [s]':>10}{'particle-steps/s':>18}{'vs LAMMPS':>11}")
+    for name, r in rows.items():
+        label = {
+            "lammps": f"LAMMPS {lmp['version']}",
+            "soft": "hybrid-dem soft",
+            "hybrid": "hybrid-dem hybrid",
+        }[name]
+        print(
+            f"{label:<18}{r['steps']:>8}{r['wall_time']:>10.3f}"
+            f"{r['particle_steps_per_second']:>18.3e}{r['speedup_over_lammps']:>10.2f}x"
+        )
+    print(f"hybrid / soft (hybrid-dem): {rows['hybrid']['speedup_over_soft']:.2f}x")
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=110)
+    for name, style in (("lammps", "-"), ("soft", "--"), ("hybrid", ":")):
+        c = curves[name]
+        ax.plot(c[:, 0], c[:, 1] / c[0, 1], style, label=name)
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("kinetic energy / initial [-]")
+    ax.set_title(f"paper's box, N = {a.n}, e = {e}: LAMMPS vs hybrid-dem")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    output.atomic_write(a.out / "kinetic_energy.png", lambda p: fig.savefig(p, format="png"))
+    output.write_json(
+        a.out / "results.json",
+        {
+            "n": a.n,
+            "end_time": a.end_time,
+            "restitution": e,
+            "dt": dt,
+            "rows": rows,
+            "curves": {k_: v.tolist() for k_, v in curves.items()},
+        },
+    )
+
+
+if __name__ == "__main__":
+    main()
