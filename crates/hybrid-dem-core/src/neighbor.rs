@@ -263,6 +263,7 @@ impl NeighborList {
             let mut counts = Vec::with_capacity(b - a);
             let mut uppers = Vec::with_capacity(b - a);
             let mut entries = Vec::with_capacity(16 * (b - a));
+            let mut lower: Vec<Entry> = Vec::new();
             for i in a..b {
                 let before = entries.len();
                 let xi = positions[i];
@@ -285,13 +286,21 @@ impl NeighborList {
                     }
                 });
                 // j > i first, each half in discovery order (stable, deterministic).
-                let seg = &mut entries[before..];
                 let upper = if partition {
-                    let mut tmp: Vec<Entry> =
-                        seg.iter().filter(|e| e.j as usize > i).copied().collect();
-                    let upper = tmp.len() as u32;
-                    tmp.extend(seg.iter().filter(|e| (e.j as usize) < i).copied());
-                    seg.copy_from_slice(&tmp);
+                    // Stable partition in place, with one scratch buffer per chunk.
+                    lower.clear();
+                    let mut w = before;
+                    for r in before..entries.len() {
+                        let e = entries[r];
+                        if e.j as usize > i {
+                            entries[w] = e;
+                            w += 1;
+                        } else {
+                            lower.push(e);
+                        }
+                    }
+                    let upper = (w - before) as u32;
+                    entries[w..].copy_from_slice(&lower);
                     upper
                 } else {
                     0

@@ -81,7 +81,10 @@ fn hybrid_restart_mid_run() {
     let mut probe = sim(Scheme::Hybrid, 0.0, 1);
     probe.run_steps(57, 7).unwrap();
     let (windows, soft) = probe.hybrid_open_records().unwrap();
-    assert!(windows > 0 && soft > 0, "open windows {windows}, soft contacts {soft}");
+    assert!(
+        windows > 0 && soft > 0,
+        "open windows {windows}, soft contacts {soft}"
+    );
     restart_is_bit_identical(Scheme::Hybrid, 0.0, 57, 120);
 }
 
