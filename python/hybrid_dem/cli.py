@@ -461,15 +461,61 @@ def _list(text: str, kind: type) -> list[Any]:
         raise ConfigError(f"invalid list {text!r}: expected comma-separated values") from None
 
 
+def _proc_status(key: str) -> float | None:
+    """A memory figure of this process from /proc/self/status [MB] (Linux), else None."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith(key + ":"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return None
+
+
+def _reset_peak() -> bool:
+    """Returns freed heap to the OS (glibc malloc_trim) and resets the process's peak-RSS
+    counter (Linux clear_refs), so that VmHWM then measures one run."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
+    try:
+        Path("/proc/self/clear_refs").write_text("5")
+        return True
+    except OSError:
+        return False
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
+    ns = _list(args.n, int)
+    schemes = _list(args.scheme, str)
+    thread_counts = _list(args.threads, int)
+    for scheme in schemes:
+        if scheme not in ("soft", "hybrid"):
+            raise ConfigError(f"invalid --scheme = {scheme!r}: expected soft and/or hybrid")
+    if not args.end_time > 0:
+        raise ConfigError(f"invalid --end-time = {args.end_time}: must be > 0 [s]")
     rows = []
-    for n in _list(args.n, int):
+    print(
+        f"{'N':>8} {'scheme':<7}{'threads':>7}{'steps':>8}{'wall [s]':>10}"
+        f"{'particle-steps/s':>18}{'sim s/wall s':>13}{'peak MB':>9}{'B/particle':>11}",
+        flush=True,
+    )
+    for n in ns:
         box = hd.BoundingBox(n=n, solids_fraction=args.solids_fraction)
-        for scheme in _list(args.scheme, str):
-            for threads in _list(args.threads, int):
+        for scheme in schemes:
+            for threads in thread_counts:
+                measured = _reset_peak()
+                before = _proc_status("VmRSS")
                 sim = hd.Simulation.from_case(box, scheme=scheme, threads=threads)
                 sim.run(args.end_time, sample_every=args.end_time)
+                peak = _proc_status("VmHWM") if measured else None
                 ps = n * sim.steps / sim.wall_time
+                # The run's own memory: peak resident set during it minus what was resident
+                # before the simulation was built (the case and the interpreter).
+                own = None if peak is None or before is None else (peak - before) * 2**20 / n
                 rows.append(
                     {
                         "n": n,
@@ -479,13 +525,18 @@ def cmd_bench(args: argparse.Namespace) -> int:
                         "wall_time": sim.wall_time,
                         "particle_steps_per_second": ps,
                         "simulated_seconds_per_wall_second": sim.time / sim.wall_time,
+                        "peak_rss_mb": peak,
+                        "bytes_per_particle": own,
                     }
                 )
                 print(
-                    f"N={n:>8}  {scheme:<6} threads={threads}  steps={sim.steps:>7}  "
-                    f"wall={sim.wall_time:8.3f} s  {ps:.3e} particle-steps/s",
+                    f"{n:>8} {scheme:<7}{threads:>7}{sim.steps:>8}{sim.wall_time:>10.3f}"
+                    f"{ps:>18.3e}{sim.time / sim.wall_time:>13.4f}"
+                    f"{peak if peak is not None else float('nan'):>9.1f}"
+                    f"{own if own is not None else float('nan'):>11.0f}",
                     flush=True,
                 )
+                del sim
     for r in rows:
         soft = [
             q
@@ -498,8 +549,18 @@ def cmd_bench(args: argparse.Namespace) -> int:
                 f"N={r['n']:>8}  threads={r['threads']}  hybrid/soft speed-up: "
                 f"{r['speedup_over_soft']:.2f}x (same initial state, same run)"
             )
+    for r in rows:
+        one = [
+            q for q in rows if q["n"] == r["n"] and q["scheme"] == r["scheme"] and q["threads"] == 1
+        ]
+        if r["threads"] > 1 and one:
+            r["speedup_over_one_thread"] = one[0]["wall_time"] / r["wall_time"]
+            print(
+                f"N={r['n']:>8}  {r['scheme']:<6} {r['threads']} threads vs 1: "
+                f"{r['speedup_over_one_thread']:.2f}x"
+            )
     if args.json:
-        output.write_json(args.json, {"rows": rows})
+        output.write_json(args.json, {"end_time": args.end_time, "rows": rows})
     return 0
 
 

@@ -150,12 +150,15 @@ impl Simulation {
 
         let n = particles.len();
         let friction = law.friction > 0.0;
+        let soft = params.scheme == Scheme::Soft;
         let mut sim = Simulation {
             shifts: domain.image_shifts(),
             cuts: par::chunk_cuts(n),
-            loads: vec![Load::default(); n],
-            dissipated: vec![[0.0; 2]; n],
-            wall_touching: vec![0; n],
+            // Per-particle force, dissipation and wall-contact records of the soft scheme; the
+            // hybrid keeps its own (smaller) records, so it does not pay for these.
+            loads: vec![Load::default(); if soft { n } else { 0 }],
+            dissipated: vec![[0.0; 2]; if soft { n } else { 0 }],
+            wall_touching: vec![0; if soft { n } else { 0 }],
             wall_xi: if friction {
                 vec![[[0.0; 3]; 3]; n]
             } else {
