@@ -46,6 +46,13 @@ class BoundingBox:
     equilibration_sweeps : int
         Upper limit of hard-sphere Monte-Carlo sweeps that equilibrate the structure (they stop
         earlier once the near-contact excess has relaxed; see ``packing``).
+    size_ratio : float
+        Largest over smallest diameter [-], in [1, 10]; 1 = monodisperse (the paper). The
+        diameters lie between ``diameter`` and ``size_ratio * diameter``; the box edge then
+        holds the solids fraction: ``L = (sum pi d_i^3 / (6 phi))^(1/3)``.
+    size_distribution : str
+        ``"uniform"`` (diameters evenly spread by number over [d, r d]) or ``"bidisperse"``
+        (half the particles d, half r d).
 
     Attributes
     ----------
@@ -74,6 +81,8 @@ class BoundingBox:
         friction: float = 0.0,
         periodic: tuple[bool, bool, bool] = (False, False, False),
         equilibration_sweeps: int = 1000,
+        size_ratio: float = 1.0,
+        size_distribution: str = "uniform",
     ) -> None:
         self.config: dict[str, Any] = {
             "n": to_int("n", n),
@@ -88,6 +97,8 @@ class BoundingBox:
             "friction": to_float("friction", friction),
             "periodic": to_triple("periodic", periodic, bool),
             "equilibration_sweeps": to_int("equilibration_sweeps", equilibration_sweeps),
+            "size_ratio": to_float("size_ratio", size_ratio),
+            "size_distribution": str(size_distribution),
         }
         out = _core.generate_bounding_box(**self.config)
         self.positions: np.ndarray = out["positions"]

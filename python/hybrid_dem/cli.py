@@ -32,6 +32,8 @@ OVERRIDES = {
     "max_velocity": ("bounding_box", "max_velocity"),
     "friction": ("bounding_box", "friction"),
     "seed": ("bounding_box", "seed"),
+    "size_ratio": ("bounding_box", "size_ratio"),
+    "size_distribution": ("bounding_box", "size_distribution"),
     "scheme": ("run", "scheme"),
     "dt_factor": ("run", "dt_factor"),
     "end_time": ("run", "end_time"),
@@ -76,6 +78,14 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--density", type=float, help="particle density [kg/m^3]")
     run.add_argument("--max-velocity", type=float, help="velocity cap v_max [m/s]")
     run.add_argument("--friction", type=float, help="Coulomb friction mu [-]")
+    run.add_argument(
+        "--size-ratio", type=float, help="largest / smallest diameter [-], [1, 10] (1: monodisperse)"
+    )
+    run.add_argument(
+        "--size-distribution",
+        choices=["uniform", "bidisperse"],
+        help="diameters evenly spread over [d, r d], or half d and half r d",
+    )
     run.add_argument("--end-time", type=float, help="simulated time [s] (default 0.1)")
     run.add_argument("--dt-factor", type=float, help="soft-sphere steps per collision time [-]")
     run.add_argument("--sample-every", type=float, help="diagnostics period [s]")

@@ -57,8 +57,34 @@ pub struct PackingReport {
     pub near_contact_excess: f64,
 }
 
-/// The paper's test problem (spec 9.1): monodisperse spheres with random velocities in a cubic box
-/// of edge `L = (n pi d^3 / (6 phi))^(1/3)`, six walls (or periodic axes).
+/// How diameters spread between `diameter` and `size_ratio * diameter`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum SizeDistribution {
+    /// Diameters evenly spread (by number) over [d, r d].
+    #[default]
+    Uniform,
+    /// Half the particles (by number) of diameter d, half of r d.
+    Bidisperse,
+}
+
+impl SizeDistribution {
+    pub fn parse(s: &str) -> Result<Self> {
+        match s {
+            "uniform" => Ok(SizeDistribution::Uniform),
+            "bidisperse" => Ok(SizeDistribution::Bidisperse),
+            _ => Err(Error::config(
+                "size_distribution",
+                format!("{s:?}"),
+                "must be \"uniform\" or \"bidisperse\"",
+            )),
+        }
+    }
+}
+
+/// The paper's test problem (spec 9.1): spheres with random velocities in a cubic box holding the
+/// solids fraction phi, six walls (or periodic axes); monodisperse (the paper) unless
+/// `size_ratio > 1`, edge `L = (sum pi d_i^3 / (6 phi))^(1/3)`.
 #[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct BoundingBox {
@@ -86,6 +112,10 @@ pub struct BoundingBox {
     pub periodic: [bool; 3],
     /// Hard-sphere Monte-Carlo sweeps that equilibrate the structure.
     pub equilibration_sweeps: usize,
+    /// Largest over smallest diameter [-], in [1, 10]; 1 = monodisperse (the paper).
+    pub size_ratio: f64,
+    /// Spread of the diameters between `diameter` and `size_ratio * diameter`.
+    pub size_distribution: SizeDistribution,
 }
 
 impl Default for BoundingBox {
@@ -103,6 +133,8 @@ impl Default for BoundingBox {
             friction: 0.0,
             periodic: [false; 3],
             equilibration_sweeps: DEFAULT_SWEEPS,
+            size_ratio: 1.0,
+            size_distribution: SizeDistribution::Uniform,
         }
     }
 }
@@ -132,9 +164,34 @@ pub struct Case {
 }
 
 impl BoundingBox {
-    /// Box edge L = (n pi d^3 / (6 phi))^(1/3) [m].
+    /// Diameter of each particle [m], in index order (the packing then places them at random).
+    pub fn diameters(&self) -> Vec<f64> {
+        let (d, r, n) = (self.diameter, self.size_ratio, self.n);
+        (0..n)
+            .map(|i| match self.size_distribution {
+                _ if r == 1.0 => d,
+                SizeDistribution::Uniform if n == 1 => d,
+                SizeDistribution::Uniform => d * (1.0 + (r - 1.0) * i as f64 / (n - 1) as f64),
+                SizeDistribution::Bidisperse => {
+                    if i % 2 == 0 {
+                        d
+                    } else {
+                        r * d
+                    }
+                }
+            })
+            .collect()
+    }
+
+    /// Box edge L = (sum pi d_i^3 / (6 phi))^(1/3) [m]; (n pi d^3 / (6 phi))^(1/3) when
+    /// monodisperse.
     pub fn box_length(&self) -> f64 {
-        (self.n as f64 * PI * self.diameter.powi(3) / (6.0 * self.solids_fraction)).cbrt()
+        let volume: f64 = if self.size_ratio == 1.0 {
+            self.n as f64 * PI * self.diameter.powi(3) / 6.0
+        } else {
+            self.diameters().iter().map(|d| PI * d.powi(3) / 6.0).sum()
+        };
+        (volume / self.solids_fraction).cbrt()
     }
 
     /// Checks every parameter; called before any work.
@@ -149,13 +206,24 @@ impl BoundingBox {
         check("density", self.density).positive("kg/m^3")?;
         check("max_velocity", self.max_velocity).non_negative("m/s")?;
         check("friction", self.friction).non_negative("(dimensionless)")?;
-        if self.periodic.iter().any(|&p| p) && self.box_length() < 5.0 * self.diameter {
+        check("size_ratio", self.size_ratio).finite()?;
+        if !(1.0..=10.0).contains(&self.size_ratio) {
+            return Err(Error::config(
+                "size_ratio",
+                self.size_ratio,
+                "valid range is [1, 10] (largest / smallest diameter)",
+            ));
+        }
+        if self.periodic.iter().any(|&p| p)
+            && self.box_length() < 5.0 * self.diameter * self.size_ratio
+        {
             return Err(Error::config(
                 "n",
                 self.n,
                 format!(
-                    "a periodic box needs an edge of at least 5 diameters; this one is {:.2} d",
-                    self.box_length() / self.diameter
+                    "a periodic box needs an edge of at least 5 largest diameters; this one is \
+                     {:.2} of them",
+                    self.box_length() / (self.diameter * self.size_ratio)
                 ),
             ));
         }
@@ -167,13 +235,14 @@ impl BoundingBox {
         self.validate()?;
         let l = self.box_length();
         let domain = Domain::new(Some([l; 3]), self.periodic)?;
-        let radii = vec![0.5 * self.diameter; self.n];
-        let (mut positions, packing) =
+        let radii: Vec<f64> = self.diameters().iter().map(|d| 0.5 * d).collect();
+        let (positions, packing) =
             random_packing(&radii, &domain, self.seed, self.equilibration_sweeps)?;
         // Neighbours in space become neighbours in memory: the engine's pair passes then read
-        // mostly cached data (2-4x faster at N >= 1e5). Monodisperse, so only positions move.
-        let order = spatial_order(&positions, self.diameter);
-        positions = order.iter().map(|&k| positions[k as usize]).collect();
+        // mostly cached data (faster at large N).
+        let order = spatial_order(&positions, self.diameter * self.size_ratio);
+        let positions: Vec<Vec3> = order.iter().map(|&k| positions[k as usize]).collect();
+        let radii: Vec<f64> = order.iter().map(|&k| radii[k as usize]).collect();
         let velocities = gaussian_velocities(
             self.n,
             self.max_velocity,

@@ -375,7 +375,8 @@ impl Simulation {
 /// Generates the paper's bounding-box case (`hybrid_dem.BoundingBox`).
 #[pyfunction]
 #[pyo3(signature = (n, solids_fraction, restitution, stiffness, diameter, density, max_velocity,
-                    seed, velocity_seed, friction, periodic, equilibration_sweeps))]
+                    seed, velocity_seed, friction, periodic, equilibration_sweeps,
+                    size_ratio=1.0, size_distribution="uniform"))]
 fn generate_bounding_box<'py>(
     py: Python<'py>,
     n: i64,
@@ -390,6 +391,8 @@ fn generate_bounding_box<'py>(
     friction: f64,
     periodic: (bool, bool, bool),
     equilibration_sweeps: i64,
+    size_ratio: f64,
+    size_distribution: &str,
 ) -> PyResult<Bound<'py, PyDict>> {
     let non_negative = |name: &str, v: i64| -> PyResult<u64> {
         u64::try_from(v).map_err(|_| config_err(name, v, "must be >= 0"))
@@ -412,6 +415,9 @@ fn generate_bounding_box<'py>(
         friction,
         periodic: [periodic.0, periodic.1, periodic.2],
         equilibration_sweeps: non_negative("equilibration_sweeps", equilibration_sweeps)? as usize,
+        size_ratio,
+        size_distribution: core::setup::SizeDistribution::parse(size_distribution)
+            .map_err(to_py_err)?,
     };
     let case = py.detach(|| cfg.generate()).map_err(to_py_err)?;
     let d = PyDict::new(py);
