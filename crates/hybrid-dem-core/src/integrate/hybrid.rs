@@ -45,6 +45,7 @@ use crate::collisions::{Body, ContactChange};
 use crate::contact::{effective_mass, soft_contact, ContactLaw};
 use crate::domain::{Domain, Wall};
 use crate::neighbor::NeighborList;
+use crate::par;
 use crate::state::Particles;
 use crate::vec3::{self, Vec3};
 use std::collections::BTreeMap;
@@ -384,6 +385,15 @@ struct Component {
     /// The predicted contact of a pp binary (first found).
     pair: (u32, u32, f64),
     wall: (u32, u8, f64),
+}
+
+/// What the contact-graph pass found in one chunk of particles, in particle order.
+#[derive(Debug, Default)]
+struct GraphChunk {
+    unions: Vec<(u32, u32)>,
+    forced: Vec<u32>,
+    pp: Vec<(u32, u32, f64, u8)>,
+    walls: Vec<(u32, u8, f64)>,
 }
 
 /// State of the hybrid scheme beyond the particle arrays.
@@ -851,109 +861,130 @@ impl HybridState {
             }
         }));
         let hot = std::mem::take(&mut self.hot);
-        for i in 0..n {
-            let wi = self.windows[i];
-            let open_i = wi.open_at(t_n);
-            let hi = hot[i];
-            // Entries with j > i come first in each particle's list (`NeighborList::upper`).
-            for e in nl.upper(i) {
-                let j = e.j as usize;
-                let hj = hot[j];
-                let open_j = hj.tau_e > t_n;
-                if open_i && open_j && hi.partner == j as u32 && hj.partner == i as u32 {
-                    continue;
-                }
-                let shift = ctx.shifts[e.image as usize];
-                let r = vec3::sub(hi.x, vec3::add(hj.x, shift));
-                let w = vec3::sub(hi.v, hj.v);
-                let sigma = hi.r + hj.r;
-                if hi.soft || hj.soft {
-                    if contact_time(r, w, sigma, 0.0, dt).is_some()
-                        || self.soft_pairs.contains_key(&(i as u32, j as u32))
-                    {
-                        self.uf.union(i as u32, j as u32);
-                        forced[i] = true;
-                        forced[j] = true;
-                    }
-                    continue;
-                }
-                if open_i || open_j {
-                    let inflate = hi.lambda + hj.lambda;
-                    let until = (hi.tau_e.max(hj.tau_e) - t_n).min(dt);
-                    if contact_time(r, w, sigma + inflate, 0.0, until).is_some() {
-                        self.uf.union(i as u32, j as u32);
-                        forced[i] = true;
-                        forced[j] = true;
+        // The pair and wall tests only read; they run in parallel over fixed chunks of
+        // particles, and their outcomes (unions, forced particles, edges) are replayed below in
+        // particle order, so the result is the serial one, bit for bit, for any thread count.
+        let (windows, status) = (&self.windows, &self.status);
+        let (soft_pairs, soft_walls) = (&self.soft_pairs, &self.soft_walls);
+        let hot_ref = &hot;
+        let cuts = par::chunk_cuts(n);
+        let ranges: Vec<(usize, usize)> = cuts.windows(2).map(|w| (w[0], w[1])).collect();
+        let chunks = par::map(ranges, |(a, b)| {
+            let hot = hot_ref;
+            let mut out = GraphChunk::default();
+            for i in a..b {
+                let wi = windows[i];
+                let open_i = wi.open_at(t_n);
+                let hi = hot[i];
+                // Entries with j > i come first in each particle's list (`NeighborList::upper`).
+                for e in nl.upper(i) {
+                    let j = e.j as usize;
+                    let hj = hot[j];
+                    let open_j = hj.tau_e > t_n;
+                    if open_i && open_j && hi.partner == j as u32 && hj.partner == i as u32 {
                         continue;
                     }
-                }
-                if let Some(t_c) = contact_time(r, w, sigma, 0.0, dt) {
-                    self.uf.union(i as u32, j as u32);
-                    if vec3::norm2(r) < sigma * sigma * (1.0 - TOUCH) {
-                        // An overlap that is not a window's virtual one: resolve it softly.
-                        forced[i] = true;
-                        forced[j] = true;
-                    } else {
-                        pp_edges.push((i as u32, j as u32, t_c, e.image));
-                    }
-                }
-            }
-            // Walls.
-            for axis in 0..3 {
-                if !walled[axis] {
-                    continue;
-                }
-                // Far from both walls of this axis for the whole step: nothing to test.
-                let (x, r) = (p.positions[i][axis], p.radii[i]);
-                let reach = p.velocities[i][axis].abs() * dt + wi.lambda.max(0.0);
-                if self.status[i] == Status::Free && x - r > reach && lengths[axis] - x - r > reach
-                {
-                    continue;
-                }
-                for upper in [false, true] {
-                    let wall = Wall {
-                        axis: axis as u8,
-                        upper,
-                    };
-                    let widx = wall.index();
-                    let gap = wall.gap(p.positions[i], p.radii[i], lengths);
-                    let vn = if upper {
-                        p.velocities[i][axis]
-                    } else {
-                        -p.velocities[i][axis]
-                    };
-                    if self.status[i] == Status::Soft {
-                        if gap < 0.0
-                            || (vn > 0.0 && gap < vn * dt)
-                            || self.soft_walls.contains_key(&(i as u32, widx))
+                    let shift = ctx.shifts[e.image as usize];
+                    let r = vec3::sub(hi.x, vec3::add(hj.x, shift));
+                    let w = vec3::sub(hi.v, hj.v);
+                    let sigma = hi.r + hj.r;
+                    if hi.soft || hj.soft {
+                        if contact_time(r, w, sigma, 0.0, dt).is_some()
+                            || soft_pairs.contains_key(&(i as u32, j as u32))
                         {
-                            forced[i] = true;
-                            wall_edges.push((i as u32, widx, 0.0));
+                            out.unions.push((i as u32, j as u32));
+                            out.forced.push(i as u32);
+                            out.forced.push(j as u32);
                         }
                         continue;
                     }
-                    if open_i && wi.wall == widx {
-                        continue; // leaving that wall virtually
-                    }
-                    if open_i {
-                        let until = (wi.tau_e - t_n).min(dt);
-                        let g = gap - wi.lambda;
-                        if g <= 0.0 || (vn > 0.0 && g < vn * until) {
-                            forced[i] = true;
-                            wall_edges.push((i as u32, widx, 0.0));
+                    if open_i || open_j {
+                        let inflate = hi.lambda + hj.lambda;
+                        let until = (hi.tau_e.max(hj.tau_e) - t_n).min(dt);
+                        if contact_time(r, w, sigma + inflate, 0.0, until).is_some() {
+                            out.unions.push((i as u32, j as u32));
+                            out.forced.push(i as u32);
+                            out.forced.push(j as u32);
                             continue;
                         }
                     }
-                    if gap < 0.0 {
-                        forced[i] = true;
-                        wall_edges.push((i as u32, widx, 0.0));
-                    } else if vn > 0.0 && gap < vn * dt {
-                        wall_edges.push((i as u32, widx, gap / vn));
+                    if let Some(t_c) = contact_time(r, w, sigma, 0.0, dt) {
+                        out.unions.push((i as u32, j as u32));
+                        if vec3::norm2(r) < sigma * sigma * (1.0 - TOUCH) {
+                            // An overlap that is not a window's virtual one: resolve it softly.
+                            out.forced.push(i as u32);
+                            out.forced.push(j as u32);
+                        } else {
+                            out.pp.push((i as u32, j as u32, t_c, e.image));
+                        }
+                    }
+                }
+                // Walls.
+                for axis in 0..3 {
+                    if !walled[axis] {
+                        continue;
+                    }
+                    // Far from both walls of this axis for the whole step: nothing to test.
+                    let (x, r) = (p.positions[i][axis], p.radii[i]);
+                    let reach = p.velocities[i][axis].abs() * dt + wi.lambda.max(0.0);
+                    if status[i] == Status::Free && x - r > reach && lengths[axis] - x - r > reach {
+                        continue;
+                    }
+                    for upper in [false, true] {
+                        let wall = Wall {
+                            axis: axis as u8,
+                            upper,
+                        };
+                        let widx = wall.index();
+                        let gap = wall.gap(p.positions[i], p.radii[i], lengths);
+                        let vn = if upper {
+                            p.velocities[i][axis]
+                        } else {
+                            -p.velocities[i][axis]
+                        };
+                        if status[i] == Status::Soft {
+                            if gap < 0.0
+                                || (vn > 0.0 && gap < vn * dt)
+                                || soft_walls.contains_key(&(i as u32, widx))
+                            {
+                                out.forced.push(i as u32);
+                                out.walls.push((i as u32, widx, 0.0));
+                            }
+                            continue;
+                        }
+                        if open_i && wi.wall == widx {
+                            continue; // leaving that wall virtually
+                        }
+                        if open_i {
+                            let until = (wi.tau_e - t_n).min(dt);
+                            let g = gap - wi.lambda;
+                            if g <= 0.0 || (vn > 0.0 && g < vn * until) {
+                                out.forced.push(i as u32);
+                                out.walls.push((i as u32, widx, 0.0));
+                                continue;
+                            }
+                        }
+                        if gap < 0.0 {
+                            out.forced.push(i as u32);
+                            out.walls.push((i as u32, widx, 0.0));
+                        } else if vn > 0.0 && gap < vn * dt {
+                            out.walls.push((i as u32, widx, gap / vn));
+                        }
                     }
                 }
             }
+            out
+        });
+        for c in chunks {
+            for (a, b) in c.unions {
+                self.uf.union(a, b);
+            }
+            for i in c.forced {
+                forced[i as usize] = true;
+            }
+            pp_edges.extend(c.pp);
+            wall_edges.extend(c.walls);
         }
-
         self.hot = hot;
         (forced, pp_edges, wall_edges)
     }
