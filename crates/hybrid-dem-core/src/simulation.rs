@@ -417,34 +417,46 @@ impl Simulation {
         let (lo, hi) = self.wall_planes();
         let p = &self.particles;
         let refs = &self.neighbors.reference;
-        let (mut v2_max, mut d2_max) = (0.0f64, 0.0f64);
-        for i in 0..p.len() {
-            let (x, r, v) = (p.positions[i], p.radii[i], p.velocities[i]);
-            v2_max = v2_max.max(vec3::norm2(v));
-            d2_max = d2_max.max(vec3::norm2(vec3::sub(x, refs[i])));
-            // NaN fails every comparison; open axes have infinite bounds.
-            let ok = (x[0] > lo[0] - r)
-                & (x[0] < hi[0] + r)
-                & (x[1] > lo[1] - r)
-                & (x[1] < hi[1] + r)
-                & (x[2] > lo[2] - r)
-                & (x[2] < hi[2] + r)
-                & vec3::is_finite(v);
-            if !ok {
-                let what = if vec3::is_finite(x) && vec3::is_finite(p.velocities[i]) {
-                    "left the box through a wall"
-                } else {
-                    "has a non-finite position or velocity"
-                };
-                return Err(Error::Numerical {
-                    step: self.step,
-                    time: self.time(),
-                    particle: p.ids[i],
-                    position: x,
-                    what: what.to_string(),
-                });
+        // Maxima do not depend on the order of the chunks; the first bad particle is the one
+        // of lowest index, as in a serial scan.
+        let ranges: Vec<(usize, usize)> = self.cuts.windows(2).map(|w| (w[0], w[1])).collect();
+        let parts = par::map(ranges, |(a, b)| {
+            let (mut v2_max, mut d2_max) = (0.0f64, 0.0f64);
+            for i in a..b {
+                let (x, r, v) = (p.positions[i], p.radii[i], p.velocities[i]);
+                v2_max = v2_max.max(vec3::norm2(v));
+                d2_max = d2_max.max(vec3::norm2(vec3::sub(x, refs[i])));
+                // NaN fails every comparison; open axes have infinite bounds.
+                let ok = (x[0] > lo[0] - r)
+                    & (x[0] < hi[0] + r)
+                    & (x[1] > lo[1] - r)
+                    & (x[1] < hi[1] + r)
+                    & (x[2] > lo[2] - r)
+                    & (x[2] < hi[2] + r)
+                    & vec3::is_finite(v);
+                if !ok {
+                    return (v2_max, d2_max, Some(i));
+                }
             }
+            (v2_max, d2_max, None)
+        });
+        if let Some(i) = parts.iter().find_map(|q| q.2) {
+            let x = p.positions[i];
+            let what = if vec3::is_finite(x) && vec3::is_finite(p.velocities[i]) {
+                "left the box through a wall"
+            } else {
+                "has a non-finite position or velocity"
+            };
+            return Err(Error::Numerical {
+                step: self.step,
+                time: self.time(),
+                particle: p.ids[i],
+                position: x,
+                what: what.to_string(),
+            });
         }
+        let v2_max = parts.iter().map(|q| q.0).fold(0.0, f64::max);
+        let d2_max = parts.iter().map(|q| q.1).fold(0.0, f64::max);
         Ok((v2_max.sqrt(), d2_max.sqrt()))
     }
 

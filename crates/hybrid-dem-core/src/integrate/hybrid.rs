@@ -846,28 +846,49 @@ impl HybridState {
         let mut pp_edges: Vec<(u32, u32, f64, u8)> = Vec::new();
         let mut wall_edges: Vec<(u32, u8, f64)> = Vec::new();
         // What the pair pass reads of each particle, in one contiguous record.
-        self.hot.clear();
-        self.hot.extend((0..n).map(|i| {
-            let w = &self.windows[i];
-            let open = w.open_at(t_n);
+        let cuts = par::chunk_cuts(n);
+        let mut hot = std::mem::take(&mut self.hot);
+        hot.resize(
+            n,
             Hot {
-                x: p.positions[i],
-                v: p.velocities[i],
-                r: p.radii[i],
-                lambda: if open { w.lambda } else { 0.0 },
-                tau_e: if open { w.tau_e } else { f64::NEG_INFINITY },
-                partner: if open { w.partner } else { NONE },
-                soft: self.status[i] == Status::Soft,
-            }
-        }));
-        let hot = std::mem::take(&mut self.hot);
+                x: [0.0; 3],
+                v: [0.0; 3],
+                r: 0.0,
+                lambda: 0.0,
+                tau_e: f64::NEG_INFINITY,
+                partner: NONE,
+                soft: false,
+            },
+        );
+        {
+            let (windows, status) = (&self.windows, &self.status);
+            let parts: Vec<_> = par::split_at_cuts(&mut hot, &cuts)
+                .into_iter()
+                .zip(cuts.windows(2))
+                .collect();
+            par::for_each(parts, |(h, c)| {
+                for (k, rec) in h.iter_mut().enumerate() {
+                    let i = c[0] + k;
+                    let w = &windows[i];
+                    let open = w.open_at(t_n);
+                    *rec = Hot {
+                        x: p.positions[i],
+                        v: p.velocities[i],
+                        r: p.radii[i],
+                        lambda: if open { w.lambda } else { 0.0 },
+                        tau_e: if open { w.tau_e } else { f64::NEG_INFINITY },
+                        partner: if open { w.partner } else { NONE },
+                        soft: status[i] == Status::Soft,
+                    };
+                }
+            });
+        }
         // The pair and wall tests only read; they run in parallel over fixed chunks of
         // particles, and their outcomes (unions, forced particles, edges) are replayed below in
         // particle order, so the result is the serial one, bit for bit, for any thread count.
         let (windows, status) = (&self.windows, &self.status);
         let (soft_pairs, soft_walls) = (&self.soft_pairs, &self.soft_walls);
         let hot_ref = &hot;
-        let cuts = par::chunk_cuts(n);
         let ranges: Vec<(usize, usize)> = cuts.windows(2).map(|w| (w[0], w[1])).collect();
         let chunks = par::map(ranges, |(a, b)| {
             let hot = hot_ref;
