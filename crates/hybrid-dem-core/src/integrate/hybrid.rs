@@ -418,6 +418,9 @@ pub struct HybridState {
     slot: Vec<u32>,
     /// Scratch: the per-particle record of the pair pass.
     hot: Vec<Hot>,
+    /// Particles whose window was opened and may still be open (a superset, possibly with
+    /// repeats): the end-of-step close scans these instead of every particle.
+    opened: Vec<u32>,
 }
 
 /// The data of one particle that the pair pass reads, gathered once per step.
@@ -468,6 +471,7 @@ impl HybridState {
             local: vec![NONE; n],
             slot: vec![NONE; n],
             hot: Vec::with_capacity(n),
+            opened: Vec::new(),
         }
     }
 
@@ -616,11 +620,17 @@ impl HybridState {
             });
         }
         // An involved particle is in a cluster unless its component is one of the binaries.
+        // `members` lists the particles marked in `in_cluster`, so that the closure and the
+        // grouping below visit them only, not every particle.
         let mut in_cluster = vec![false; n];
+        let mut members: Vec<u32> = Vec::new();
         let mut binary_roots: Vec<u32> = binaries.iter().map(|b| self.uf.find(b.a)).collect();
         binary_roots.sort_unstable();
         for &i in &involved {
-            in_cluster[i as usize] = binary_roots.binary_search(&self.uf.find(i)).is_err();
+            if binary_roots.binary_search(&self.uf.find(i)).is_err() && !in_cluster[i as usize] {
+                in_cluster[i as usize] = true;
+                members.push(i);
+            }
         }
         self.index_binaries(&binaries);
 
@@ -690,48 +700,44 @@ impl HybridState {
             {
                 if q != NONE {
                     self.uf.union(bin.a, q);
-                    in_cluster[q as usize] = true;
+                    if !in_cluster[q as usize] {
+                        in_cluster[q as usize] = true;
+                        members.push(q);
+                    }
                 }
             }
         }
         // Close the cluster sets: window partners, and binaries touching a cluster, join.
-        loop {
-            let mut changed = false;
-            for i in 0..n {
-                if !in_cluster[i] {
-                    continue;
-                }
-                let w = self.windows[i];
-                if w.open_at(t_n) && w.partner != NONE && !in_cluster[w.partner as usize] {
-                    self.uf.union(i as u32, w.partner);
-                    in_cluster[w.partner as usize] = true;
-                    changed = true;
-                }
-                if let kb @ 1.. = self.binary_of[i] {
-                    let bin = binaries[kb as usize - 1];
-                    for q in [bin.a, bin.b] {
-                        if q != NONE && !in_cluster[q as usize] {
-                            self.uf.union(i as u32, q);
-                            in_cluster[q as usize] = true;
-                            changed = true;
-                        }
+        // A worklist reaches the same closed set as repeated sweeps; the union-find's roots are
+        // the smallest index of each set, so the partition does not depend on the visit order.
+        let mut next = 0;
+        while next < members.len() {
+            let i = members[next] as usize;
+            next += 1;
+            let w = self.windows[i];
+            if w.open_at(t_n) && w.partner != NONE && !in_cluster[w.partner as usize] {
+                self.uf.union(i as u32, w.partner);
+                in_cluster[w.partner as usize] = true;
+                members.push(w.partner);
+            }
+            if let kb @ 1.. = self.binary_of[i] {
+                let bin = binaries[kb as usize - 1];
+                for q in [bin.a, bin.b] {
+                    if q != NONE && !in_cluster[q as usize] {
+                        self.uf.union(i as u32, q);
+                        in_cluster[q as usize] = true;
+                        members.push(q);
                     }
                 }
-            }
-            if !changed {
-                break;
             }
         }
         binaries.retain(|b| !in_cluster[b.a as usize]);
         self.index_binaries(&binaries);
+        // Members in ascending order: each cluster lists its particles by index.
+        members.sort_unstable();
         let mut groups: BTreeMap<u32, Vec<u32>> = BTreeMap::new();
-        for i in 0..n {
-            if in_cluster[i] {
-                groups
-                    .entry(self.uf.find(i as u32))
-                    .or_default()
-                    .push(i as u32);
-            }
+        for &i in &members {
+            groups.entry(self.uf.find(i)).or_default().push(i);
         }
         let mut clusters: Vec<Vec<u32>> = groups.into_values().collect();
 
@@ -816,13 +822,22 @@ impl HybridState {
                 p.positions[i] = vec3::axpy(p.positions[i], dt, p.velocities[i]);
             }
         }
-        // 7. Windows that end within this step close their contact.
+        // 7. Windows that end within this step close their contact, in particle order (as a scan
+        // over every particle would), from the list of the ones opened.
         let t_end = t_n + dt;
-        for i in 0..n {
-            if self.windows[i].tau_e <= t_end {
-                self.close_window(i, events);
+        let mut opened = std::mem::take(&mut self.opened);
+        opened.sort_unstable();
+        opened.dedup();
+        opened.retain(|&i| {
+            let w = self.windows[i as usize];
+            let open = w.partner != NONE || w.wall != NO_WALL;
+            if open && w.tau_e <= t_end {
+                self.close_window(i as usize, events);
+                return false;
             }
-        }
+            open
+        });
+        self.opened = opened;
     }
 
     /// The edges of the step's contact graph (spec 5.2-1, 5.2-2, 5.2-4) and the union-find over
@@ -1179,6 +1194,7 @@ impl HybridState {
                 v_plus,
             );
             p.velocities[i] = v_plus;
+            self.opened.push(i as u32);
             self.windows[i] = Window {
                 partner,
                 wall: if partner == NONE { bin.wall } else { NO_WALL },
