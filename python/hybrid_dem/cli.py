@@ -79,7 +79,7 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--max-velocity", type=float, help="velocity cap v_max [m/s]")
     run.add_argument("--friction", type=float, help="Coulomb friction mu [-]")
     run.add_argument(
-        "--size-ratio", type=float, help="largest / smallest diameter [-], [1, 10] (1: monodisperse)"
+        "--size-ratio", type=float, help="largest / smallest diameter [-], [1, 10]; 1: monodisperse"
     )
     run.add_argument(
         "--size-distribution",
