@@ -711,9 +711,11 @@ def render_report(r: dict[str, Any]) -> str:
         "hybrid takes one step per collision time where the soft sphere takes ten, but each "
         "hybrid step costs several soft steps here: the swept contact prediction over a list "
         "with a larger skin, the classification and the clusters. Our soft-sphere baseline is "
-        "already fast (it about matches LAMMPS, see docs/validation.md), which leaves less to "
-        "gain than the paper's baseline did. Larger N run a shorter simulated time (column 2), "
-        "the same for both schemes.\n"
+        "already fast (faster than LAMMPS side by side, see docs/validation.md), which leaves "
+        "less to gain than the paper's baseline did. With more than one thread the ratio falls "
+        "with N: the soft sphere's force pass parallelises fully, while the hybrid's "
+        "classification, binaries and clusters run on one thread (right panel). Larger N run a "
+        "shorter simulated time (column 2), the same for both schemes.\n"
     )
 
     add("## 3. Energy decay, e = 0.9, phi = 0.5 (Figure 3, left)\n")
