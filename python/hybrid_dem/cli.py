@@ -146,8 +146,8 @@ def _parser() -> argparse.ArgumentParser:
         help="regenerate the paper's figures and the studies beyond it (REPORT.md)",
         description="Runs the paper's studies (Figures 2 and 3, the scheme table) and two beyond "
         "it (accuracy at equal cost, Haff's law) from the same initial states, and writes "
-        "DIR/REPORT.md with PNG figures, CSV files and results.json. Full mode takes about "
-        "15 minutes on 2 cores; --quick shrinks every study to finish in under two minutes.",
+        "DIR/REPORT.md with PNG figures, CSV files and results.json. Full mode takes about 6 "
+        "minutes on 2 cores; --quick shrinks every study to finish in under two minutes.",
     )
     paper.add_argument("--quick", action="store_true", help="small sizes and short times (CI)")
     paper.add_argument("--out", type=Path, default=Path("hybrid-dem-paper"), help="report folder")
