@@ -125,16 +125,28 @@ def test_cli_restart_refuses_case_options(
 @pytest.mark.skipif(sys.platform == "win32", reason="SIGINT semantics")
 def test_ctrl_c_leaves_valid_files_and_a_checkpoint(tmp_path: Path) -> None:
     exe = Path(sys.executable).with_name("hybrid-dem")
+
+    def default_sigint() -> None:
+        # A shell that starts jobs in the background (CI runners do) hands them SIGINT ignored;
+        # give the child the default, as a terminal would.
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+
     proc = subprocess.Popen(
         [str(exe), "run", "--n", "3000", "--end-time", "10", "--quiet", "--out", "o"],
         cwd=tmp_path,
         stderr=subprocess.PIPE,
         text=True,
         env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        preexec_fn=default_sigint,
     )
-    time.sleep(4.0)
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=60)
+    try:
+        time.sleep(4.0)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
     assert proc.returncode == 130, err
     out = tmp_path / "o"
     summary = json.loads((out / "summary.json").read_text())
