@@ -132,7 +132,8 @@ impl CaseFile {
 
     pub fn validate(&self) -> Result<()> {
         self.bounding_box.validate()?;
-        self.run.validate()
+        self.run.validate()?;
+        self.params().validate()
     }
 
     pub fn to_toml(&self) -> String {

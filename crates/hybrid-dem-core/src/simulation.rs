@@ -36,6 +36,50 @@ pub struct SimulationParams {
     pub n_sub: usize,
 }
 
+impl SimulationParams {
+    /// Checks the run parameters and their fit to the scheme (the hybrid is frictionless and
+    /// without gravity in this version); case files call it before any particle is generated.
+    pub fn validate(&self) -> Result<()> {
+        let params = self;
+        check("dt_factor", params.dt_factor).finite()?;
+        if params.dt_factor < 1.0 {
+            return Err(Error::config("dt_factor", params.dt_factor, "must be >= 1"));
+        }
+        for (k, &g) in params.gravity.iter().enumerate() {
+            check(&format!("gravity[{k}]"), g).finite()?;
+        }
+        if let Some(t) = params.threads {
+            if t == 0 {
+                return Err(Error::config(
+                    "threads",
+                    t,
+                    "must be >= 1 (or None for all cores)",
+                ));
+            }
+        }
+        if params.scheme == Scheme::Hybrid {
+            if params.n_sub < 1 {
+                return Err(Error::config("n_sub", params.n_sub, "must be >= 1"));
+            }
+            if params.friction != 0.0 {
+                return Err(Error::config(
+                    "friction",
+                    params.friction,
+                    "the hybrid scheme is frictionless in this version (friction = 0); use scheme \"soft\" for frictional particles",
+                ));
+            }
+            if params.gravity != [0.0; 3] {
+                return Err(Error::config(
+                    "gravity",
+                    format!("{:?}", params.gravity),
+                    "the hybrid scheme runs without gravity in this version (gravity = (0, 0, 0)); use scheme \"soft\" with gravity",
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
 impl Default for SimulationParams {
     fn default() -> Self {
         SimulationParams {
@@ -96,41 +140,7 @@ impl Simulation {
     /// Validates the input and prepares the first step (forces at t = 0).
     pub fn new(particles: Particles, domain: Domain, params: &SimulationParams) -> Result<Self> {
         let law = ContactLaw::new(params.stiffness, params.restitution, params.friction)?;
-        check("dt_factor", params.dt_factor).finite()?;
-        if params.dt_factor < 1.0 {
-            return Err(Error::config("dt_factor", params.dt_factor, "must be >= 1"));
-        }
-        for (k, &g) in params.gravity.iter().enumerate() {
-            check(&format!("gravity[{k}]"), g).finite()?;
-        }
-        if let Some(t) = params.threads {
-            if t == 0 {
-                return Err(Error::config(
-                    "threads",
-                    t,
-                    "must be >= 1 (or None for all cores)",
-                ));
-            }
-        }
-        if params.scheme == Scheme::Hybrid {
-            if params.n_sub < 1 {
-                return Err(Error::config("n_sub", params.n_sub, "must be >= 1"));
-            }
-            if params.friction != 0.0 {
-                return Err(Error::config(
-                    "friction",
-                    params.friction,
-                    "the hybrid scheme is frictionless in this version (friction = 0); use scheme \"soft\" for frictional particles",
-                ));
-            }
-            if params.gravity != [0.0; 3] {
-                return Err(Error::config(
-                    "gravity",
-                    format!("{:?}", params.gravity),
-                    "the hybrid scheme runs without gravity in this version (gravity = (0, 0, 0)); use scheme \"soft\" with gravity",
-                ));
-            }
-        }
+        params.validate()?;
         let mean_d = 2.0 * particles.radii.iter().sum::<f64>() / particles.len() as f64;
         let default_skin = if params.scheme == Scheme::Hybrid {
             0.2
