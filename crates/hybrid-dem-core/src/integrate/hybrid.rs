@@ -387,6 +387,72 @@ struct Component {
     wall: (u32, u8, f64),
 }
 
+/// A closed window, for reads of particles without a record.
+static CLOSED_WINDOW: Window = Window::CLOSED;
+
+/// The window records of all particles: a slot per particle into a pool of records, so a
+/// particle without an open window (most of them) costs 4 bytes instead of a 112-byte record.
+/// The pool reuses freed records last-in first-out, a deterministic order.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+struct WindowStore {
+    slot: Vec<u32>,
+    pool: Vec<Window>,
+    free: Vec<u32>,
+}
+
+impl WindowStore {
+    fn new(n: usize) -> Self {
+        WindowStore {
+            slot: vec![NONE; n],
+            pool: Vec::new(),
+            free: Vec::new(),
+        }
+    }
+    fn set(&mut self, i: usize, w: Window) {
+        let k = match self.slot[i] {
+            NONE => {
+                let k = self.free.pop().unwrap_or_else(|| {
+                    self.pool.push(Window::CLOSED);
+                    (self.pool.len() - 1) as u32
+                });
+                self.slot[i] = k;
+                k
+            }
+            k => k,
+        };
+        self.pool[k as usize] = w;
+    }
+    fn close(&mut self, i: usize) {
+        let k = self.slot[i];
+        if k != NONE {
+            self.pool[k as usize] = Window::CLOSED;
+            self.free.push(k);
+            self.slot[i] = NONE;
+        }
+    }
+    fn get_mut(&mut self, i: usize) -> Option<&mut Window> {
+        match self.slot[i] {
+            NONE => None,
+            k => Some(&mut self.pool[k as usize]),
+        }
+    }
+    /// Records open at time `t` [s] (freed records are closed).
+    fn open_count(&self, t: f64) -> usize {
+        self.pool.iter().filter(|w| w.open_at(t)).count()
+    }
+}
+
+impl std::ops::Index<usize> for WindowStore {
+    type Output = Window;
+    #[inline]
+    fn index(&self, i: usize) -> &Window {
+        match self.slot[i] {
+            NONE => &CLOSED_WINDOW,
+            k => &self.pool[k as usize],
+        }
+    }
+}
+
 /// What the contact-graph pass found in one chunk of particles, in particle order.
 #[derive(Debug, Default)]
 struct GraphChunk {
@@ -401,7 +467,7 @@ struct GraphChunk {
 pub struct HybridState {
     pub n_sub: usize,
     status: Vec<Status>,
-    windows: Vec<Window>,
+    windows: WindowStore,
     soft_pairs: BTreeMap<(u32, u32), SoftContact>,
     soft_walls: BTreeMap<(u32, u8), SoftContact>,
     pub counters: HybridCounters,
@@ -452,7 +518,7 @@ impl HybridState {
     /// Particles with a binary-collision window still open at time `t` [s], and persistent
     /// soft contacts of clusters (pairs and walls) carried into the next step.
     pub fn open_records(&self, t: f64) -> (usize, usize) {
-        let windows = self.windows.iter().filter(|w| w.open_at(t)).count();
+        let windows = self.windows.open_count(t);
         (windows, self.soft_pairs.len() + self.soft_walls.len())
     }
 
@@ -460,7 +526,7 @@ impl HybridState {
         HybridState {
             n_sub,
             status: vec![Status::Free; n],
-            windows: vec![Window::CLOSED; n],
+            windows: WindowStore::new(n),
             soft_pairs: BTreeMap::new(),
             soft_walls: BTreeMap::new(),
             counters: HybridCounters::default(),
@@ -478,9 +544,10 @@ impl HybridState {
     /// Keeps the window records consistent when a particle's coordinates are shifted by a
     /// periodic wrap.
     pub fn shift_particle(&mut self, i: usize, delta: Vec3) {
-        let w = &mut self.windows[i];
-        if w.partner != NONE || w.wall != NO_WALL {
-            w.x_c = vec3::add(w.x_c, delta);
+        if let Some(w) = self.windows.get_mut(i) {
+            if w.partner != NONE || w.wall != NO_WALL {
+                w.x_c = vec3::add(w.x_c, delta);
+            }
         }
     }
 
@@ -1047,7 +1114,7 @@ impl HybridState {
                 },
             ));
         }
-        self.windows[i] = Window::CLOSED;
+        self.windows.close(i);
     }
 
     fn index_binaries(&mut self, binaries: &[Binary]) {
@@ -1195,17 +1262,20 @@ impl HybridState {
             );
             p.velocities[i] = v_plus;
             self.opened.push(i as u32);
-            self.windows[i] = Window {
-                partner,
-                wall: if partner == NONE { bin.wall } else { NO_WALL },
-                tau_c,
-                tau_e: tau_c + bin.t_coll,
-                normal,
-                x_c,
-                v_minus,
-                u0: bin.u0,
-                lambda,
-            };
+            self.windows.set(
+                i,
+                Window {
+                    partner,
+                    wall: if partner == NONE { bin.wall } else { NO_WALL },
+                    tau_c,
+                    tau_e: tau_c + bin.t_coll,
+                    normal,
+                    x_c,
+                    v_minus,
+                    u0: bin.u0,
+                    lambda,
+                },
+            );
         }
         self.dissipated += bin.loss;
         let other = if bin.b == NONE {
@@ -1512,7 +1582,7 @@ impl HybridState {
             let gi = g as usize;
             p.positions[gi] = o.x[k];
             p.velocities[gi] = o.v[k];
-            self.windows[gi] = Window::CLOSED;
+            self.windows.close(gi);
             self.status[gi] = Status::Free;
             let keys: Vec<(u32, u32)> = self
                 .soft_pairs
