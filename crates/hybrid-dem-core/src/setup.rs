@@ -496,7 +496,7 @@ fn remove_overlaps(
     Err(Error::config(
         "solids_fraction",
         "too dense",
-        format!("overlap removal did not converge in {MAX_ITER} iterations; use a lower solids fraction"),
+        format!("overlap removal did not converge in {MAX_ITER} iterations; use a lower solids fraction (0.58 is reached at N = 4000, 0.6 is not)"),
     ))
 }
 
