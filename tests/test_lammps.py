@@ -97,6 +97,9 @@ def test_bad_data_files_get_clear_errors(tmp_path: Path) -> None:
     f.write_text(DATA.replace("2 1 0.003 2500", "2 1 0 2500"))
     with pytest.raises(hd.ConfigError, match="diameter must be > 0"):
         lammps.read_data(f)
+    f.write_text(DATA.replace("Atoms # sphere", "Atoms # atomic"))
+    with pytest.raises(hd.ConfigError, match="atom_style sphere"):
+        lammps.read_data(f)
     f.write_text("title\n\n5 atoms\n")
     with pytest.raises(hd.ConfigError, match="not a LAMMPS data file"):
         lammps.read_data(f)

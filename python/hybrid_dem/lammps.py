@@ -89,6 +89,13 @@ def read_data(path: str | Path) -> dict[str, Any]:
     }
     if "atoms" not in header or "Atoms" not in sections:
         raise ConfigError(f"invalid {path}: not a LAMMPS data file (no atoms count or Atoms)")
+    styles = [m[2] for m in found if m[1] == "Atoms" and m[2]]
+    style = styles[0].lstrip("#").strip() if styles else "sphere"
+    if style != "sphere":
+        raise ConfigError(
+            f"invalid {path}: Atoms # {style}: only atom_style sphere is read "
+            "(id type diameter density x y z)"
+        )
     if "xy xz yz" in header:
         raise ConfigError(f"invalid {path}: triclinic boxes are not supported (orthogonal only)")
     for kw in ("xlo xhi", "ylo yhi", "zlo zhi"):
