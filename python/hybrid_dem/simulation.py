@@ -290,8 +290,17 @@ class Simulation:
         truncated or damaged, or has another format version (nothing is half-read).
         """
         inner, text = _core.Simulation.load(Path(path), to_optional_int("threads", threads))
-        meta = json.loads(text)
-        s = meta["simulation"]
+        try:
+            meta = json.loads(text)
+            s = meta["simulation"]
+            float(s["stiffness"]), float(s["wall_time"])
+        except (ValueError, KeyError, TypeError):
+            from hybrid_dem.errors import CheckpointError
+
+            raise CheckpointError(
+                f"{path}: not a usable checkpoint: its metadata was not written by "
+                "hybrid_dem.Simulation.save"
+            ) from None
         sim = cls.__new__(cls)
         sim._sim = inner
         sim.stiffness = float(s["stiffness"])
