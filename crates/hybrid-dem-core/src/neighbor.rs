@@ -255,6 +255,12 @@ impl NeighborList {
     ) {
         let n = positions.len();
         let r_max = radii.iter().cloned().fold(0.0, f64::max);
+        if !carry_history {
+            // Nothing is carried over: free the old list first, so that the old and the new one
+            // never coexist (the peak memory of a rebuild).
+            self.entries = Vec::new();
+            self.xi = Vec::new();
+        }
         let grid = CellGrid::new(positions, domain, 2.0 * r_max + self.skin);
         let skin = self.skin;
         let cuts = par::chunk_cuts(n);
