@@ -487,6 +487,10 @@ pub struct HybridState {
     /// Particles whose window was opened and may still be open (a superset, possibly with
     /// repeats): the end-of-step close scans these instead of every particle.
     opened: Vec<u32>,
+    /// Scratch flags per particle, all false between steps: forced into a cluster by the
+    /// contact graph, and marked as a cluster member (reset from the lists that set them).
+    forced: Vec<bool>,
+    in_cluster: Vec<bool>,
 }
 
 /// The data of one particle that the pair pass reads, gathered once per step.
@@ -538,6 +542,8 @@ impl HybridState {
             slot: vec![NONE; n],
             hot: Vec::with_capacity(n),
             opened: Vec::new(),
+            forced: vec![false; n],
+            in_cluster: vec![false; n],
         }
     }
 
@@ -611,7 +617,7 @@ impl HybridState {
             involved.push(b);
         }
         involved.extend(wall_edges.iter().map(|e| e.0));
-        involved.extend((0..n as u32).filter(|&i| forced[i as usize]));
+        involved.extend(&forced);
         involved.sort_unstable();
         involved.dedup();
         let mut comps: Vec<Component> = Vec::new();
@@ -625,7 +631,7 @@ impl HybridState {
                 }
                 let c = &mut comps[self.slot[root] as usize];
                 c.particles += 1;
-                c.forced |= forced[i as usize];
+                c.forced |= self.forced[i as usize];
             }
             for &(a, b, t_c, _) in &pp_edges {
                 let c = &mut comps[self.slot[self.uf.find(a) as usize] as usize];
@@ -689,7 +695,7 @@ impl HybridState {
         // An involved particle is in a cluster unless its component is one of the binaries.
         // `members` lists the particles marked in `in_cluster`, so that the closure and the
         // grouping below visit them only, not every particle.
-        let mut in_cluster = vec![false; n];
+        let mut in_cluster = std::mem::take(&mut self.in_cluster);
         let mut members: Vec<u32> = Vec::new();
         let mut binary_roots: Vec<u32> = binaries.iter().map(|b| self.uf.find(b.a)).collect();
         binary_roots.sort_unstable();
@@ -807,6 +813,10 @@ impl HybridState {
             groups.entry(self.uf.find(i)).or_default().push(i);
         }
         let mut clusters: Vec<Vec<u32>> = groups.into_values().collect();
+        for &i in &members {
+            in_cluster[i as usize] = false;
+        }
+        self.in_cluster = in_cluster;
 
         // 5. Clusters with closure restarts; nothing is committed until every cluster has
         // converged, so absorbing an already integrated cluster only discards its outcome.
@@ -889,6 +899,9 @@ impl HybridState {
                 p.positions[i] = vec3::axpy(p.positions[i], dt, p.velocities[i]);
             }
         }
+        for &i in &forced {
+            self.forced[i as usize] = false;
+        }
         // 7. Windows that end within this step close their contact, in particle order (as a scan
         // over every particle would), from the list of the ones opened.
         let t_end = t_n + dt;
@@ -917,14 +930,14 @@ impl HybridState {
         p: &Particles,
         nl: &NeighborList,
         ctx: &StepContext,
-    ) -> (Vec<bool>, Vec<(u32, u32, f64, u8)>, Vec<(u32, u8, f64)>) {
+    ) -> (Vec<u32>, Vec<(u32, u32, f64, u8)>, Vec<(u32, u8, f64)>) {
         let n = p.len();
         let dt = ctx.dt;
         let t_n = ctx.t_n;
         let lengths = ctx.domain.lengths.unwrap_or([0.0; 3]);
         let walled = [0, 1, 2].map(|k| ctx.domain.walled(k));
         self.uf.reset(n);
-        let mut forced = vec![false; n];
+        let mut forced: Vec<u32> = Vec::new();
         let mut pp_edges: Vec<(u32, u32, f64, u8)> = Vec::new();
         let mut wall_edges: Vec<(u32, u8, f64)> = Vec::new();
         // What the pair pass reads of each particle, in one contiguous record.
@@ -1083,7 +1096,10 @@ impl HybridState {
                 self.uf.union(a, b);
             }
             for i in c.forced {
-                forced[i as usize] = true;
+                if !self.forced[i as usize] {
+                    self.forced[i as usize] = true;
+                    forced.push(i);
+                }
             }
             pp_edges.extend(c.pp);
             wall_edges.extend(c.walls);
