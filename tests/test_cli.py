@@ -152,3 +152,27 @@ def test_soft_scheme_from_the_cli(tmp_path: Path) -> None:
     summary = json.loads((out / "summary.json").read_text())
     assert summary["scheme"] == "soft" and summary["collisions"]["analytic_binaries"] == 0
     assert summary["dt"] == pytest.approx(summary["collision_time"] / 10)
+
+
+def test_warnings_reach_stderr_and_the_summary(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "o"
+    code = main(
+        [
+            "run",
+            "--n",
+            "200",
+            "--stiffness",
+            "20",
+            "--end-time",
+            "0.002",
+            "--quiet",
+            "--out",
+            str(out),
+        ]
+    )
+    assert code == 0
+    assert "hybrid-dem: warning: stiffness = 20" in capsys.readouterr().err
+    summary = json.loads((out / "summary.json").read_text())
+    assert any("overlaps up to" in w for w in summary["warnings"])

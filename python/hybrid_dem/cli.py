@@ -231,6 +231,7 @@ def _summary(
             str(k): v for k, v in enumerate(stats["order_histogram"]) if k >= 2
         },
         "packing": layout["packing"],
+        "warnings": list(sim._sim.warnings),
         "machine": {"python": platform.python_version(), "platform": platform.platform()},
     }
 
