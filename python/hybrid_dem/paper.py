@@ -392,20 +392,20 @@ def isolated_restitution(
     """
     r = 0.5 * DIAMETER
     u = 0.1
+    # The step does not depend on the phase: one resting pair gives it.
+    dt = hd.Simulation(
+        [[0.0, 0, 0], [3 * r, 0, 0]],
+        [[0.0, 0, 0], [0.0, 0, 0]],
+        r,
+        DENSITY,
+        K_N,
+        e,
+        scheme=scheme,
+        dt_factor=dt_factor,
+        threads=1,
+    ).dt
     out = np.empty(phases)
     for k in range(phases):
-        probe = hd.Simulation(
-            [[0.0, 0, 0], [3 * r, 0, 0]],
-            [[0.0, 0, 0], [0.0, 0, 0]],
-            r,
-            DENSITY,
-            K_N,
-            e,
-            scheme=scheme,
-            dt_factor=dt_factor,
-            threads=1,
-        )
-        dt = probe.dt
         gap = (2.0 + k / phases) * dt * 2 * u
         sim = hd.Simulation(
             [[0.0, 0, 0], [2 * r + gap, 0, 0]],

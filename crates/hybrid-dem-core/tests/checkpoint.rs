@@ -34,7 +34,7 @@ fn sim(scheme: Scheme, friction: f64, threads: usize) -> Simulation {
 }
 
 /// Everything a user can observe of a state, bit for bit.
-fn fingerprint(s: &mut Simulation) -> (Vec<u64>, String, u64) {
+fn fingerprint(s: &Simulation) -> (Vec<u64>, String, u64) {
     let sample = s.sample();
     let p = &s.particles;
     let bits = p
@@ -61,7 +61,7 @@ fn restart_is_bit_identical(scheme: Scheme, friction: f64, first: u64, second: u
     let (mut b, meta) = checkpoint::decode(&bytes, Path::new("mem"), Some(1)).unwrap();
     assert_eq!(meta, "{\"note\": 1}");
     b.run_steps(second, 7).unwrap();
-    let (x, y) = (fingerprint(&mut straight), fingerprint(&mut b));
+    let (x, y) = (fingerprint(&straight), fingerprint(&b));
     assert!(x.0 == y.0, "{scheme:?}: state differs after restart");
     assert_eq!(x.1, y.1, "{scheme:?}: diagnostics differ after restart");
     assert_eq!(x.2, y.2);
