@@ -140,6 +140,7 @@ pub fn decode(bytes: &[u8], path: &Path, threads: Option<usize>) -> Result<(Simu
     let mut sim: Simulation = postcard::from_bytes(state)
         .map_err(|e| refuse(path, format!("cannot decode the state: {e}")))?;
     sim.set_threads(threads)?;
+    sim.restore_derived();
     Ok((sim, metadata))
 }
 

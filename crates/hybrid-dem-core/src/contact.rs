@@ -129,15 +129,119 @@ pub struct ContactForce {
     pub dissipated_tangential: f64,
 }
 
+/// Share [-] of the kick interval `[t - h/2, t + h/2]` of a force evaluated at `t` during which
+/// the overlap is positive, with the overlap `delta` [m] (negative: a gap) extrapolated linearly
+/// at the normal speed `g_n` [m/s].
+///
+/// The LSD dashpot force jumps to `eta_n u0` at first touch and from `-eta_n e u0` to zero at
+/// separation. Velocity Verlet samples it once per step and applies the sample over the whole
+/// kick interval, so its impulse at either end of a contact is off by up to half a step's worth,
+/// depending on where in the step the contact starts: the restitution then scatters by -9 % ..
+/// +8 % around e = 0.5 at dt = t_coll/10. Weighting the dashpot by this share (and applying it
+/// to a gap that closes, or opened, within the interval) integrates the jump exactly to first
+/// order: the scatter drops to about 1 % (measured in `tests/soft_collisions.rs`). Symmetric in
+/// a and b; 1 in the bulk of a contact, where the step is short against `delta / g_n`.
+#[inline]
+pub fn dashpot_weight(delta: f64, g_n: f64, h: f64) -> f64 {
+    let s = 0.5 * h * g_n.abs();
+    if delta >= s {
+        1.0
+    } else if delta <= -s {
+        0.0
+    } else {
+        0.5 + 0.5 * delta / s
+    }
+}
+
+/// Correction factor of the normal dashpot for velocity Verlet with a half-step dashpot.
+///
+/// The one-step map of that integrator for the LSD oscillator, on (delta_n, g_{n-1/2}), has
+/// eigenvalues of modulus sqrt(1 - c) and phase theta per step, with c = eta_n h / m_eff and x =
+/// omega0 h. The amplitude ratio over one discrete half period, (1 - c)^(pi / (2 theta)), should
+/// be e; with E4's eta_n it is below e by 1.8 % (e = 0.5, dt = t_coll/10): the dashpot acts on a
+/// velocity half a step old. This factor phi(x) scales eta_n so that
+/// `0.5 ln(1 - c) / theta(c) = ln(e) / pi` holds exactly for the discrete map; phi -> 1 as
+/// h -> 0 (phi = 0.9695 for e = 0.5 at dt = t_coll/10, 0.9989 for e = 0.9), so the contact law
+/// itself (E1-E6) is unchanged. Tabulated once over x in [0, x_max] (ZETA and the step are fixed
+/// for a run) and interpolated linearly: the table error is below 1e-7.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct DashpotCorrection {
+    inv_dx: f64,
+    values: Vec<f64>,
+}
+
+impl DashpotCorrection {
+    const INTERVALS: usize = 512;
+
+    /// Table for damping ratio `zeta` [-] over `x = omega0 h` in `[0, x_max]` [-].
+    pub fn new(zeta: f64, x_max: f64) -> Self {
+        if zeta <= 0.0 || !(x_max > 0.0) || !x_max.is_finite() {
+            return DashpotCorrection::default();
+        }
+        let dx = x_max / Self::INTERVALS as f64;
+        let values = (0..=Self::INTERVALS)
+            .map(|k| discrete_dashpot_factor(zeta, k as f64 * dx))
+            .collect();
+        DashpotCorrection {
+            inv_dx: 1.0 / dx,
+            values,
+        }
+    }
+
+    /// phi(x) [-]; 1 without damping, and beyond the table (a step too long for the contact,
+    /// which the time-step checks refuse).
+    #[inline]
+    pub fn factor(&self, x: f64) -> f64 {
+        let u = x * self.inv_dx;
+        let k = u as usize;
+        if k + 1 >= self.values.len() {
+            return 1.0;
+        }
+        let f = u - k as f64;
+        self.values[k] + f * (self.values[k + 1] - self.values[k])
+    }
+}
+
+/// phi(x) of [`DashpotCorrection`] by bisection on c; 1 where the discrete map is not an
+/// oscillation (omega0 h near its stability limit 2).
+pub fn discrete_dashpot_factor(zeta: f64, x: f64) -> f64 {
+    if zeta <= 0.0 || x <= 0.0 {
+        return 1.0;
+    }
+    let target = -zeta / (1.0 - zeta * zeta).sqrt(); // ln(e) / pi, E3
+    // ratio(c) = 0.5 ln(1 - c) / theta(c); None where the map stops oscillating.
+    let ratio = |c: f64| {
+        let cos_theta = (2.0 - x * x - c) / (2.0 * (1.0 - c).sqrt());
+        (c < 1.0 && cos_theta.abs() < 1.0).then(|| 0.5 * (1.0 - c).ln() / cos_theta.acos())
+    };
+    let c0 = 2.0 * zeta * x;
+    let (mut lo, mut hi) = (0.0, 4.0 * c0);
+    for _ in 0..100 {
+        let c = 0.5 * (lo + hi);
+        match ratio(c) {
+            Some(r) if r > target => lo = c,
+            _ => hi = c,
+        }
+    }
+    let c = 0.5 * (lo + hi);
+    match ratio(c) {
+        Some(r) if (r - target).abs() <= 1e-9 * target.abs() => c / c0,
+        _ => 1.0,
+    }
+}
+
 /// Evaluates the LSD contact between body a and body b.
 ///
 /// * `n` - unit normal from a to b [-]; `delta` - overlap [m], > 0;
 /// * `g` - relative velocity of the contact points, `v_a - v_b + (R_a w_a + R_b w_b) x n` [m/s];
 /// * `m_eff` [kg]; `xi` - tangential spring [m], updated in place (unused when mu = 0);
-/// * `h` - the step over which `xi` grows and dissipation is accrued [s].
+/// * `h` - the step over which `xi` grows and dissipation is accrued [s];
+/// * `eta_scale` - factor on the normal dashpot [-]: 1 for the plain law, or the soft scheme's
+///   [`dashpot_weight`] times [`DashpotCorrection::factor`].
 ///
 /// Written so that swapping a and b (n -> -n, g -> -g, xi -> -xi) negates every vector output
 /// exactly: each pair is evaluated from both sides and must give opposite forces to round-off.
+#[allow(clippy::too_many_arguments)]
 #[inline]
 pub fn soft_contact(
     law: &ContactLaw,
@@ -147,9 +251,11 @@ pub fn soft_contact(
     m_eff: f64,
     xi: &mut Vec3,
     h: f64,
+    eta_scale: f64,
 ) -> ContactForce {
     let g_n = vec3::dot(g, n);
-    let eta_n = law.damping(m_eff);
+    let eta_law = law.damping(m_eff);
+    let eta_n = eta_law * eta_scale;
     let f_n_mag = law.stiffness * delta + eta_n * g_n;
     // The dashpot force, evaluated with the half-step velocity, acts in the two half kicks around
     // the full step, where the relative normal speed is g_full (the mean of the two half-step
@@ -166,7 +272,7 @@ pub fn soft_contact(
     };
     if law.friction > 0.0 {
         let k_t = law.tangential_stiffness();
-        let eta_t = TANGENTIAL_STIFFNESS_RATIO * eta_n;
+        let eta_t = TANGENTIAL_STIFFNESS_RATIO * eta_law;
         let g_t = vec3::axpy(g, -g_n, n);
         // Rotate the stored spring into the current tangent plane, keeping its length.
         let old_len2 = vec3::norm2(*xi);
@@ -191,6 +297,29 @@ pub fn soft_contact(
         *xi = xi_new;
     }
     out
+}
+
+/// The dashpot alone, for a gap `-delta` that closes (or opened) within the kick interval of
+/// this force evaluation: `eta_scale` is the [`dashpot_weight`] share (times the correction);
+/// no spring and no tangential force act on a gap. Same arguments as [`soft_contact`].
+#[inline]
+pub fn gap_dashpot(
+    law: &ContactLaw,
+    n: Vec3,
+    g_n: f64,
+    m_eff: f64,
+    h: f64,
+    eta_scale: f64,
+) -> ContactForce {
+    let eta_n = law.damping(m_eff) * eta_scale;
+    let f_n_mag = eta_n * g_n;
+    let g_full = g_n - 0.5 * h * f_n_mag / m_eff;
+    ContactForce {
+        force: vec3::scale(n, -f_n_mag),
+        tangential: vec3::ZERO,
+        dissipated_normal: eta_n * g_n * g_full * h,
+        dissipated_tangential: 0.0,
+    }
 }
 
 #[cfg(test)]
@@ -229,6 +358,40 @@ mod tests {
     }
 
     #[test]
+    fn dashpot_correction_matches_the_discrete_map() {
+        // omega0 h at dt = t_coll/10 is pi / (10 sqrt(1 - zeta^2)).
+        let x10 = |e: f64| PI / (10.0 * (1.0 - damping_ratio(e).powi(2)).sqrt());
+        assert_eq!(discrete_dashpot_factor(0.0, 0.3), 1.0);
+        // Values of the independent 1-D model of the integrator used to design it.
+        let phi = discrete_dashpot_factor(damping_ratio(0.5), x10(0.5));
+        assert!((phi - 0.9695).abs() < 1e-4, "{phi}");
+        let phi = discrete_dashpot_factor(damping_ratio(0.9), x10(0.9));
+        assert!((phi - 0.9989).abs() < 1e-4, "{phi}");
+        // First order in h: phi -> 1 as h -> 0.
+        let z = damping_ratio(0.5);
+        let (a, b) = (discrete_dashpot_factor(z, 1e-3), discrete_dashpot_factor(z, 2e-3));
+        assert!((1.0 - b) / (1.0 - a) > 1.9 && (1.0 - b) / (1.0 - a) < 2.1);
+        // The table reproduces the direct solve.
+        let table = DashpotCorrection::new(z, 0.5);
+        for k in 1..50 {
+            let x = 0.01 * k as f64;
+            let (t, d) = (table.factor(x), discrete_dashpot_factor(z, x));
+            assert!((t - d).abs() < 1e-7, "x={x}: {t} vs {d}");
+        }
+        assert_eq!(table.factor(0.6), 1.0, "beyond the table");
+    }
+
+    #[test]
+    fn dashpot_weight_is_the_share_of_the_interval_in_contact() {
+        let h = 1e-5;
+        assert_eq!(dashpot_weight(1e-6, 0.1, h), 1.0); // deep: 0.5 h g = 5e-7
+        assert_eq!(dashpot_weight(-1e-6, 0.1, h), 0.0); // gap closes after the interval
+        assert_eq!(dashpot_weight(0.0, 0.1, h), 0.5); // touches at the evaluation
+        assert!((dashpot_weight(2.5e-7, -0.1, h) - 0.75).abs() < 1e-12);
+        assert_eq!(dashpot_weight(1e-9, 0.0, h), 1.0);
+    }
+
+    #[test]
     fn swapping_bodies_negates_force_exactly() {
         let law = ContactLaw::new(2e4, 0.8, 0.4).unwrap();
         let n = {
@@ -238,7 +401,7 @@ mod tests {
         let g = [0.11, 0.05, -0.2];
         let mut xi_a = [1e-6, 2e-6, -1e-6];
         let mut xi_b = vec3::neg(xi_a);
-        let fa = soft_contact(&law, n, 1e-5, g, 1e-5, &mut xi_a, 1e-6);
+        let fa = soft_contact(&law, n, 1e-5, g, 1e-5, &mut xi_a, 1e-6, 0.9);
         let fb = soft_contact(
             &law,
             vec3::neg(n),
@@ -247,6 +410,7 @@ mod tests {
             1e-5,
             &mut xi_b,
             1e-6,
+            0.9,
         );
         assert_eq!(fa.force, vec3::neg(fb.force));
         assert_eq!(xi_a, vec3::neg(xi_b));

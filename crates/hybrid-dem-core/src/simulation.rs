@@ -2,7 +2,7 @@
 //! diagnostics and the thread pool, and advances them with the chosen scheme.
 
 use crate::collisions::{CollisionStatistics, CollisionTracker, ContactChange};
-use crate::contact::{effective_mass, ContactLaw};
+use crate::contact::{effective_mass, ContactLaw, DashpotCorrection};
 use crate::diagnostics::Sample;
 use crate::domain::{Domain, Wall};
 use crate::error::{check, Error, Result};
@@ -131,6 +131,9 @@ pub struct Simulation {
     /// Not part of a checkpoint: results do not depend on it, and a restart picks its own.
     #[serde(skip)]
     threads: std::sync::Arc<par::Threads>,
+    /// Soft scheme's dashpot correction table (derived from the law and dt; rebuilt on load).
+    #[serde(skip)]
+    dashpot: DashpotCorrection,
     samples: Vec<Sample>,
     /// Cautions about the input found at construction (see [`Simulation::warnings`]).
     warnings: Vec<String>,
@@ -181,6 +184,7 @@ impl Simulation {
             scan: None,
             threads: std::sync::Arc::new(par::Threads::new(params.threads)?),
             neighbors: NeighborList::new(skin),
+            dashpot: DashpotCorrection::default(),
             samples: Vec::new(),
             particles,
             domain,
@@ -195,11 +199,14 @@ impl Simulation {
             warnings,
         };
         sim.change_buffers = vec![Vec::new(); sim.cuts.len() - 1];
+        sim.restore_derived();
         let threads = sim.threads.clone();
         threads.install(|| {
             sim.rebuild_neighbors();
             if sim.scheme == Scheme::Soft {
-                sim.compute_forces(0.0);
+                let v_max = sim.particles.velocities.iter().map(|&v| vec3::norm2(v));
+                let band = sim.gap_band(v_max.fold(0.0, f64::max).sqrt());
+                sim.compute_forces(0.0, band);
             }
         });
         Ok(sim)
@@ -222,6 +229,29 @@ impl Simulation {
         self.step as f64 * self.dt
     }
     /// Uses `threads` workers from now on (`None` = all cores); results do not depend on it.
+    /// Rebuilds what a checkpoint does not store because it follows from the rest.
+    pub(crate) fn restore_derived(&mut self) {
+        // The largest omega0 h is that of the lightest pair (m_eff = m_min / 2).
+        let m_min = self.particles.masses.iter().copied().fold(f64::INFINITY, f64::min);
+        let x_max = self.dt * (2.0 * self.law.stiffness / m_min).sqrt();
+        self.dashpot = if self.scheme == Scheme::Soft {
+            DashpotCorrection::new(self.law.zeta, x_max * (1.0 + 1e-9))
+        } else {
+            DashpotCorrection::default()
+        };
+    }
+
+    /// Gap band [m] of the soft scheme's end-of-contact dashpot for largest speed `v_max`
+    /// [m/s]: no pair closes by more than `2 v_max dt` in a step, and the dashpot of a gap acts
+    /// only within half of that (`contact::dashpot_weight`); 0 without damping.
+    fn gap_band(&self, v_max: f64) -> f64 {
+        if self.law.zeta > 0.0 {
+            self.dt * v_max * (1.0 + 1e-12)
+        } else {
+            0.0
+        }
+    }
+
     pub fn set_threads(&mut self, threads: Option<usize>) -> Result<()> {
         if threads == Some(0) {
             return Err(Error::config(
@@ -365,12 +395,15 @@ impl Simulation {
     /// half kick is left pending and fused into the next step's pass.
     fn soft_step(&mut self) -> Result<()> {
         let h = self.dt;
-        let max_disp2 = self.kick_drift(h)?;
-        let half_skin = 0.5 * self.neighbors.skin;
+        let (max_disp2, max_speed2) = self.kick_drift(h)?;
+        let band = self.gap_band(max_speed2.sqrt());
+        // Pairs within the band of contact must be in the list: a pair outside it has come
+        // closer by at most twice the largest displacement since the build.
+        let half_skin = (0.5 * (self.neighbors.skin - band)).max(0.0);
         if max_disp2 > half_skin * half_skin {
             self.rebuild_neighbors();
         }
-        self.compute_forces(h);
+        self.compute_forces(h, band);
         self.pending_kick = true;
         self.step += 1;
         Ok(())
@@ -497,9 +530,9 @@ impl Simulation {
     /// The pending second half kick of the last step (if any), the first half kick of this one
     /// and the drift in one pass: `v += (F/m + g) h/2` (twice, in that order, so the rounding
     /// is that of two separate kicks), `x += v h`. Returns the
-    /// largest squared displacement since the last neighbour build [m^2]; fails on a non-finite
-    /// position or a particle that left the box.
-    fn kick_drift(&mut self, h: f64) -> Result<f64> {
+    /// largest squared displacement since the last neighbour build [m^2] and the largest squared
+    /// speed [m^2/s^2]; fails on a non-finite position or a particle that left the box.
+    fn kick_drift(&mut self, h: f64) -> Result<(f64, f64)> {
         let (lo, hi) = self.wall_planes();
         let p = &mut self.particles;
         let g = self.gravity;
@@ -520,6 +553,7 @@ impl Simulation {
         // other axes are infinite, and NaN fails every comparison, so one test covers both.
         let results = par::map(items, |(((x, v), w), c)| {
             let mut max2 = 0.0f64;
+            let mut speed2 = 0.0f64;
             let mut bad = None;
             for k in 0..x.len() {
                 let i = c[0] + k;
@@ -528,6 +562,7 @@ impl Simulation {
                 }
                 soft::half_kick(&mut v[k], &mut w[k], &loads[i], im[i], ii[i], g, h, rotate);
                 x[k] = vec3::axpy(x[k], h, v[k]);
+                speed2 = speed2.max(vec3::norm2(v[k]));
                 let (p, r) = (x[k], radii[i]);
                 let ok = (p[0] > lo[0] - r)
                     & (p[0] < hi[0] + r)
@@ -540,10 +575,10 @@ impl Simulation {
                 }
                 max2 = max2.max(vec3::norm2(vec3::sub(x[k], refs[i])));
             }
-            (max2, bad)
+            (max2, speed2, bad)
         });
         self.pending_kick = false;
-        if let Some(i) = results.iter().find_map(|r| r.1) {
+        if let Some(i) = results.iter().find_map(|r| r.2) {
             let x = self.particles.positions[i];
             let what = if vec3::is_finite(x) && vec3::is_finite(self.particles.velocities[i]) {
                 "left the box through a wall (the contact stiffness is too low for its speed, or the time step too long)".to_string()
@@ -558,7 +593,9 @@ impl Simulation {
                 what,
             });
         }
-        Ok(results.iter().map(|r| r.0).fold(0.0, f64::max))
+        Ok(results
+            .iter()
+            .fold((0.0, 0.0), |(a, b), r| (f64::max(a, r.0), f64::max(b, r.1))))
     }
 
     /// Wall planes per axis [m]: (0, L) on walled axes, (-inf, +inf) on periodic or open ones.
@@ -614,7 +651,7 @@ impl Simulation {
 
     /// Evaluates all contact forces at the current positions with the current velocities, and
     /// feeds started/ended contacts to the collision statistics.
-    fn compute_forces(&mut self, h: f64) {
+    fn compute_forces(&mut self, h: f64, band: f64) {
         let (wall_lo, wall_hi) = self.wall_planes();
         let p = &self.particles;
         let inp = ForceInputs {
@@ -630,6 +667,9 @@ impl Simulation {
             wall_lo,
             wall_hi,
             h,
+            kick: self.dt,
+            band,
+            dashpot: &self.dashpot,
         };
         let cuts = &self.cuts;
         let nl = &mut self.neighbors;

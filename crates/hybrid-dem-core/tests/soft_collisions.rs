@@ -3,17 +3,18 @@
 //!
 //! The rebound speed of an exact LSD contact is e u0 (E10) and it lasts t_coll (E6). Velocity
 //! Verlet at dt = t_coll / 10 samples the contact with about ten points, so the restitution it
-//! produces depends on the phase at which the contact starts within a step: the spec measured
-//! e = 1 -> 0.998..1.002, 0.9 -> 0.894..0.921, 0.7 -> 0.679..0.744, with phase averages within
-//! 0.3 % of e. The tolerances below (3 % for e >= 0.9 and 10 % for e = 0.5 at t_coll/10, 1 % at
-//! t_coll/100, phase average within 1 %) are the foundation issue's and sit above those
-//! measured spreads; the duration is resolved only to one step by construction.
+//! produces depends on the phase at which the contact starts within a step. With the plain
+//! half-step dashpot (the LAMMPS `nve/sphere` convention) the spread at e = 0.5 was 0.455..0.540
+//! and the phase average 0.490 (-2.0 %); the dashpot's end-of-contact weighting and its match
+//! to the discrete map (contact.rs: `dashpot_weight`, `DashpotCorrection`) bring it to
+//! 0.4962..0.5074, phase average 0.5021 (+0.4 %), and e = 0.9 to 0.8962..0.9040 (measured here
+//! over 40 phases).
 //!
-//! Known gap, measured here: the dashpot sees the half-step velocity (the LAMMPS `nve/sphere`
-//! convention), a lag whose bias grows like zeta^2. Phase-averaged restitution at t_coll/10 is
-//! 1.0000 (e = 1) and 0.9000 (e = 0.9), but 0.4902 (-2.0 %, pair) and 0.4939 (-1.2 %, wall) for
-//! e = 0.5, above the foundation issue's 1 %. The e = 0.5 phase average is therefore held to
-//! 2.5 %, which still catches any regression of the integrator, while e >= 0.9 keeps 1 %.
+//! Tolerances: the foundation issue asks for 3 % (e >= 0.9) and 10 % (e = 0.5) per phase at
+//! t_coll/10, 1 % at t_coll/100 and 1 % for the phase average. We hold the per-phase values at
+//! t_coll/10 to 1 % (e >= 0.9) and 2.5 % (e = 0.5), about twice the measured spread, so that a
+//! regression to the plain dashpot (8-9 % at e = 0.5, 2.4 % at e = 0.9) fails; the duration is
+//! resolved only to one step by construction.
 
 use hybrid_dem_core::*;
 
@@ -45,6 +46,9 @@ fn collide(sim: &mut Simulation) -> u64 {
             started = true;
             in_contact += 1;
         } else if started {
+            // The dashpot of the opening gap still acts within the kick interval of the first
+            // step without overlap (contact::dashpot_weight): let it finish.
+            sim.run_steps(2, u64::MAX).unwrap();
             return in_contact;
         }
     }
@@ -109,8 +113,8 @@ fn wall(e: f64, dt_factor: f64, phase: f64) -> (f64, u64, f64) {
 }
 
 fn check_restitution(kind: &str, f: fn(f64, f64, f64) -> (f64, u64, f64)) {
-    let phases: Vec<f64> = (0..20).map(|k| k as f64 / 20.0).collect();
-    for &(e, tol10) in &[(1.0, 0.03), (0.9, 0.03), (0.5, 0.10)] {
+    let phases: Vec<f64> = (0..40).map(|k| k as f64 / 40.0).collect();
+    for &(e, tol10) in &[(1.0, 0.01), (0.9, 0.01), (0.5, 0.025)] {
         for &(factor, tol) in &[(10.0, tol10), (100.0, 0.01)] {
             let mut sum = 0.0;
             let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
@@ -134,13 +138,10 @@ fn check_restitution(kind: &str, f: fn(f64, f64, f64) -> (f64, u64, f64)) {
             println!(
                 "{kind} e={e} dt=t_coll/{factor}: restitution {lo:.4}..{hi:.4}, phase average {mean:.4}"
             );
-            if factor == 10.0 {
-                let tol_mean = if e >= 0.9 { 0.01 } else { 0.025 };
-                assert!(
-                    (mean / e - 1.0).abs() <= tol_mean,
-                    "{kind} e={e}: phase average {mean}"
-                );
-            }
+            assert!(
+                (mean / e - 1.0).abs() <= 0.01,
+                "{kind} e={e} dt=t_coll/{factor}: phase average {mean}"
+            );
         }
     }
 }

@@ -1474,6 +1474,7 @@ impl HybridState {
                         m_eff,
                         &mut xi,
                         hstep,
+                        1.0,
                     );
                     f[la] = vec3::add(f[la], cf.force);
                     f[lb] = vec3::sub(f[lb], cf.force);
@@ -1503,7 +1504,7 @@ impl HybridState {
                         if touching {
                             let mut xi = vec3::ZERO;
                             let n = wall.normal();
-                            let cf = soft_contact(law, n, -gap, v[k], masses[k], &mut xi, hstep);
+                            let cf = soft_contact(law, n, -gap, v[k], masses[k], &mut xi, hstep, 1.0);
                             f[k] = vec3::add(f[k], cf.force);
                             dissipated += cf.dissipated_normal;
                         }

@@ -8,7 +8,9 @@
 //!   x += v h                                    # drift; track max displacement, check finite
 //!   if max |x - x_ref| > skin/2: rebuild Verlet list (cell list), carry contact history
 //!   F, T = sum over contacts of E29-E31 at x(t+h), with the half-step velocities
-//!          (dashpot and tangential spring use v(t+h/2), as LAMMPS nve/sphere)
+//!          (dashpot and tangential spring use v(t+h/2), as LAMMPS nve/sphere); the normal
+//!          dashpot is weighted by the share of the kick interval in contact (also for a gap
+//!          that closes or opened within it) and matched to the discrete map (contact.rs)
 //!   v += (F/m + g) h/2;  w += T/I h/2           # second half kick
 //! ```
 //!
@@ -18,7 +20,9 @@
 //! particles and bit-identical for any thread count.
 
 use crate::collisions::{Body, ContactChange};
-use crate::contact::{effective_mass, soft_contact, ContactLaw};
+use crate::contact::{
+    dashpot_weight, effective_mass, gap_dashpot, soft_contact, ContactLaw, DashpotCorrection,
+};
 use crate::domain::Wall;
 use crate::neighbor::Entry;
 use crate::vec3::{self, Vec3};
@@ -47,6 +51,25 @@ pub struct ForceInputs<'a> {
     pub wall_hi: Vec3,
     /// Step [s] over which springs grow and dissipation accrues.
     pub h: f64,
+    /// Interval [s] over which this evaluation's forces act (the time step, also at t = 0).
+    pub kick: f64,
+    /// Gaps [m] below which the dashpot of a closing or opening contact can act within the kick
+    /// interval: `kick` times the largest speed, or 0 without damping.
+    pub band: f64,
+    pub dashpot: &'a DashpotCorrection,
+}
+
+impl ForceInputs<'_> {
+    /// Factor on the normal dashpot of a contact or gap `delta` [m] closing at `g_n` [m/s]
+    /// (see [`dashpot_weight`] and [`DashpotCorrection`]).
+    #[inline]
+    fn eta_scale(&self, delta: f64, g_n: f64, m_eff: f64) -> f64 {
+        if self.band == 0.0 {
+            return 1.0;
+        }
+        let x = self.kick * (self.law.stiffness / m_eff).sqrt();
+        dashpot_weight(delta, g_n, self.kick) * self.dashpot.factor(x)
+    }
 }
 
 /// Mutable per-particle outputs of the force kernel.
@@ -101,7 +124,8 @@ pub fn particle_forces(i: usize, inp: &ForceInputs, mut out: ForceOutputs) {
             } else {
                 &mut scratch
             };
-            let cf = soft_contact(inp.law, n, delta, g, m_eff, spring, inp.h);
+            let scale = inp.eta_scale(delta, vec3::dot(g, n), m_eff);
+            let cf = soft_contact(inp.law, n, delta, g, m_eff, spring, inp.h, scale);
             load.force = vec3::add(load.force, cf.force);
             if friction {
                 load.torque =
@@ -119,29 +143,45 @@ pub fn particle_forces(i: usize, inp: &ForceInputs, mut out: ForceOutputs) {
                     });
                 }
             }
-        } else if e.touching {
-            e.touching = false;
-            if friction {
-                out.xi[k] = vec3::ZERO;
+        } else {
+            if e.touching {
+                e.touching = false;
+                if friction {
+                    out.xi[k] = vec3::ZERO;
+                }
+                if i < j {
+                    out.changes.push(ContactChange {
+                        particle: i as u32,
+                        other: Body::Particle(e.j),
+                        started: false,
+                    });
+                }
             }
-            if i < j {
-                out.changes.push(ContactChange {
-                    particle: i as u32,
-                    other: Body::Particle(e.j),
-                    started: false,
-                });
+            let reach = sigma + inp.band;
+            if inp.band > 0.0 && dist2 < reach * reach {
+                let dist = dist2.sqrt();
+                let n = vec3::scale(d, 1.0 / dist);
+                let g_n = vec3::dot(vec3::sub(v_i, inp.velocities[j]), n);
+                let m_eff = effective_mass(m_i, inp.masses[j]);
+                let scale = inp.eta_scale(sigma - dist, g_n, m_eff);
+                if scale > 0.0 {
+                    let cf = gap_dashpot(inp.law, n, g_n, m_eff, inp.h, scale);
+                    load.force = vec3::add(load.force, cf.force);
+                    diss[0] += 0.5 * cf.dissipated_normal;
+                }
             }
         }
     }
     // Most particles touch no wall: one branch-free test against the wall planes (infinitely far
     // on open axes) skips the per-wall bookkeeping.
     let (lo, hi) = (inp.wall_lo, inp.wall_hi);
-    let near = (xi_pos[0] - r_i < lo[0])
-        | (xi_pos[0] + r_i > hi[0])
-        | (xi_pos[1] - r_i < lo[1])
-        | (xi_pos[1] + r_i > hi[1])
-        | (xi_pos[2] - r_i < lo[2])
-        | (xi_pos[2] + r_i > hi[2]);
+    let r_b = r_i + inp.band;
+    let near = (xi_pos[0] - r_b < lo[0])
+        | (xi_pos[0] + r_b > hi[0])
+        | (xi_pos[1] - r_b < lo[1])
+        | (xi_pos[1] + r_b > hi[1])
+        | (xi_pos[2] - r_b < lo[2])
+        | (xi_pos[2] + r_b > hi[2]);
     for axis in 0..3 {
         if !(near || *out.wall_touching != 0) || !inp.walled[axis] {
             continue;
@@ -154,7 +194,7 @@ pub fn particle_forces(i: usize, inp: &ForceInputs, mut out: ForceOutputs) {
             let gap = plane.gap(xi_pos, r_i, inp.lengths);
             let bit = 1u8 << plane.index();
             let was = *out.wall_touching & bit != 0;
-            if gap >= 0.0 && !was {
+            if gap >= inp.band && !was {
                 continue;
             }
             let wall = Body::Wall(plane.index());
@@ -166,7 +206,8 @@ pub fn particle_forces(i: usize, inp: &ForceInputs, mut out: ForceOutputs) {
                     Some(s) => &mut s[axis],
                     None => &mut scratch,
                 };
-                let cf = soft_contact(inp.law, n, -gap, g, m_i, spring, inp.h);
+                let scale = inp.eta_scale(-gap, vec3::dot(g, n), m_i);
+                let cf = soft_contact(inp.law, n, -gap, g, m_i, spring, inp.h, scale);
                 load.force = vec3::add(load.force, cf.force);
                 if friction {
                     load.torque =
@@ -183,15 +224,27 @@ pub fn particle_forces(i: usize, inp: &ForceInputs, mut out: ForceOutputs) {
                     });
                 }
             } else {
-                *out.wall_touching &= !bit;
-                if let Some(s) = out.wall_xi.as_deref_mut() {
-                    s[axis] = vec3::ZERO;
+                if was {
+                    *out.wall_touching &= !bit;
+                    if let Some(s) = out.wall_xi.as_deref_mut() {
+                        s[axis] = vec3::ZERO;
+                    }
+                    out.changes.push(ContactChange {
+                        particle: i as u32,
+                        other: wall,
+                        started: false,
+                    });
                 }
-                out.changes.push(ContactChange {
-                    particle: i as u32,
-                    other: wall,
-                    started: false,
-                });
+                if gap < inp.band {
+                    let n = plane.normal();
+                    let g_n = vec3::dot(v_i, n);
+                    let scale = inp.eta_scale(-gap, g_n, m_i);
+                    if scale > 0.0 {
+                        let cf = gap_dashpot(inp.law, n, g_n, m_i, inp.h, scale);
+                        load.force = vec3::add(load.force, cf.force);
+                        diss[0] += cf.dissipated_normal;
+                    }
+                }
             }
         }
     }
