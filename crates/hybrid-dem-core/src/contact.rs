@@ -168,6 +168,9 @@ pub fn dashpot_weight(delta: f64, g_n: f64, h: f64) -> f64 {
 pub struct DashpotCorrection {
     inv_dx: f64,
     values: Vec<f64>,
+    /// Equal masses (the common case): (m_eff of a pair [kg], its factor, m_eff of a wall
+    /// contact [kg], its factor), so that most contacts skip the square root and the lookup.
+    uniform: Option<(f64, f64, f64, f64)>,
 }
 
 impl DashpotCorrection {
@@ -175,7 +178,7 @@ impl DashpotCorrection {
 
     /// Table for damping ratio `zeta` [-] over `x = omega0 h` in `[0, x_max]` [-].
     pub fn new(zeta: f64, x_max: f64) -> Self {
-        if zeta <= 0.0 || !(x_max > 0.0) || !x_max.is_finite() {
+        if zeta <= 0.0 || x_max.is_nan() || x_max <= 0.0 || x_max.is_infinite() {
             return DashpotCorrection::default();
         }
         let dx = x_max / Self::INTERVALS as f64;
@@ -185,7 +188,33 @@ impl DashpotCorrection {
         DashpotCorrection {
             inv_dx: 1.0 / dx,
             values,
+            uniform: None,
         }
+    }
+
+    /// The same table with the factors of one particle mass `m` [kg] precomputed for step `h`
+    /// [s] and stiffness `k` [N/m].
+    pub fn with_uniform_mass(mut self, m: f64, h: f64, k: f64) -> Self {
+        if !self.values.is_empty() {
+            let (pp, pw) = (effective_mass(m, m), m);
+            let f = |m_eff: f64| self.factor(h * (k / m_eff).sqrt());
+            self.uniform = Some((pp, f(pp), pw, f(pw)));
+        }
+        self
+    }
+
+    /// phi for a contact of effective mass `m_eff` [kg] at step `h` [s], stiffness `k` [N/m].
+    #[inline]
+    pub fn factor_for(&self, m_eff: f64, h: f64, k: f64) -> f64 {
+        if let Some((pp, f_pp, pw, f_pw)) = self.uniform {
+            if m_eff == pp {
+                return f_pp;
+            }
+            if m_eff == pw {
+                return f_pw;
+            }
+        }
+        self.factor(h * (k / m_eff).sqrt())
     }
 
     /// phi(x) [-]; 1 without damping, and beyond the table (a step too long for the contact,
@@ -209,7 +238,7 @@ pub fn discrete_dashpot_factor(zeta: f64, x: f64) -> f64 {
         return 1.0;
     }
     let target = -zeta / (1.0 - zeta * zeta).sqrt(); // ln(e) / pi, E3
-    // ratio(c) = 0.5 ln(1 - c) / theta(c); None where the map stops oscillating.
+                                                     // ratio(c) = 0.5 ln(1 - c) / theta(c); None where the map stops oscillating.
     let ratio = |c: f64| {
         let cos_theta = (2.0 - x * x - c) / (2.0 * (1.0 - c).sqrt());
         (c < 1.0 && cos_theta.abs() < 1.0).then(|| 0.5 * (1.0 - c).ln() / cos_theta.acos())
@@ -369,7 +398,10 @@ mod tests {
         assert!((phi - 0.9989).abs() < 1e-4, "{phi}");
         // First order in h: phi -> 1 as h -> 0.
         let z = damping_ratio(0.5);
-        let (a, b) = (discrete_dashpot_factor(z, 1e-3), discrete_dashpot_factor(z, 2e-3));
+        let (a, b) = (
+            discrete_dashpot_factor(z, 1e-3),
+            discrete_dashpot_factor(z, 2e-3),
+        );
         assert!((1.0 - b) / (1.0 - a) > 1.9 && (1.0 - b) / (1.0 - a) < 2.1);
         // The table reproduces the direct solve.
         let table = DashpotCorrection::new(z, 0.5);

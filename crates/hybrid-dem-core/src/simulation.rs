@@ -232,10 +232,21 @@ impl Simulation {
     /// Rebuilds what a checkpoint does not store because it follows from the rest.
     pub(crate) fn restore_derived(&mut self) {
         // The largest omega0 h is that of the lightest pair (m_eff = m_min / 2).
-        let m_min = self.particles.masses.iter().copied().fold(f64::INFINITY, f64::min);
+        let m_min = self
+            .particles
+            .masses
+            .iter()
+            .copied()
+            .fold(f64::INFINITY, f64::min);
         let x_max = self.dt * (2.0 * self.law.stiffness / m_min).sqrt();
+        let masses = &self.particles.masses;
         self.dashpot = if self.scheme == Scheme::Soft {
-            DashpotCorrection::new(self.law.zeta, x_max * (1.0 + 1e-9))
+            let table = DashpotCorrection::new(self.law.zeta, x_max * (1.0 + 1e-9));
+            if masses.iter().all(|&m| m == masses[0]) {
+                table.with_uniform_mass(masses[0], self.dt, self.law.stiffness)
+            } else {
+                table
+            }
         } else {
             DashpotCorrection::default()
         };

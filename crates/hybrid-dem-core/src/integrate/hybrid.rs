@@ -1504,7 +1504,8 @@ impl HybridState {
                         if touching {
                             let mut xi = vec3::ZERO;
                             let n = wall.normal();
-                            let cf = soft_contact(law, n, -gap, v[k], masses[k], &mut xi, hstep, 1.0);
+                            let cf =
+                                soft_contact(law, n, -gap, v[k], masses[k], &mut xi, hstep, 1.0);
                             f[k] = vec3::add(f[k], cf.force);
                             dissipated += cf.dissipated_normal;
                         }

@@ -67,8 +67,10 @@ impl ForceInputs<'_> {
         if self.band == 0.0 {
             return 1.0;
         }
-        let x = self.kick * (self.law.stiffness / m_eff).sqrt();
-        dashpot_weight(delta, g_n, self.kick) * self.dashpot.factor(x)
+        let phi = self
+            .dashpot
+            .factor_for(m_eff, self.kick, self.law.stiffness);
+        dashpot_weight(delta, g_n, self.kick) * phi
     }
 }
 
@@ -91,7 +93,17 @@ pub struct ForceOutputs<'a> {
 
 /// Sums the contact forces on particle `i` and updates its contact state (E29-E31).
 #[inline]
-pub fn particle_forces(i: usize, inp: &ForceInputs, mut out: ForceOutputs) {
+pub fn particle_forces(i: usize, inp: &ForceInputs, out: ForceOutputs) {
+    // Without damping there is no gap band: a loop without its tests.
+    if inp.band > 0.0 {
+        forces_of::<true>(i, inp, out)
+    } else {
+        forces_of::<false>(i, inp, out)
+    }
+}
+
+#[inline(always)]
+fn forces_of<const BAND: bool>(i: usize, inp: &ForceInputs, mut out: ForceOutputs) {
     let xi_pos = inp.positions[i];
     let v_i = inp.velocities[i];
     let w_i = inp.angular_velocities[i];
@@ -108,7 +120,10 @@ pub fn particle_forces(i: usize, inp: &ForceInputs, mut out: ForceOutputs) {
         );
         let sigma = r_i + inp.radii[j];
         let dist2 = vec3::norm2(d);
-        if dist2 < sigma * sigma {
+        // One test on the common path (neither touching nor within the gap band).
+        let reach = if BAND { sigma + inp.band } else { sigma };
+        let near = dist2 < reach * reach;
+        if near && (!BAND || dist2 < sigma * sigma) {
             let dist = dist2.sqrt();
             let n = vec3::scale(d, 1.0 / dist);
             let delta = sigma - dist;
@@ -157,8 +172,7 @@ pub fn particle_forces(i: usize, inp: &ForceInputs, mut out: ForceOutputs) {
                     });
                 }
             }
-            let reach = sigma + inp.band;
-            if inp.band > 0.0 && dist2 < reach * reach {
+            if BAND && near {
                 let dist = dist2.sqrt();
                 let n = vec3::scale(d, 1.0 / dist);
                 let g_n = vec3::dot(vec3::sub(v_i, inp.velocities[j]), n);
@@ -175,7 +189,7 @@ pub fn particle_forces(i: usize, inp: &ForceInputs, mut out: ForceOutputs) {
     // Most particles touch no wall: one branch-free test against the wall planes (infinitely far
     // on open axes) skips the per-wall bookkeeping.
     let (lo, hi) = (inp.wall_lo, inp.wall_hi);
-    let r_b = r_i + inp.band;
+    let r_b = if BAND { r_i + inp.band } else { r_i };
     let near = (xi_pos[0] - r_b < lo[0])
         | (xi_pos[0] + r_b > hi[0])
         | (xi_pos[1] - r_b < lo[1])
@@ -235,7 +249,7 @@ pub fn particle_forces(i: usize, inp: &ForceInputs, mut out: ForceOutputs) {
                         started: false,
                     });
                 }
-                if gap < inp.band {
+                if BAND && gap < inp.band {
                     let n = plane.normal();
                     let g_n = vec3::dot(v_i, n);
                     let scale = inp.eta_scale(-gap, g_n, m_i);
