@@ -37,8 +37,8 @@ pub struct SimulationParams {
 }
 
 impl SimulationParams {
-    /// Checks the run parameters and their fit to the scheme (the hybrid is frictionless and
-    /// without gravity in this version); case files call it before any particle is generated.
+    /// Checks the run parameters and their fit to the scheme (the hybrid is frictionless in this
+    /// version); case files call it before any particle is generated.
     pub fn validate(&self) -> Result<()> {
         let params = self;
         check("dt_factor", params.dt_factor).finite()?;
@@ -66,13 +66,6 @@ impl SimulationParams {
                     "friction",
                     params.friction,
                     "the hybrid scheme is frictionless in this version (friction = 0); use scheme \"soft\" for frictional particles",
-                ));
-            }
-            if params.gravity != [0.0; 3] {
-                return Err(Error::config(
-                    "gravity",
-                    format!("{:?}", params.gravity),
-                    "the hybrid scheme runs without gravity in this version (gravity = (0, 0, 0)); use scheme \"soft\" with gravity",
                 ));
             }
         }
@@ -432,6 +425,8 @@ impl Simulation {
             Some(s) => s,
             None => self.scan_state()?,
         };
+        // Gravity speeds particles up by at most |g| dt within the step.
+        let v_max = v_max + vec3::norm(self.gravity) * dt;
         let need = 4.0 * v_max * dt;
         if need > 0.5 * self.neighbors.skin {
             self.neighbors.skin = 2.0 * need;
@@ -445,6 +440,7 @@ impl Simulation {
             shifts: &self.shifts,
             t_n: self.time(),
             dt,
+            gravity: self.gravity,
         };
         let mut events = std::mem::take(&mut self.events);
         events.clear();
@@ -760,9 +756,11 @@ impl Simulation {
             // elastic gas stays flat); their loss is booked at once; elastic energy is that of the
             // persistent soft contacts of clusters.
             let p = &self.particles;
-            let mut kin = 0.0;
+            let g = self.gravity;
+            let (mut kin, mut pot) = (0.0, 0.0);
             for i in 0..p.len() {
                 kin += 0.5 * p.masses[i] * vec3::norm2(p.velocities[i]);
+                pot -= p.masses[i] * vec3::dot(g, p.positions[i]);
             }
             let (pp, pw) = self.tracker.open_contacts();
             return Sample {
@@ -771,7 +769,7 @@ impl Simulation {
                 kinetic_translational: kin,
                 kinetic_rotational: 0.0,
                 elastic: h.elastic_energy(p, &self.law, &self.domain),
-                potential: 0.0,
+                potential: pot,
                 dissipated_normal: h.dissipated,
                 dissipated_tangential: 0.0,
                 particle_contacts: pp,

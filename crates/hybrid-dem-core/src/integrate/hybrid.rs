@@ -132,45 +132,85 @@ struct SoftContact {
     xi: Vec3,
 }
 
-/// The path of a particle over the current step, relative to t_n: a straight line, or the virtual
-/// path of a binary (pre-collision line until `t_break`, then the post-collision line).
+/// The path of a particle over the current step, relative to t_n: free flight, or the virtual
+/// path of a binary (pre-collision flight until `t_break`, then the post-collision flight).
+///
+/// Each piece is `x + v t + g t^2 / 2` with the same uniform gravity `g` for every particle, so
+/// the motion of one particle relative to another stays linear on each piece (E14 unchanged,
+/// spec section 7): `x0, v1` are the pre-collision piece, `x2, v2` the post-collision piece
+/// extrapolated to t = 0 (for a pair binary the two meet at `t_break`; for a wall binary under
+/// gravity they are apart by at most g t_w^2 / 2, which its margin covers).
 #[derive(Debug, Clone, Copy)]
 struct Path {
     x0: Vec3,
     v1: Vec3,
     t_break: f64,
+    x2: Vec3,
     v2: Vec3,
+    g: Vec3,
 }
 
 impl Path {
-    fn line(x0: Vec3, v: Vec3) -> Path {
+    fn line(x0: Vec3, v: Vec3, g: Vec3) -> Path {
         Path {
             x0,
             v1: v,
             t_break: f64::INFINITY,
+            x2: x0,
             v2: v,
+            g,
         }
     }
     #[inline]
     fn at(&self, t: f64) -> Vec3 {
-        if t <= self.t_break {
-            vec3::axpy(self.x0, t, self.v1)
+        let (x, v) = if t <= self.t_break {
+            (self.x0, self.v1)
         } else {
-            vec3::axpy(
-                vec3::axpy(self.x0, self.t_break, self.v1),
-                t - self.t_break,
-                self.v2,
-            )
-        }
+            (self.x2, self.v2)
+        };
+        fall(x, v, self.g, t)
     }
     #[inline]
     fn velocity(&self, t: f64) -> Vec3 {
-        if t < self.t_break {
-            self.v1
-        } else {
-            self.v2
-        }
+        let v = if t < self.t_break { self.v1 } else { self.v2 };
+        vec3::axpy(v, t, self.g)
     }
+    /// The post-collision piece at `t`, also before `t_break` (the stored "asymptotic" state of
+    /// spec 4.3): position [m] and velocity [m/s].
+    #[inline]
+    fn post(&self, t: f64) -> (Vec3, Vec3) {
+        (
+            fall(self.x2, self.v2, self.g, t),
+            vec3::axpy(self.v2, t, self.g),
+        )
+    }
+}
+
+/// Free flight under uniform gravity: `x + v t + g t^2 / 2` [m].
+#[inline]
+fn fall(x: Vec3, v: Vec3, g: Vec3, t: f64) -> Vec3 {
+    let x = vec3::axpy(x, t, v);
+    if g == [0.0; 3] {
+        x
+    } else {
+        vec3::axpy(x, 0.5 * t * t, g)
+    }
+}
+
+/// First time `t >= 0` [s] at which a wall gap `gap >= 0` [m] closes, for a normal approach
+/// speed `vn` [m/s] and a normal acceleration towards the wall `a` [m/s^2]:
+/// `gap - vn t - a t^2 / 2 = 0` (E16, quadratic under gravity), in the cancellation-free form.
+#[inline]
+fn wall_time(gap: f64, vn: f64, a: f64) -> Option<f64> {
+    if a == 0.0 {
+        return (vn > 0.0).then(|| gap / vn);
+    }
+    let disc = vn * vn + 2.0 * a * gap;
+    if disc < 0.0 {
+        return None;
+    }
+    let den = vn + disc.sqrt();
+    (den > 0.0).then(|| 2.0 * gap / den)
 }
 
 /// Relative tolerance on |r|^2 - sigma^2 below which a pair counts as touching rather than
@@ -251,12 +291,11 @@ fn path_wall_contact(
         if g <= 0.0 {
             return Some(lo);
         }
-        let v = p.velocity(lo)[axis];
-        let approach = if upper { v } else { -v };
-        if approach > 0.0 {
-            let t = lo + g / approach;
-            if t < hi {
-                return Some(t);
+        let (v, acc) = (p.velocity(lo)[axis], p.g[axis]);
+        let (approach, a) = if upper { (v, acc) } else { (-v, -acc) };
+        if let Some(t) = wall_time(g, approach, a) {
+            if lo + t < hi {
+                return Some(lo + t);
             }
         }
     }
@@ -265,7 +304,8 @@ fn path_wall_contact(
 
 /// Exact mid-collision state of an open pair window at time `t` (E27a-c, fixed-normal LSD with
 /// the geometry-consistent normal n'). Returns (x_a, v_a, x_b, v_b, delta) with positions in each
-/// particle's own coordinates.
+/// particle's own coordinates. Uniform gravity `g` [m/s^2] moves only the centre of mass.
+#[allow(clippy::too_many_arguments)]
 fn reconstruct_pair(
     wa: &Window,
     wb: &Window,
@@ -274,6 +314,7 @@ fn reconstruct_pair(
     sigma: f64,
     law: &ContactLaw,
     t: f64,
+    g: Vec3,
 ) -> (Vec3, Vec3, Vec3, Vec3, f64) {
     let tau = t - wa.tau_c;
     let m = m_a + m_b;
@@ -301,7 +342,8 @@ fn reconstruct_pair(
     };
     let r_dot = vec3::axpy(tangential, delta_dot, n_p);
     let dr = vec3::sub(r, r_start);
-    let drift = vec3::scale(big_v, tau);
+    let drift = fall(vec3::ZERO, big_v, g, tau);
+    let big_v = vec3::axpy(big_v, tau, g);
     let x_a = vec3::add(vec3::axpy(wa.x_c, m_b / m, dr), drift);
     let x_b = vec3::add(vec3::axpy(wb.x_c, -m_a / m, dr), drift);
     let v_a = vec3::axpy(big_v, m_b / m, r_dot);
@@ -309,15 +351,24 @@ fn reconstruct_pair(
     (x_a, v_a, x_b, v_b, delta)
 }
 
-/// Exact mid-collision state of an open wall window at `t` (E27d): (x, v, delta).
-fn reconstruct_wall(w: &Window, m: f64, law: &ContactLaw, t: f64) -> (Vec3, Vec3, f64) {
+/// Tangential part of `g` with respect to the unit normal `n`.
+#[inline]
+fn tangential(g: Vec3, n: Vec3) -> Vec3 {
+    vec3::axpy(g, -vec3::dot(g, n), n)
+}
+
+/// Exact mid-collision state of an open wall window at `t` (E27d): (x, v, delta). Under gravity
+/// the tangential motion keeps falling; the normal part of gravity is carried by the wall for
+/// the window's duration (the binary wall model, see `binary_pw`).
+fn reconstruct_wall(w: &Window, m: f64, law: &ContactLaw, t: f64, g: Vec3) -> (Vec3, Vec3, f64) {
     let tau = t - w.tau_c;
     let n = w.normal;
-    let v_t = vec3::axpy(w.v_minus, -vec3::dot(w.v_minus, n), n);
+    let v_t = tangential(w.v_minus, n);
+    let g_t = tangential(g, n);
     let delta = law.overlap_at(m, w.u0, tau);
     let delta_dot = law.overlap_rate_at(m, w.u0, tau);
-    let x = vec3::axpy(vec3::axpy(w.x_c, tau, v_t), delta, n);
-    let v = vec3::axpy(v_t, delta_dot, n);
+    let x = vec3::axpy(fall(w.x_c, v_t, g_t, tau), delta, n);
+    let v = vec3::axpy(vec3::axpy(v_t, tau, g_t), delta_dot, n);
     (x, v, delta)
 }
 
@@ -361,15 +412,18 @@ struct Binary {
     t_c: f64,
     /// Contact normal from a to b (or to the wall).
     n: Vec3,
+    /// Post-collision pieces of the virtual paths (see [`Path`]): velocities [m/s] and positions
+    /// extrapolated to t_n [m], and the time of the break between the pieces [s] after t_n.
     v_plus_a: Vec3,
     v_plus_b: Vec3,
-    /// Collision duration of this pair type [s] and impulse centroid s (E13).
+    x2_a: Vec3,
+    x2_b: Vec3,
+    t_break: f64,
+    /// Collision duration of this pair type [s].
     t_coll: f64,
     u0: f64,
     lambda_a: f64,
     lambda_b: f64,
-    /// Impulse centroid s = e / (1 + e) [-] (E13).
-    s: f64,
     /// Energy lost [J] (E22).
     loss: f64,
 }
@@ -453,6 +507,10 @@ impl std::ops::Index<usize> for WindowStore {
     }
 }
 
+/// A wall impact slower than this many times `g_n t_w` is an enduring contact: gravity would
+/// change its rebound by more than about a tenth (the binary neglects it during the contact).
+pub const REST_SPEEDS: f64 = 10.0;
+
 /// What the contact-graph pass found in one chunk of particles, in particle order.
 #[derive(Debug, Default)]
 struct GraphChunk {
@@ -491,6 +549,9 @@ pub struct HybridState {
     /// contact graph, and marked as a cluster member (reset from the lists that set them).
     forced: Vec<bool>,
     in_cluster: Vec<bool>,
+    /// Uniform gravity of the current step [m/s^2] (from the step context).
+    #[serde(skip)]
+    gravity: Vec3,
 }
 
 /// The data of one particle that the pair pass reads, gathered once per step.
@@ -516,6 +577,8 @@ pub struct StepContext<'a> {
     /// Start of the step [s] and the step [s].
     pub t_n: f64,
     pub dt: f64,
+    /// Uniform gravity [m/s^2].
+    pub gravity: Vec3,
 }
 
 impl HybridState {
@@ -544,6 +607,7 @@ impl HybridState {
             opened: Vec::new(),
             forced: vec![false; n],
             in_cluster: vec![false; n],
+            gravity: vec3::ZERO,
         }
     }
 
@@ -605,6 +669,8 @@ impl HybridState {
         let law = ctx.law;
         let lengths = ctx.domain.lengths.unwrap_or([0.0; 3]);
         let walled = [0, 1, 2].map(|k| ctx.domain.walled(k));
+        self.gravity = ctx.gravity;
+        let g = ctx.gravity;
 
         // 1. Contact graph of the step.
         let (forced, pp_edges, wall_edges) = self.contact_graph(p, nl, ctx);
@@ -689,7 +755,7 @@ impl HybridState {
                 self.binary_pp(p, law, a, b, t_c, ctx.shifts[image as usize])
             } else {
                 let (a, w, t_c) = c.wall;
-                self.binary_pw(p, law, a, w, t_c)
+                self.binary_pw(p, law, a, w, t_c, g)
             });
         }
         // An involved particle is in a cluster unless its component is one of the binaries.
@@ -894,9 +960,13 @@ impl HybridState {
                 self.commit_binary(p, bin, t_n, dt, events);
             }
         }
+        let falling = g != [0.0; 3];
         for i in 0..n {
             if self.cluster_of[i] == 0 && self.binary_of[i] == 0 {
-                p.positions[i] = vec3::axpy(p.positions[i], dt, p.velocities[i]);
+                p.positions[i] = fall(p.positions[i], p.velocities[i], g, dt);
+                if falling {
+                    p.velocities[i] = vec3::axpy(p.velocities[i], dt, g);
+                }
             }
         }
         for &i in &forced {
@@ -936,6 +1006,8 @@ impl HybridState {
         let t_n = ctx.t_n;
         let lengths = ctx.domain.lengths.unwrap_or([0.0; 3]);
         let walled = [0, 1, 2].map(|k| ctx.domain.walled(k));
+        let g = ctx.gravity;
+        let law = ctx.law;
         self.uf.reset(n);
         let mut forced: Vec<u32> = Vec::new();
         let mut pp_edges: Vec<(u32, u32, f64, u8)> = Vec::new();
@@ -1042,7 +1114,9 @@ impl HybridState {
                     }
                     // Far from both walls of this axis for the whole step: nothing to test.
                     let (x, r) = (p.positions[i][axis], p.radii[i]);
-                    let reach = p.velocities[i][axis].abs() * dt + wi.lambda.max(0.0);
+                    let reach = p.velocities[i][axis].abs() * dt
+                        + 0.5 * g[axis].abs() * dt * dt
+                        + wi.lambda.max(0.0);
                     if status[i] == Status::Free && x - r > reach && lengths[axis] - x - r > reach {
                         continue;
                     }
@@ -1053,14 +1127,16 @@ impl HybridState {
                         };
                         let widx = wall.index();
                         let gap = wall.gap(p.positions[i], p.radii[i], lengths);
-                        let vn = if upper {
-                            p.velocities[i][axis]
+                        let (vn, a) = if upper {
+                            (p.velocities[i][axis], g[axis])
                         } else {
-                            -p.velocities[i][axis]
+                            (-p.velocities[i][axis], -g[axis])
                         };
+                        let closes_within =
+                            |gap: f64, t: f64| wall_time(gap, vn, a).is_some_and(|tc| tc < t);
                         if status[i] == Status::Soft {
                             if gap < 0.0
-                                || (vn > 0.0 && gap < vn * dt)
+                                || closes_within(gap, dt)
                                 || soft_walls.contains_key(&(i as u32, widx))
                             {
                                 out.forced.push(i as u32);
@@ -1073,8 +1149,8 @@ impl HybridState {
                         }
                         if open_i {
                             let until = (wi.tau_e - t_n).min(dt);
-                            let g = gap - wi.lambda;
-                            if g <= 0.0 || (vn > 0.0 && g < vn * until) {
+                            let reduced = gap - wi.lambda;
+                            if reduced <= 0.0 || closes_within(reduced, until) {
                                 out.forced.push(i as u32);
                                 out.walls.push((i as u32, widx, 0.0));
                                 continue;
@@ -1083,8 +1159,15 @@ impl HybridState {
                         if gap < 0.0 {
                             out.forced.push(i as u32);
                             out.walls.push((i as u32, widx, 0.0));
-                        } else if vn > 0.0 && gap < vn * dt {
-                            out.walls.push((i as u32, widx, gap / vn));
+                        } else if let Some(t_c) = wall_time(gap, vn, a).filter(|&t| t < dt) {
+                            out.walls.push((i as u32, widx, t_c));
+                            // An impact too slow for gravity to be negligible over the contact
+                            // (a particle coming to rest): an enduring contact, integrated softly.
+                            if a > 0.0
+                                && vn + a * t_c < REST_SPEEDS * a * law.collision_time(p.masses[i])
+                            {
+                                out.forced.push(i as u32);
+                            }
                         }
                     }
                 }
@@ -1164,19 +1247,21 @@ impl HybridState {
     /// else its stored line (positions at t_n in its own coordinates).
     fn path_of(&self, p: &Particles, binaries: &[Binary], i: usize) -> Path {
         match self.binary_of[i] {
-            0 => Path::line(p.positions[i], p.velocities[i]),
+            0 => Path::line(p.positions[i], p.velocities[i], self.gravity),
             k => {
                 let b = &binaries[k as usize - 1];
-                let v2 = if b.a as usize == i {
-                    b.v_plus_a
+                let (x2, v2) = if b.a as usize == i {
+                    (b.x2_a, b.v_plus_a)
                 } else {
-                    b.v_plus_b
+                    (b.x2_b, b.v_plus_b)
                 };
                 Path {
                     x0: p.positions[i],
                     v1: p.velocities[i],
-                    t_break: b.t_c + b.s * b.t_coll,
+                    t_break: b.t_break,
+                    x2,
                     v2,
+                    g: self.gravity,
                 }
             }
         }
@@ -1193,8 +1278,9 @@ impl HybridState {
         shift: Vec3,
     ) -> Binary {
         let (ia, ib) = (a as usize, b as usize);
-        let xa = vec3::axpy(p.positions[ia], t_c, p.velocities[ia]);
-        let xb = vec3::axpy(vec3::add(p.positions[ib], shift), t_c, p.velocities[ib]);
+        let g = self.gravity;
+        let xa = fall(p.positions[ia], p.velocities[ia], g, t_c);
+        let xb = fall(vec3::add(p.positions[ib], shift), p.velocities[ib], g, t_c);
         let d = vec3::sub(xb, xa);
         let n = vec3::scale(d, 1.0 / vec3::norm(d));
         let g = vec3::sub(p.velocities[ia], p.velocities[ib]);
@@ -1205,45 +1291,102 @@ impl HybridState {
         // E18: J_n on a; with mu = 0 the tangential impulse vanishes (E20).
         let j = vec3::scale(n, -(1.0 + e) * m_eff * g_n);
         let t_coll = law.collision_time(m_eff);
+        // Gravity moves both alike: the impulse applies to the falling-frame velocities, and the
+        // post-collision piece meets the pre-collision one at the impulse centroid (E25).
+        let s = e / (1.0 + e);
+        let t_break = t_c + s * t_coll;
+        let v_plus_a = vec3::axpy(p.velocities[ia], 1.0 / ma, j);
+        let v_plus_b = vec3::axpy(p.velocities[ib], -1.0 / mb, j);
         Binary {
             a,
             b,
             wall: NO_WALL,
             t_c,
             n,
-            v_plus_a: vec3::axpy(p.velocities[ia], 1.0 / ma, j),
-            v_plus_b: vec3::axpy(p.velocities[ib], -1.0 / mb, j),
+            v_plus_a,
+            v_plus_b,
+            x2_a: vec3::axpy(
+                p.positions[ia],
+                t_break,
+                vec3::sub(p.velocities[ia], v_plus_a),
+            ),
+            x2_b: vec3::axpy(
+                p.positions[ib],
+                t_break,
+                vec3::sub(p.velocities[ib], v_plus_b),
+            ),
+            t_break,
             t_coll,
             u0: g_n,
             lambda_a: C_LAMBDA * (mb / (ma + mb)) * g_n * t_coll,
             lambda_b: C_LAMBDA * (ma / (ma + mb)) * g_n * t_coll,
-            s: e / (1.0 + e),
             loss: 0.5 * m_eff * (1.0 - e * e) * g_n * g_n,
         }
     }
 
     /// Outcome of a particle-wall binary (E16, E18 with m_b -> infinity).
-    fn binary_pw(&self, p: &Particles, law: &ContactLaw, a: u32, wall: u8, t_c: f64) -> Binary {
+    ///
+    /// Under gravity the particle meets the wall at `t_c` with `v_c = v + g t_c`; for the
+    /// contact's duration t_w the wall carries the normal part of gravity (the binary is the
+    /// gravity-free LSD contact, the hard-sphere limit), and the particle leaves the touching
+    /// position at `t_c + t_w` with normal speed `e u0` and free fall after. So a ball bouncing
+    /// on a floor rises to e^2 times its drop height above the touching position, exactly; the
+    /// soft sphere differs by O(g t_w / u0), its restitution becoming speed dependent
+    /// (arXiv:2204.10917). Slower impacts than `REST_SPEEDS` g t_w are enduring contacts and go
+    /// to clusters (see `contact_graph`).
+    fn binary_pw(
+        &self,
+        p: &Particles,
+        law: &ContactLaw,
+        a: u32,
+        wall: u8,
+        t_c: f64,
+        g: Vec3,
+    ) -> Binary {
         let ia = a as usize;
         let n = Wall::from_index(wall).normal();
         let m = p.masses[ia];
-        let g_n = vec3::dot(p.velocities[ia], n);
+        let (x_n, v_n) = (p.positions[ia], p.velocities[ia]);
+        let v_c = vec3::axpy(v_n, t_c, g);
+        let g_n = vec3::dot(v_c, n);
         let e = law.restitution;
         let j = vec3::scale(n, -(1.0 + e) * m * g_n);
         let t_coll = law.collision_time(m);
+        let s = e / (1.0 + e);
+        let (v_plus, x2) = if g == [0.0; 3] {
+            let v_plus = vec3::axpy(v_n, 1.0 / m, j);
+            (
+                v_plus,
+                vec3::axpy(x_n, t_c + s * t_coll, vec3::sub(v_n, v_plus)),
+            )
+        } else {
+            // The free fall after the window, x_e + v_e (t - t_e) + g (t - t_e)^2 / 2, written
+            // as x2 + v2 t + g t^2 / 2.
+            let g_t = tangential(g, n);
+            let t_e = t_c + t_coll;
+            let x_c = fall(x_n, v_n, g, t_c);
+            let x_e = fall(x_c, vec3::axpy(v_c, -g_n, n), g_t, t_coll);
+            let v_e = vec3::axpy(vec3::axpy(v_c, 1.0 / m, j), t_coll, g_t);
+            let v2 = vec3::axpy(v_e, -t_e, g);
+            let x2 = vec3::axpy(vec3::axpy(x_e, -t_e, v_e), 0.5 * t_e * t_e, g);
+            (v2, x2)
+        };
+        let sag = 0.5 * vec3::dot(g, n).abs() * t_coll * t_coll;
         Binary {
             a,
             b: NONE,
             wall,
             t_c,
             n,
-            v_plus_a: vec3::axpy(p.velocities[ia], 1.0 / m, j),
+            v_plus_a: v_plus,
             v_plus_b: vec3::ZERO,
+            x2_a: x2,
+            x2_b: vec3::ZERO,
+            t_break: t_c + s * t_coll,
             t_coll,
             u0: g_n,
-            lambda_a: C_LAMBDA * g_n * t_coll,
+            lambda_a: C_LAMBDA * g_n * t_coll + sag,
             lambda_b: 0.0,
-            s: e / (1.0 + e),
             loss: 0.5 * m * (1.0 - e * e) * g_n * g_n,
         }
     }
@@ -1257,11 +1400,18 @@ impl HybridState {
         dt: f64,
         events: &mut Vec<(f64, ContactChange)>,
     ) {
-        let t_star = bin.t_c + bin.s * bin.t_coll;
         let tau_c = t_n + bin.t_c;
-        for (who, v_plus, normal, lambda, partner) in [
-            (bin.a, bin.v_plus_a, bin.n, bin.lambda_a, bin.b),
-            (bin.b, bin.v_plus_b, vec3::neg(bin.n), bin.lambda_b, bin.a),
+        let g = self.gravity;
+        for (who, x2, v2, normal, lambda, partner) in [
+            (bin.a, bin.x2_a, bin.v_plus_a, bin.n, bin.lambda_a, bin.b),
+            (
+                bin.b,
+                bin.x2_b,
+                bin.v_plus_b,
+                vec3::neg(bin.n),
+                bin.lambda_b,
+                bin.a,
+            ),
         ] {
             if who == NONE {
                 continue;
@@ -1269,14 +1419,19 @@ impl HybridState {
             let i = who as usize;
             // A legitimate sequential binary: the previous window ended before this contact.
             self.close_window(i, events);
-            let v_minus = p.velocities[i];
-            let x_c = vec3::axpy(p.positions[i], bin.t_c, v_minus);
-            p.positions[i] = vec3::axpy(
-                vec3::axpy(p.positions[i], t_star, v_minus),
-                dt - t_star,
-                v_plus,
-            );
-            p.velocities[i] = v_plus;
+            let (x_n, v_n) = (p.positions[i], p.velocities[i]);
+            let v_minus = vec3::axpy(v_n, bin.t_c, g);
+            let x_c = fall(x_n, v_n, g, bin.t_c);
+            // The stored state is the post-collision flight at t_n+1 (spec 4.3).
+            let post = Path {
+                x0: x_n,
+                v1: v_n,
+                t_break: bin.t_break,
+                x2,
+                v2,
+                g,
+            };
+            (p.positions[i], p.velocities[i]) = post.post(dt);
             self.opened.push(i as u32);
             self.windows.set(
                 i,
@@ -1334,6 +1489,7 @@ impl HybridState {
         let t_n = ctx.t_n;
         let n_sub = self.n_sub;
         let h = ctx.dt / n_sub as f64;
+        let grav = ctx.gravity;
         let lengths = ctx.domain.lengths.unwrap_or([0.0; 3]);
         let walled = [0, 1, 2].map(|k| ctx.domain.walled(k));
         let m = members.len();
@@ -1385,15 +1541,21 @@ impl HybridState {
                     sigma,
                     law,
                     t_n,
+                    grav,
                 );
+                // Potential energy of the move from the stored to the physical positions.
+                let lift = -masses[k] * vec3::dot(grav, vec3::sub(xa, x[k]))
+                    - masses[kb] * vec3::dot(grav, vec3::sub(xb, x[kb]));
                 (x[k], v[k], x[kb], v[kb]) = (xa, va, xb, vb);
-                let phys = 0.5 * masses[k] * vec3::norm2(va) + 0.5 * masses[kb] * vec3::norm2(vb);
+                let phys =
+                    0.5 * masses[k] * vec3::norm2(va) + 0.5 * masses[kb] * vec3::norm2(vb) + lift;
                 loss_correction += phys + 0.5 * law.stiffness * delta * delta - stored;
                 touching_pairs.insert((g, w.partner), SoftContact::default());
             } else {
-                let (xa, va, delta) = reconstruct_wall(&w, masses[k], law, t_n);
+                let (xa, va, delta) = reconstruct_wall(&w, masses[k], law, t_n, grav);
+                let lift = -masses[k] * vec3::dot(grav, vec3::sub(xa, x[k]));
                 (x[k], v[k]) = (xa, va);
-                let phys = 0.5 * masses[k] * vec3::norm2(va);
+                let phys = 0.5 * masses[k] * vec3::norm2(va) + lift;
                 loss_correction += phys + 0.5 * law.stiffness * delta * delta - stored_a;
                 touching_walls.insert((g, w.wall), SoftContact::default());
             }
@@ -1528,7 +1690,7 @@ impl HybridState {
         for s in 0..n_sub {
             // Velocity Verlet, kick-drift-kick (spec 6.3): no half-step velocities at hand-over.
             for k in 0..m {
-                v[k] = vec3::axpy(v[k], 0.5 * h / masses[k], f[k]);
+                v[k] = vec3::axpy(vec3::axpy(v[k], 0.5 * h / masses[k], f[k]), 0.5 * h, grav);
                 x[k] = vec3::axpy(x[k], h, v[k]);
             }
             let tau = (s + 1) as f64 * h;
@@ -1547,7 +1709,7 @@ impl HybridState {
             }
             forces(&x, &v, t_n + tau, h, &mut f);
             for k in 0..m {
-                v[k] = vec3::axpy(v[k], 0.5 * h / masses[k], f[k]);
+                v[k] = vec3::axpy(vec3::axpy(v[k], 0.5 * h / masses[k], f[k]), 0.5 * h, grav);
             }
         }
         // Contacts open at the end persist into the next step.
