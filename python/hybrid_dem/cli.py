@@ -226,6 +226,8 @@ def _summary(
             "sub_steps": stats["sub_steps"],
             "closure_restarts": stats["closure_restarts"],
             "demotions": stats["demotions"],
+            "fallback_steps": stats["fallback_steps"],
+            "fallback_entries": stats["fallback_entries"],
         },
         "collision_order_histogram": {
             str(k): v for k, v in enumerate(stats["order_histogram"]) if k >= 2

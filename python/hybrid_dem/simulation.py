@@ -373,8 +373,9 @@ class Simulation:
         participations per particle), ``events_per_particle``, ``multibody_per_particle``,
         ``binary_share``, ``multibody_contact_share``, ``particle_contacts``, ``wall_contacts``,
         ``open_events``; for the hybrid also ``analytic_binaries``, ``clusters``,
-        ``cluster_particle_step_share``, ``sub_steps``, ``closure_restarts``, ``demotions``
-        (zero for the soft scheme)."""
+        ``cluster_particle_step_share``, ``sub_steps``, ``closure_restarts``, ``demotions``,
+        ``fallback_steps`` and ``fallback_entries`` (steps in, and entries into, the global
+        soft-sphere fallback for dense states) (zero for the soft scheme)."""
         return json.loads(self._sim.collision_statistics_json())
 
     def kinetic_energy(self) -> float:

@@ -121,6 +121,10 @@ pub struct CollisionStatistics {
     pub closure_restarts: u64,
     /// Hybrid only: tentative binaries demoted to clusters by the same-step re-check.
     pub demotions: u64,
+    /// Hybrid only: steps spent in the global soft-sphere fallback for dense states (counted in
+    /// `cluster_particle_step_share` too), and how often it was entered.
+    pub fallback_steps: u64,
+    pub fallback_entries: u64,
 }
 
 impl CollisionTracker {
@@ -312,6 +316,8 @@ impl CollisionTracker {
             sub_steps: 0,
             closure_restarts: 0,
             demotions: 0,
+            fallback_steps: 0,
+            fallback_entries: 0,
         }
     }
 }

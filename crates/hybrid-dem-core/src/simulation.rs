@@ -89,6 +89,34 @@ impl Default for SimulationParams {
     }
 }
 
+/// Share of particles in soft-sphere clusters per hybrid step (running mean over about eight
+/// steps) above which the hybrid hands the whole system to the soft-sphere integrator: there a
+/// cluster particle-step costs several plain soft steps, and measured on the dense box
+/// (`benchmarks/crossover.py`) the hybrid stops paying at about a fifth of particle-steps in
+/// clusters.
+pub const FALLBACK_ENTER_SHARE: f64 = 0.15;
+/// Steps [dt] of the first global soft-sphere stretch; the stretch doubles, up to
+/// `FALLBACK_MAX_STRETCH`, each time the hybrid falls back again soon after returning.
+pub const FALLBACK_MIN_STRETCH: u64 = 16;
+pub const FALLBACK_MAX_STRETCH: u64 = 1024;
+
+/// State of the hybrid's global soft-sphere fallback for dense states.
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Fallback {
+    /// Integrating every particle with the soft-sphere scheme (dt / n_sub steps) now.
+    pub active: bool,
+    /// Step at which the current stretch ends, and its length [steps].
+    until: u64,
+    stretch: u64,
+    /// Step of the last return to the hybrid.
+    last_exit: u64,
+    /// Running mean of the share of particles in clusters per hybrid step [-].
+    share: f64,
+    /// Steps spent in the fallback, and how often it was entered.
+    pub steps: u64,
+    pub entries: u64,
+}
+
 #[derive(Debug, serde::Serialize, serde::Deserialize)]
 pub struct Simulation {
     pub particles: Particles,
@@ -121,6 +149,8 @@ pub struct Simulation {
     /// Hybrid: (largest speed [m/s], largest displacement since the list build [m]) after the
     /// last step; `None` before the first.
     scan: Option<(f64, f64)>,
+    /// Hybrid: the global soft-sphere fallback for dense states.
+    fallback: Fallback,
     /// Not part of a checkpoint: results do not depend on it, and a restart picks its own.
     #[serde(skip)]
     threads: std::sync::Arc<par::Threads>,
@@ -175,6 +205,7 @@ impl Simulation {
             hybrid: (params.scheme == Scheme::Hybrid).then(|| HybridState::new(n, params.n_sub)),
             events: Vec::new(),
             scan: None,
+            fallback: Fallback::default(),
             threads: std::sync::Arc::new(par::Threads::new(params.threads)?),
             neighbors: NeighborList::new(skin),
             dashpot: DashpotCorrection::default(),
@@ -199,7 +230,7 @@ impl Simulation {
             if sim.scheme == Scheme::Soft {
                 let v_max = sim.particles.velocities.iter().map(|&v| vec3::norm2(v));
                 let band = sim.gap_band(v_max.fold(0.0, f64::max).sqrt());
-                sim.compute_forces(0.0, band);
+                sim.compute_forces(0.0, sim.dt, band);
             }
         });
         Ok(sim)
@@ -304,6 +335,8 @@ impl Simulation {
             s.sub_steps = c.sub_steps;
             s.closure_restarts = c.closure_restarts;
             s.demotions = c.demotions;
+            s.fallback_steps = self.fallback.steps;
+            s.fallback_entries = self.fallback.entries;
         }
         s
     }
@@ -398,24 +431,162 @@ impl Simulation {
     /// One velocity-Verlet step of the classic soft-sphere scheme (see [`soft`]). The second
     /// half kick is left pending and fused into the next step's pass.
     fn soft_step(&mut self) -> Result<()> {
-        let h = self.dt;
+        self.soft_substep(self.dt, true)?;
+        self.step += 1;
+        Ok(())
+    }
+
+    /// One velocity-Verlet step of length `h` [s] over every particle; `refined`: with the
+    /// end-of-contact dashpot weighting and correction (the soft scheme), else the plain law
+    /// (the hybrid's fallback, as its clusters).
+    fn soft_substep(&mut self, h: f64, refined: bool) -> Result<()> {
         let (max_disp2, max_speed2) = self.kick_drift(h)?;
-        let band = self.gap_band(max_speed2.sqrt());
+        let band = if refined {
+            self.gap_band(max_speed2.sqrt())
+        } else {
+            0.0
+        };
         // Pairs within the band of contact must be in the list: a pair outside it has come
         // closer by at most twice the largest displacement since the build.
         let half_skin = (0.5 * (self.neighbors.skin - band)).max(0.0);
         if max_disp2 > half_skin * half_skin {
             self.rebuild_neighbors();
         }
-        self.compute_forces(h, band);
+        self.compute_forces(h, h, band);
         self.pending_kick = true;
-        self.step += 1;
         Ok(())
+    }
+
+    /// Length [s] of the soft-sphere steps now: dt for the soft scheme, dt / n_sub in the
+    /// hybrid's fallback.
+    fn soft_h(&self) -> f64 {
+        match &self.hybrid {
+            Some(h) if self.fallback.active => self.dt / h.n_sub as f64,
+            _ => self.dt,
+        }
+    }
+
+    /// A step of the hybrid's fallback: n_sub soft-sphere steps of every particle.
+    fn fallback_step(&mut self) -> Result<()> {
+        let n_sub = self.hybrid.as_ref().expect("hybrid state").n_sub;
+        let h = self.dt / n_sub as f64;
+        for _ in 0..n_sub {
+            self.soft_substep(h, false)?;
+        }
+        self.step += 1;
+        let n = self.particles.len() as u64;
+        let c = &mut self.hybrid.as_mut().expect("hybrid state").counters;
+        c.cluster_particle_steps += n;
+        c.sub_steps += n * n_sub as u64;
+        self.fallback.steps += 1;
+        if self.step >= self.fallback.until {
+            self.leave_fallback();
+        }
+        Ok(())
+    }
+
+    /// Hands every particle from the hybrid to the soft-sphere integrator (see
+    /// [`FALLBACK_ENTER_SHARE`]), with the contacts open now carried over.
+    fn enter_fallback(&mut self) {
+        let t = self.time();
+        let h = self.hybrid.as_mut().expect("hybrid state");
+        let (pairs, walls) = h.release_to_soft(&mut self.particles, &self.law, t, self.gravity);
+        let fb = &mut self.fallback;
+        let soon = fb.entries > 0 && self.step - fb.last_exit <= 2 * fb.stretch;
+        fb.stretch = if soon {
+            (2 * fb.stretch).min(FALLBACK_MAX_STRETCH)
+        } else {
+            FALLBACK_MIN_STRETCH
+        };
+        fb.until = self.step + fb.stretch;
+        fb.active = true;
+        fb.entries += 1;
+        let n = self.particles.len();
+        if self.loads.len() != n {
+            self.loads = vec![Load::default(); n];
+            self.dissipated = vec![[0.0; 2]; n];
+            self.wall_touching = vec![0; n];
+        }
+        self.rebuild_neighbors();
+        // The contacts open now are touching in the soft scheme's records (nearest image), so
+        // that they end, not start, in its statistics.
+        let p = &self.particles;
+        let nl = &mut self.neighbors;
+        for &(a, b) in &pairs {
+            for (i, j) in [(a as usize, b), (b as usize, a)] {
+                let range = nl.start[i] as usize..nl.start[i + 1] as usize;
+                let nearest = nl.entries[range.clone()]
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, e)| e.j == j)
+                    .map(|(k, e)| {
+                        let d = vec3::sub(
+                            vec3::add(p.positions[e.j as usize], self.shifts[e.image as usize]),
+                            p.positions[i],
+                        );
+                        (vec3::norm2(d), k)
+                    })
+                    .min_by(|x, y| x.0.total_cmp(&y.0));
+                if let Some((_, k)) = nearest {
+                    nl.entries[range.start + k].touching = true;
+                }
+            }
+        }
+        for &(a, w) in &walls {
+            self.wall_touching[a as usize] |= 1 << w;
+        }
+        self.compute_forces(0.0, self.soft_h(), 0.0);
+        self.pending_kick = false;
+    }
+
+    /// Returns every particle to the hybrid: contacts open now persist as its soft contacts.
+    fn leave_fallback(&mut self) {
+        self.synchronize();
+        let nl = &mut self.neighbors;
+        let mut pairs = Vec::new();
+        for i in 0..self.particles.len() {
+            for e in &mut nl.entries[nl.start[i] as usize..nl.start[i + 1] as usize] {
+                if e.touching && (i as u32) < e.j {
+                    pairs.push((i as u32, e.j));
+                }
+                e.touching = false;
+            }
+        }
+        pairs.sort_unstable();
+        pairs.dedup();
+        let mut walls = Vec::new();
+        let mut dissipated = 0.0;
+        for i in 0..self.particles.len() {
+            let bits = std::mem::take(&mut self.wall_touching[i]);
+            walls.extend(
+                (0..6u8)
+                    .filter(|w| bits & (1 << w) != 0)
+                    .map(|w| (i as u32, w)),
+            );
+            let d = std::mem::take(&mut self.dissipated[i]);
+            dissipated += d[0] + d[1];
+        }
+        let h = self.hybrid.as_mut().expect("hybrid state");
+        h.adopt_from_soft(&pairs, &walls, dissipated);
+        let fb = &mut self.fallback;
+        fb.active = false;
+        fb.last_exit = self.step;
+        // One dense step brings it back.
+        fb.share = 0.9 * FALLBACK_ENTER_SHARE;
+        self.rebuild_neighbors();
+        self.scan = None;
     }
 
     /// One step of the hybrid scheme (see [`hybrid`]).
     fn hybrid_step(&mut self) -> Result<()> {
+        if self.fallback.active {
+            return self.fallback_step();
+        }
         let dt = self.dt;
+        let in_clusters_before = self
+            .hybrid
+            .as_ref()
+            .map_or(0, |h| h.counters.cluster_particle_steps);
         // The Verlet list must hold every pair that can touch within this step on the stored
         // lines, the virtual paths and the window margins: gap < 2 v_max dt + 2 lambda_max, with
         // lambda <= 0.2 (2 v_max) sqrt(2) dt (E28); 4 v_max dt covers it. A pair outside the list
@@ -457,6 +628,17 @@ impl Simulation {
         self.events = events;
         self.step += 1;
         self.scan = Some(self.scan_state()?);
+        let in_clusters = self
+            .hybrid
+            .as_ref()
+            .map_or(0, |h| h.counters.cluster_particle_steps)
+            - in_clusters_before;
+        let share = in_clusters as f64 / self.particles.len() as f64;
+        let fb = &mut self.fallback;
+        fb.share = 0.875 * fb.share + 0.125 * share;
+        if fb.share > FALLBACK_ENTER_SHARE {
+            self.enter_fallback();
+        }
         Ok(())
     }
 
@@ -513,7 +695,7 @@ impl Simulation {
     /// Applies a pending second half kick, so that velocities are those at the current time.
     fn synchronize(&mut self) {
         if self.pending_kick {
-            self.kick(self.dt);
+            self.kick(self.soft_h());
             self.pending_kick = false;
         }
     }
@@ -644,7 +826,7 @@ impl Simulation {
         let friction = self.law.friction > 0.0;
         // The soft scheme keeps its contact history in the list; the hybrid keeps its soft
         // contacts in its own maps and walks each pair once from the lower index (`upper`).
-        let soft = self.scheme == Scheme::Soft;
+        let soft = self.scheme == Scheme::Soft || self.fallback.active;
         self.neighbors.build_with(
             &self.particles.positions,
             &self.particles.radii,
@@ -658,7 +840,9 @@ impl Simulation {
 
     /// Evaluates all contact forces at the current positions with the current velocities, and
     /// feeds started/ended contacts to the collision statistics.
-    fn compute_forces(&mut self, h: f64, band: f64) {
+    /// `h` [s]: the step over which springs grow and dissipation accrues (0 at the start);
+    /// `kick` [s]: the step these forces act over; `band` [m]: see `ForceInputs::band`.
+    fn compute_forces(&mut self, h: f64, kick: f64, band: f64) {
         let (wall_lo, wall_hi) = self.wall_planes();
         let p = &self.particles;
         let inp = ForceInputs {
@@ -674,7 +858,7 @@ impl Simulation {
             wall_lo,
             wall_hi,
             h,
-            kick: self.dt,
+            kick,
             band,
             dashpot: &self.dashpot,
         };
@@ -751,7 +935,15 @@ impl Simulation {
 
     /// Energies and contact counts of the current state.
     pub fn sample(&self) -> Sample {
-        if let Some(h) = &self.hybrid {
+        let mut s = self.sample_state();
+        if let (Some(h), true) = (&self.hybrid, self.fallback.active) {
+            s.dissipated_normal += h.dissipated;
+        }
+        s
+    }
+
+    fn sample_state(&self) -> Sample {
+        if let (Some(h), false) = (&self.hybrid, self.fallback.active) {
             // Stored velocities are post-collision for open binaries (kinetic energy of an
             // elastic gas stays flat); their loss is booked at once; elastic energy is that of the
             // persistent soft contacts of clusters.

@@ -6,11 +6,14 @@ use std::path::Path;
 
 use hybrid_dem_core::*;
 
-fn sim(scheme: Scheme, friction: f64, threads: usize) -> Simulation {
+/// A box of 800 particles under gravity; `dense`: phi = 0.55 and e = 0.3, where the hybrid
+/// falls back to the global soft-sphere integration, else phi = 0.5 and e = 0.8.
+fn sim_in(scheme: Scheme, friction: f64, threads: usize, dense: bool) -> Simulation {
+    let (phi, e) = if dense { (0.55, 0.3) } else { (0.5, 0.8) };
     let b = setup::BoundingBox {
         n: 800,
-        solids_fraction: 0.5,
-        restitution: 0.8,
+        solids_fraction: phi,
+        restitution: e,
         friction,
         periodic: [false, true, false],
         equilibration_sweeps: 50,
@@ -19,18 +22,18 @@ fn sim(scheme: Scheme, friction: f64, threads: usize) -> Simulation {
     let c = b.generate().unwrap();
     let p = Particles::new(c.positions, c.velocities, c.radii, c.densities).unwrap();
     let params = SimulationParams {
-        restitution: 0.8,
+        restitution: e,
         friction,
-        gravity: if scheme == Scheme::Soft {
-            [0.0, 0.0, -9.81]
-        } else {
-            [0.0; 3]
-        },
+        gravity: [0.0, 0.0, -9.81],
         threads: Some(threads),
         scheme,
         ..Default::default()
     };
     Simulation::new(p, c.domain, &params).unwrap()
+}
+
+fn sim(scheme: Scheme, friction: f64, threads: usize) -> Simulation {
+    sim_in(scheme, friction, threads, false)
 }
 
 /// Everything a user can observe of a state, bit for bit.
@@ -49,11 +52,11 @@ fn fingerprint(s: &Simulation) -> (Vec<u64>, String, u64) {
     (bits, format!("{sample:?} {stats}"), s.steps())
 }
 
-fn restart_is_bit_identical(scheme: Scheme, friction: f64, first: u64, second: u64) {
-    let mut straight = sim(scheme, friction, 2);
+fn restart_is_bit_identical(scheme: Scheme, friction: f64, first: u64, second: u64, dense: bool) {
+    let mut straight = sim_in(scheme, friction, 2, dense);
     straight.run_steps(first + second, 7).unwrap();
 
-    let mut a = sim(scheme, friction, 2);
+    let mut a = sim_in(scheme, friction, 2, dense);
     a.run_steps(first, 7).unwrap();
     let bytes = checkpoint::encode(&a, "{\"note\": 1}").unwrap();
     drop(a);
@@ -71,21 +74,41 @@ fn restart_is_bit_identical(scheme: Scheme, friction: f64, first: u64, second: u
 
 #[test]
 fn soft_restart_with_friction_and_gravity() {
-    restart_is_bit_identical(Scheme::Soft, 0.3, 333, 400);
+    restart_is_bit_identical(Scheme::Soft, 0.3, 333, 400, false);
 }
 
 #[test]
 fn hybrid_restart_mid_run() {
-    // The checkpoint falls in the middle of open binary collisions and of clusters: after 57
-    // steps of a phi = 0.5 box, windows and soft contacts are open across the step boundary.
+    // The checkpoint falls in the middle of open binary collisions and of clusters: after 60
+    // steps of a phi = 0.5 box, windows and soft contacts are open across the step boundary
+    // (the box's initial transient went through the soft fallback before).
     let mut probe = sim(Scheme::Hybrid, 0.0, 1);
-    probe.run_steps(57, 7).unwrap();
+    probe.run_steps(60, 7).unwrap();
     let (windows, soft) = probe.hybrid_open_records().unwrap();
     assert!(
         windows > 0 && soft > 0,
         "open windows {windows}, soft contacts {soft}"
     );
-    restart_is_bit_identical(Scheme::Hybrid, 0.0, 57, 120);
+    restart_is_bit_identical(Scheme::Hybrid, 0.0, 60, 120, false);
+}
+
+#[test]
+fn hybrid_restart_in_and_out_of_the_soft_fallback() {
+    // The dense box falls back to the global soft-sphere integration; the checkpoint falls
+    // inside a fallback stretch, and the run returns to the hybrid and falls back again after it.
+    let first = 40;
+    let mut probe = sim_in(Scheme::Hybrid, 0.0, 1, true);
+    probe.run_steps(first, 7).unwrap();
+    let at = probe.collision_statistics();
+    probe.run_steps(1, 7).unwrap();
+    let next = probe.collision_statistics();
+    assert!(
+        at.fallback_entries > 0 && next.fallback_steps > at.fallback_steps,
+        "fallback at the checkpoint: {at:?}"
+    );
+    probe.run_steps(160, 7).unwrap();
+    assert!(probe.collision_statistics().fallback_entries >= 2);
+    restart_is_bit_identical(Scheme::Hybrid, 0.0, first, 160, true);
 }
 
 #[test]

@@ -632,6 +632,93 @@ impl HybridState {
         }
     }
 
+    /// Hands every particle over to a global soft-sphere integration at time `t` [s] (the
+    /// fallback for dense states, see `Simulation`): open binary windows are replaced by their
+    /// exact mid-collision state (E27) with the loss they have not yet dissipated taken back, as
+    /// when a cluster absorbs them, and closed without an end event (the contact goes on).
+    /// Returns the contacts open now, pairs (lower index first) and walls, for the soft scheme's
+    /// records; the persistent soft contacts are handed over too.
+    pub fn release_to_soft(
+        &mut self,
+        p: &mut Particles,
+        law: &ContactLaw,
+        t: f64,
+        g: Vec3,
+    ) -> (Vec<(u32, u32)>, Vec<(u32, u8)>) {
+        let mut pairs: Vec<(u32, u32)> = self.soft_pairs.keys().copied().collect();
+        let mut walls: Vec<(u32, u8)> = self.soft_walls.keys().copied().collect();
+        let mut opened = std::mem::take(&mut self.opened);
+        opened.sort_unstable();
+        opened.dedup();
+        let mut correction = 0.0;
+        for &i in &opened {
+            let i = i as usize;
+            let w = self.windows[i];
+            if !w.open_at(t) {
+                continue;
+            }
+            let (ma, xa0, va0) = (p.masses[i], p.positions[i], p.velocities[i]);
+            let stored_a = 0.5 * ma * vec3::norm2(va0);
+            if w.partner != NONE {
+                let b = w.partner as usize;
+                if i > b {
+                    continue;
+                }
+                let (mb, xb0, vb0) = (p.masses[b], p.positions[b], p.velocities[b]);
+                let sigma = p.radii[i] + p.radii[b];
+                let (xa, va, xb, vb, delta) =
+                    reconstruct_pair(&w, &self.windows[b], ma, mb, sigma, law, t, g);
+                let lift =
+                    -ma * vec3::dot(g, vec3::sub(xa, xa0)) - mb * vec3::dot(g, vec3::sub(xb, xb0));
+                let phys = 0.5 * ma * vec3::norm2(va) + 0.5 * mb * vec3::norm2(vb) + lift;
+                correction += phys + 0.5 * law.stiffness * delta * delta
+                    - stored_a
+                    - 0.5 * mb * vec3::norm2(vb0);
+                (p.positions[i], p.velocities[i]) = (xa, va);
+                (p.positions[b], p.velocities[b]) = (xb, vb);
+                pairs.push((i as u32, b as u32));
+                self.windows.close(b);
+            } else {
+                let (xa, va, delta) = reconstruct_wall(&w, ma, law, t, g);
+                let lift = -ma * vec3::dot(g, vec3::sub(xa, xa0));
+                correction +=
+                    0.5 * ma * vec3::norm2(va) + lift + 0.5 * law.stiffness * delta * delta
+                        - stored_a;
+                (p.positions[i], p.velocities[i]) = (xa, va);
+                walls.push((i as u32, w.wall));
+            }
+            self.windows.close(i);
+            self.counters.absorbed_windows += 1;
+        }
+        for &i in &opened {
+            self.windows.close(i as usize);
+        }
+        self.dissipated -= correction;
+        self.soft_pairs.clear();
+        self.soft_walls.clear();
+        self.status.iter_mut().for_each(|s| *s = Status::Free);
+        pairs.sort_unstable();
+        walls.sort_unstable();
+        (pairs, walls)
+    }
+
+    /// Takes particles back from a global soft-sphere integration: the contacts open now
+    /// (pairs with the lower index first, walls) persist as soft contacts of their particles,
+    /// which start the next step as SOFT (clusters); every other particle is FREE. `dissipated`
+    /// [J] is what the soft integration dissipated meanwhile.
+    pub fn adopt_from_soft(&mut self, pairs: &[(u32, u32)], walls: &[(u32, u8)], dissipated: f64) {
+        self.dissipated += dissipated;
+        for &(a, b) in pairs {
+            self.soft_pairs.insert((a, b), SoftContact::default());
+            self.status[a as usize] = Status::Soft;
+            self.status[b as usize] = Status::Soft;
+        }
+        for &(a, w) in walls {
+            self.soft_walls.insert((a, w), SoftContact::default());
+            self.status[a as usize] = Status::Soft;
+        }
+    }
+
     /// Elastic energy of the persistent soft contacts at the current positions [J].
     pub fn elastic_energy(&self, p: &Particles, law: &ContactLaw, domain: &Domain) -> f64 {
         let l = domain.lengths.unwrap_or([0.0; 3]);

@@ -1,0 +1,48 @@
+//! A bed settling under gravity in a closed box: `settle N SCHEME E END SEED`.
+//! Prints the wall time, the bed's mean and top heights and the contacts at the end.
+use hybrid_dem_core::*;
+fn main() {
+    let a: Vec<String> = std::env::args().collect();
+    let get = |k: usize, d: &str| a.get(k).cloned().unwrap_or(d.to_string());
+    let n: usize = get(1, "1000").parse().unwrap();
+    let scheme = Scheme::parse(&get(2, "hybrid")).unwrap();
+    let e: f64 = get(3, "0.5").parse().unwrap();
+    let end: f64 = get(4, "0.5").parse().unwrap();
+    let seed: u64 = get(5, "1").parse().unwrap();
+    let b = setup::BoundingBox {
+        n,
+        solids_fraction: 0.2,
+        restitution: e,
+        seed,
+        ..Default::default()
+    };
+    let c = b.generate().unwrap();
+    let p = Particles::new(c.positions, c.velocities, c.radii, c.densities).unwrap();
+    let params = SimulationParams {
+        threads: Some(1),
+        scheme,
+        restitution: e,
+        gravity: [0.0, 0.0, -9.81],
+        ..Default::default()
+    };
+    let mut sim = Simulation::new(p, c.domain, &params).unwrap();
+    let t = std::time::Instant::now();
+    let mut next = 0.0;
+    while sim.time() < end {
+        sim.run_until((next + 0.05f64).min(end), None).unwrap();
+        next += 0.05;
+        let s = sim.sample();
+        let z = &sim.particles.positions;
+        let mean = z.iter().map(|x| x[2]).sum::<f64>() / n as f64;
+        println!(
+            "t {:.3} KE {:.3e} mean z {:.5e} contacts pp {} pw {} wall {:.2}s",
+            sim.time(),
+            s.kinetic(),
+            mean,
+            s.particle_contacts,
+            s.wall_contacts,
+            t.elapsed().as_secs_f64()
+        );
+    }
+    println!("{:?}", sim.collision_statistics());
+}
