@@ -507,6 +507,9 @@ impl std::ops::Index<usize> for WindowStore {
     }
 }
 
+/// Contacts open at a hand-over: particle pairs (lower index first) and (particle, wall).
+pub type OpenContacts = (Vec<(u32, u32)>, Vec<(u32, u8)>);
+
 /// A wall impact slower than this many times `g_n t_w` is an enduring contact: gravity would
 /// change its rebound by more than about a tenth (the binary neglects it during the contact).
 pub const REST_SPEEDS: f64 = 10.0;
@@ -644,7 +647,7 @@ impl HybridState {
         law: &ContactLaw,
         t: f64,
         g: Vec3,
-    ) -> (Vec<(u32, u32)>, Vec<(u32, u8)>) {
+    ) -> OpenContacts {
         let mut pairs: Vec<(u32, u32)> = self.soft_pairs.keys().copied().collect();
         let mut walls: Vec<(u32, u8)> = self.soft_walls.keys().copied().collect();
         let mut opened = std::mem::take(&mut self.opened);
