@@ -44,5 +44,28 @@ fn main() {
             t.elapsed().as_secs_f64()
         );
     }
-    println!("{:?}", sim.collision_statistics());
+    // Contacts averaged over the last 0.15 s (the frictionless bed keeps rearranging).
+    sim.run_until(end + 0.15, Some(0.005)).unwrap();
+    let tail: Vec<_> = sim
+        .samples()
+        .iter()
+        .filter(|s| s.time > end + 1e-9)
+        .collect();
+    let avg = tail
+        .iter()
+        .map(|s| (s.particle_contacts + s.wall_contacts) as f64)
+        .sum::<f64>()
+        / tail.len() as f64;
+    let z = &sim.particles.positions;
+    let mean = z.iter().map(|x| x[2]).sum::<f64>() / n as f64;
+    println!(
+        "end: mean z {mean:.5e} m, contacts averaged over {} samples {avg:.1}, wall {:.2}s",
+        tail.len(),
+        t.elapsed().as_secs_f64()
+    );
+    let s = sim.collision_statistics();
+    println!(
+        "cluster share {:.3} fallback steps {} entries {}",
+        s.cluster_particle_step_share, s.fallback_steps, s.fallback_entries
+    );
 }

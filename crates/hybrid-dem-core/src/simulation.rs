@@ -229,7 +229,7 @@ impl Simulation {
             sim.rebuild_neighbors();
             if sim.scheme == Scheme::Soft {
                 let v_max = sim.particles.velocities.iter().map(|&v| vec3::norm2(v));
-                let band = sim.gap_band(v_max.fold(0.0, f64::max).sqrt());
+                let band = sim.gap_band(v_max.fold(0.0, f64::max).sqrt(), sim.dt);
                 sim.compute_forces(0.0, sim.dt, band);
             }
         });
@@ -262,26 +262,27 @@ impl Simulation {
             .iter()
             .copied()
             .fold(f64::INFINITY, f64::min);
-        let x_max = self.dt * (2.0 * self.law.stiffness / m_min).sqrt();
+        // The soft steps: dt for the soft scheme, dt / n_sub in the hybrid's fallback.
+        let h = match &self.hybrid {
+            Some(hs) => self.dt / hs.n_sub as f64,
+            None => self.dt,
+        };
+        let x_max = h * (2.0 * self.law.stiffness / m_min).sqrt();
         let masses = &self.particles.masses;
-        self.dashpot = if self.scheme == Scheme::Soft {
-            let table = DashpotCorrection::new(self.law.zeta, x_max * (1.0 + 1e-9));
-            if masses.iter().all(|&m| m == masses[0]) {
-                table.with_uniform_mass(masses[0], self.dt, self.law.stiffness)
-            } else {
-                table
-            }
+        let table = DashpotCorrection::new(self.law.zeta, x_max * (1.0 + 1e-9));
+        self.dashpot = if masses.iter().all(|&m| m == masses[0]) {
+            table.with_uniform_mass(masses[0], h, self.law.stiffness)
         } else {
-            DashpotCorrection::default()
+            table
         };
     }
 
     /// Gap band [m] of the soft scheme's end-of-contact dashpot for largest speed `v_max`
     /// [m/s]: no pair closes by more than `2 v_max dt` in a step, and the dashpot of a gap acts
     /// only within half of that (`contact::dashpot_weight`); 0 without damping.
-    fn gap_band(&self, v_max: f64) -> f64 {
+    fn gap_band(&self, v_max: f64, h: f64) -> f64 {
         if self.law.zeta > 0.0 {
-            self.dt * v_max * (1.0 + 1e-12)
+            h * v_max * (1.0 + 1e-12)
         } else {
             0.0
         }
@@ -431,21 +432,16 @@ impl Simulation {
     /// One velocity-Verlet step of the classic soft-sphere scheme (see [`soft`]). The second
     /// half kick is left pending and fused into the next step's pass.
     fn soft_step(&mut self) -> Result<()> {
-        self.soft_substep(self.dt, true)?;
+        self.soft_substep(self.dt)?;
         self.step += 1;
         Ok(())
     }
 
-    /// One velocity-Verlet step of length `h` [s] over every particle; `refined`: with the
-    /// end-of-contact dashpot weighting and correction (the soft scheme), else the plain law
-    /// (the hybrid's fallback, as its clusters).
-    fn soft_substep(&mut self, h: f64, refined: bool) -> Result<()> {
+    /// One velocity-Verlet step of length `h` [s] over every particle, the soft scheme's (also
+    /// in the hybrid's fallback, so that it is the soft scheme at dt_factor = n_sub).
+    fn soft_substep(&mut self, h: f64) -> Result<()> {
         let (max_disp2, max_speed2) = self.kick_drift(h)?;
-        let band = if refined {
-            self.gap_band(max_speed2.sqrt())
-        } else {
-            0.0
-        };
+        let band = self.gap_band(max_speed2.sqrt(), h);
         // Pairs within the band of contact must be in the list: a pair outside it has come
         // closer by at most twice the largest displacement since the build.
         let half_skin = (0.5 * (self.neighbors.skin - band)).max(0.0);
@@ -471,7 +467,7 @@ impl Simulation {
         let n_sub = self.hybrid.as_ref().expect("hybrid state").n_sub;
         let h = self.dt / n_sub as f64;
         for _ in 0..n_sub {
-            self.soft_substep(h, false)?;
+            self.soft_substep(h)?;
         }
         self.step += 1;
         let n = self.particles.len() as u64;
@@ -535,7 +531,10 @@ impl Simulation {
         for &(a, w) in &walls {
             self.wall_touching[a as usize] |= 1 << w;
         }
-        self.compute_forces(0.0, self.soft_h(), 0.0);
+        let v2 = self.particles.velocities.iter().map(|&v| vec3::norm2(v));
+        let h = self.soft_h();
+        let band = self.gap_band(v2.fold(0.0, f64::max).sqrt(), h);
+        self.compute_forces(0.0, h, band);
         self.pending_kick = false;
     }
 

@@ -1,0 +1,91 @@
+//! A bed settling under gravity in a closed box, hybrid against soft sphere (issue 7).
+//!
+//! 1000 particles start as a gas at phi = 0.2 (the box case generator) with e = 0.3 and fall
+//! for 0.45 s, then the contacts are averaged over 0.15 s (the frictionless bed keeps creeping
+//! and rearranging in bursts). As the bed forms, the hybrid's clusters grow past the fallback
+//! threshold and it integrates the whole bed with the soft-sphere scheme (dt / n_sub =
+//! t_coll / 10, the soft scheme's step); it must leave the same bed.
+//!
+//! Tolerances, from measurements: the bed's mean height agrees within 2 % (measured: 0.005 %
+//! and 1.2 % for two seeds); the time-averaged contact count of one realisation within 10 %,
+//! because two soft-sphere realisations (seeds 1 and 2) already differ by 5 % (2548 and 2687
+//! contacts; hybrid 2676 and 2674); `benchmarks/settling_bed.py` compares seed averages.
+//! Energy: kinetic + elastic + potential + dissipated stays within 2e-2 of M g L through every
+//! hand-over between the hybrid and its fallback. That is the soft integrator's own error in
+//! enduring dissipative contacts at t_coll/10 (its booking of the dashpot's work is second
+//! order per step), measured 8.2e-3 for the soft scheme (8.9e-3 with the plain dashpot) and
+//! 8.1e-3 for the hybrid: the hand-overs add nothing visible.
+
+use hybrid_dem_core::*;
+
+const G: f64 = 9.81;
+
+fn bed(scheme: Scheme, seed: u64) -> Simulation {
+    let b = setup::BoundingBox {
+        n: 1000,
+        solids_fraction: 0.2,
+        restitution: 0.3,
+        seed,
+        ..Default::default()
+    };
+    let c = b.generate().unwrap();
+    let p = Particles::new(c.positions, c.velocities, c.radii, c.densities).unwrap();
+    let params = SimulationParams {
+        restitution: 0.3,
+        scheme,
+        gravity: [0.0, 0.0, -G],
+        threads: Some(2),
+        ..Default::default()
+    };
+    Simulation::new(p, c.domain, &params).unwrap()
+}
+
+fn mean_height(sim: &Simulation) -> f64 {
+    let z = &sim.particles.positions;
+    z.iter().map(|x| x[2]).sum::<f64>() / z.len() as f64
+}
+
+/// Contacts averaged over the samples after `from` [s].
+fn mean_contacts(sim: &Simulation, from: f64) -> f64 {
+    let tail: Vec<_> = sim.samples().iter().filter(|s| s.time > from).collect();
+    tail.iter()
+        .map(|s| (s.particle_contacts + s.wall_contacts) as f64)
+        .sum::<f64>()
+        / tail.len() as f64
+}
+
+#[test]
+fn settling_bed_matches_the_soft_sphere() {
+    let (settle, hold) = (0.45, 0.15);
+    let mut runs = Vec::new();
+    for scheme in [Scheme::Soft, Scheme::Hybrid] {
+        let mut sim = bed(scheme, 1);
+        let l = sim.domain.lengths.unwrap()[2];
+        let scale = sim.particles.masses.iter().sum::<f64>() * G * l;
+        let e0 = sim.sample().total();
+        sim.run_until(settle, Some(0.01)).unwrap();
+        sim.run_until(settle + hold, Some(0.005)).unwrap();
+        let drift = sim
+            .samples()
+            .iter()
+            .map(|s| (s.total() + s.dissipated() - e0).abs())
+            .fold(0.0, f64::max)
+            / scale;
+        let (z, c) = (mean_height(&sim), mean_contacts(&sim, settle + 1e-9));
+        let st = sim.collision_statistics();
+        println!(
+            "{scheme:?}: mean height {z:.5e} m, contacts {c:.1}, max |E + D - E0| / (M g L) {drift:.2e}, fallback entries {}, steps {}",
+            st.fallback_entries, st.fallback_steps
+        );
+        assert!(drift < 2e-2, "{scheme:?}: energy drift {drift:e}");
+        runs.push((sim, z, c));
+    }
+    let (zs, cs) = (runs[0].1, runs[0].2);
+    let (zh, ch) = (runs[1].1, runs[1].2);
+    assert!(
+        runs[1].0.collision_statistics().fallback_entries > 0,
+        "the bed must use the fallback"
+    );
+    assert!((zh / zs - 1.0).abs() < 0.02, "height {zh} vs {zs}");
+    assert!((ch / cs - 1.0).abs() < 0.10, "contacts {ch} vs {cs}");
+}
