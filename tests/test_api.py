@@ -147,7 +147,33 @@ def test_hybrid_statistics_and_limits(small_box: hd.BoundingBox) -> None:
     assert abs(e[-1] / e[0] - 1) < 5e-3
     with pytest.raises(hd.ConfigError, match=r"friction.*hybrid"):
         hd.Simulation.from_case(hd.BoundingBox(n=50, friction=0.2, equilibration_sweeps=0))
-    with pytest.raises(hd.ConfigError, match=r"gravity.*hybrid"):
-        hd.Simulation.from_case(small_box, gravity=(0, 0, -9.81))
     with pytest.raises(hd.ConfigError, match=r"n_sub = 0"):
         hd.Simulation.from_case(small_box, n_sub=0)
+
+
+def test_hybrid_under_gravity_falls_freely_and_bounces() -> None:
+    # One ball dropped 5 mm onto the floor of a closed box: free fall until the wall binary,
+    # then it rises to e^2 times the drop height above the touching position (exactly, for the
+    # hybrid's wall model; see docs/schemes.md).
+    d, e, g = 3e-3, 0.8, 9.81
+    sim = hd.Simulation(
+        positions=np.array([[0.03, 0.03, d / 2 + 5e-3]]),
+        velocities=np.zeros((1, 3)),
+        radius=d / 2,
+        density=2500.0,
+        stiffness=2e4,
+        restitution=e,
+        box=(0.06, 0.06, 0.06),
+        gravity=(0.0, 0.0, -g),
+        scheme="hybrid",
+    )
+    t = 0.02
+    sim.run(t)
+    z = sim.positions[0, 2] - d / 2
+    assert z == pytest.approx(5e-3 - 0.5 * g * sim.time**2, rel=1e-10)
+    sim.run(0.045)  # bounce at 0.032 s, apex at 0.058 s
+    vz = sim.velocities[0, 2]
+    assert vz > 0
+    apex = sim.positions[0, 2] - d / 2 + vz**2 / (2 * g)
+    assert apex == pytest.approx(e**2 * 5e-3, rel=1e-9)
+    assert sim.collision_statistics()["wall_contacts"] == 1

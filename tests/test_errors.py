@@ -152,6 +152,3 @@ def test_case_asking_the_hybrid_for_friction_is_refused_before_any_work(tmp_path
     with pytest.raises(hd.ConfigError, match="friction") as err:
         hd.load_case(f)
     assert err.value.parameter == "friction"
-    f.write_text("[bounding_box]\nn = 1000000\n[run]\ngravity = [0.0, 0.0, -9.81]\n")
-    with pytest.raises(hd.ConfigError, match="gravity"):
-        hd.load_case(f)
