@@ -37,9 +37,17 @@
 //! the part of the loss that the exact contact has not yet dissipated is taken back, so
 //! kinetic + elastic + dissipated stays continuous.
 //!
-//! Scope: frictionless (mu = 0) and without gravity; both are refused at construction with a
-//! message (binary friction needs the 3-parameter model matched to the tangential spring, spec
-//! A12; gravity bends the free flight into parabolas).
+//! Gravity: every free flight is a parabola `x + v t + g t^2 / 2` with the same g, so relative
+//! motion stays linear and pair binaries are unchanged (gravity moves the centre of mass only);
+//! wall contact times solve a quadratic; a wall binary is the gravity-free LSD contact, the wall
+//! carrying the normal part of gravity for its duration (see `binary_pw`); slower wall impacts
+//! than `REST_SPEEDS` g_n t_w are enduring contacts and go to clusters.
+//!
+//! Dense states: when most particles are in clusters, `Simulation` hands the whole system to
+//! the soft-sphere integrator for a while (`release_to_soft` / `adopt_from_soft`).
+//!
+//! Scope: frictionless (mu = 0); friction is refused at construction with a message (binary
+//! friction needs the 3-parameter model matched to the tangential spring, spec A12).
 
 use crate::collisions::{Body, ContactChange};
 use crate::contact::{effective_mass, soft_contact, ContactLaw};
