@@ -37,8 +37,8 @@ pub struct SimulationParams {
 }
 
 impl SimulationParams {
-    /// Checks the run parameters and their fit to the scheme (the hybrid is frictionless in this
-    /// version); case files call it before any particle is generated.
+    /// Checks the run parameters and their fit to the scheme; case files call it before any
+    /// particle is generated.
     pub fn validate(&self) -> Result<()> {
         let params = self;
         check("dt_factor", params.dt_factor).finite()?;
@@ -57,17 +57,8 @@ impl SimulationParams {
                 ));
             }
         }
-        if params.scheme == Scheme::Hybrid {
-            if params.n_sub < 1 {
-                return Err(Error::config("n_sub", params.n_sub, "must be >= 1"));
-            }
-            if params.friction != 0.0 {
-                return Err(Error::config(
-                    "friction",
-                    params.friction,
-                    "the hybrid scheme is frictionless in this version (friction = 0); use scheme \"soft\" for frictional particles",
-                ));
-            }
+        if params.scheme == Scheme::Hybrid && params.n_sub < 1 {
+            return Err(Error::config("n_sub", params.n_sub, "must be >= 1"));
         }
         Ok(())
     }
@@ -487,6 +478,7 @@ impl Simulation {
         let t = self.time();
         let h = self.hybrid.as_mut().expect("hybrid state");
         let (pairs, walls) = h.release_to_soft(&mut self.particles, &self.law, t, self.gravity);
+        let friction = self.law.friction > 0.0;
         let fb = &mut self.fallback;
         let soon = fb.entries > 0 && self.step - fb.last_exit <= 2 * fb.stretch;
         fb.stretch = if soon {
@@ -508,8 +500,9 @@ impl Simulation {
         // that they end, not start, in its statistics.
         let p = &self.particles;
         let nl = &mut self.neighbors;
-        for &(a, b) in &pairs {
-            for (i, j) in [(a as usize, b), (b as usize, a)] {
+        for &((a, b), xi) in &pairs {
+            // The spring is stored from the lower index's side; the other side holds -xi.
+            for (i, j, xi) in [(a as usize, b, xi), (b as usize, a, vec3::neg(xi))] {
                 let range = nl.start[i] as usize..nl.start[i + 1] as usize;
                 let nearest = nl.entries[range.clone()]
                     .iter()
@@ -525,11 +518,17 @@ impl Simulation {
                     .min_by(|x, y| x.0.total_cmp(&y.0));
                 if let Some((_, k)) = nearest {
                     nl.entries[range.start + k].touching = true;
+                    if friction {
+                        nl.xi[range.start + k] = xi;
+                    }
                 }
             }
         }
-        for &(a, w) in &walls {
+        for &((a, w), xi) in &walls {
             self.wall_touching[a as usize] |= 1 << w;
+            if friction {
+                self.wall_xi[a as usize][w as usize / 2] = xi;
+            }
         }
         let v2 = self.particles.velocities.iter().map(|&v| vec3::norm2(v));
         let h = self.soft_h();
@@ -541,32 +540,41 @@ impl Simulation {
     /// Returns every particle to the hybrid: contacts open now persist as its soft contacts.
     fn leave_fallback(&mut self) {
         self.synchronize();
+        let friction = self.law.friction > 0.0;
         let nl = &mut self.neighbors;
         let mut pairs = Vec::new();
         for i in 0..self.particles.len() {
-            for e in &mut nl.entries[nl.start[i] as usize..nl.start[i + 1] as usize] {
+            let range = nl.start[i] as usize..nl.start[i + 1] as usize;
+            for k in range {
+                let e = &mut nl.entries[k];
                 if e.touching && (i as u32) < e.j {
-                    pairs.push((i as u32, e.j));
+                    let xi = if friction { nl.xi[k] } else { vec3::ZERO };
+                    pairs.push(((i as u32, e.j), xi));
                 }
                 e.touching = false;
             }
         }
-        pairs.sort_unstable();
-        pairs.dedup();
+        pairs.sort_unstable_by_key(|c| c.0);
+        pairs.dedup_by_key(|c| c.0);
         let mut walls = Vec::new();
-        let mut dissipated = 0.0;
+        let mut dissipated = [0.0; 2];
         for i in 0..self.particles.len() {
             let bits = std::mem::take(&mut self.wall_touching[i]);
-            walls.extend(
-                (0..6u8)
-                    .filter(|w| bits & (1 << w) != 0)
-                    .map(|w| (i as u32, w)),
-            );
+            for w in (0..6u8).filter(|w| bits & (1 << w) != 0) {
+                let xi = if friction {
+                    std::mem::take(&mut self.wall_xi[i][w as usize / 2])
+                } else {
+                    vec3::ZERO
+                };
+                walls.push(((i as u32, w), xi));
+            }
             let d = std::mem::take(&mut self.dissipated[i]);
-            dissipated += d[0] + d[1];
+            dissipated[0] += d[0];
+            dissipated[1] += d[1];
         }
         let h = self.hybrid.as_mut().expect("hybrid state");
-        h.adopt_from_soft(&pairs, &walls, dissipated);
+        h.adopt_from_soft(&(pairs, walls), dissipated[0]);
+        h.dissipated_t += dissipated[1];
         let fb = &mut self.fallback;
         fb.active = false;
         fb.last_exit = self.step;
@@ -867,7 +875,7 @@ impl Simulation {
         let loads = split_at_cuts(&mut self.loads, cuts);
         let diss = split_at_cuts(&mut self.dissipated, cuts);
         let entries = split_at_cuts(&mut nl.entries, &entry_cuts);
-        let friction = !nl.xi.is_empty();
+        let friction = self.law.friction > 0.0;
         let mut xi = if friction {
             split_at_cuts(&mut nl.xi, &entry_cuts)
         } else {
@@ -937,6 +945,7 @@ impl Simulation {
         let mut s = self.sample_state();
         if let (Some(h), true) = (&self.hybrid, self.fallback.active) {
             s.dissipated_normal += h.dissipated;
+            s.dissipated_tangential += h.dissipated_t;
         }
         s
     }
@@ -948,9 +957,10 @@ impl Simulation {
             // persistent soft contacts of clusters.
             let p = &self.particles;
             let g = self.gravity;
-            let (mut kin, mut pot) = (0.0, 0.0);
+            let (mut kin, mut rot, mut pot) = (0.0, 0.0, 0.0);
             for i in 0..p.len() {
                 kin += 0.5 * p.masses[i] * vec3::norm2(p.velocities[i]);
+                rot += 0.5 * p.inertia(i) * vec3::norm2(p.angular_velocities[i]);
                 pot -= p.masses[i] * vec3::dot(g, p.positions[i]);
             }
             let (pp, pw) = self.tracker.open_contacts();
@@ -958,11 +968,11 @@ impl Simulation {
                 step: self.step,
                 time: self.time(),
                 kinetic_translational: kin,
-                kinetic_rotational: 0.0,
+                kinetic_rotational: rot,
                 elastic: h.elastic_energy(p, &self.law, &self.domain),
                 potential: pot,
                 dissipated_normal: h.dissipated,
-                dissipated_tangential: 0.0,
+                dissipated_tangential: h.dissipated_t,
                 particle_contacts: pp,
                 wall_contacts: pw,
             };

@@ -95,9 +95,10 @@ fn hybrid_restart_mid_run() {
 #[test]
 fn hybrid_restart_in_and_out_of_the_soft_fallback() {
     // The dense box falls back to the global soft-sphere integration; the checkpoint falls
-    // inside a fallback stretch, and the run returns to the hybrid and falls back again after it.
+    // inside a fallback stretch, and the run returns to the hybrid and falls back again after it;
+    // with friction, so that tangential springs cross the hand-overs.
     let first = 40;
-    let mut probe = sim_in(Scheme::Hybrid, 0.0, 1, true);
+    let mut probe = sim_in(Scheme::Hybrid, 0.3, 1, true);
     probe.run_steps(first, 7).unwrap();
     let at = probe.collision_statistics();
     probe.run_steps(1, 7).unwrap();
@@ -108,7 +109,7 @@ fn hybrid_restart_in_and_out_of_the_soft_fallback() {
     );
     probe.run_steps(160, 7).unwrap();
     assert!(probe.collision_statistics().fallback_entries >= 2);
-    restart_is_bit_identical(Scheme::Hybrid, 0.0, first, 160, true);
+    restart_is_bit_identical(Scheme::Hybrid, 0.3, first, 160, true);
 }
 
 #[test]

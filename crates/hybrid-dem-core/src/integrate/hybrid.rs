@@ -83,6 +83,12 @@ pub struct Window {
     pub x_c: Vec3,
     /// Pre-collision velocity of this particle [m/s].
     pub v_minus: Vec3,
+    /// Pre-collision angular velocity [rad/s], and the jumps of this particle's tangential
+    /// velocity [m/s] and angular velocity [rad/s] by the binary's tangential impulse (zero
+    /// without friction), for the reconstruction of the mid-collision state (spec A12).
+    pub w_minus: Vec3,
+    pub dv_t: Vec3,
+    pub dw: Vec3,
     /// Normal approach speed at contact [m/s].
     pub u0: f64,
     /// Bound on the deviation of the stored line from the true position [m] (E28).
@@ -98,6 +104,9 @@ impl Window {
         normal: [0.0; 3],
         x_c: [0.0; 3],
         v_minus: [0.0; 3],
+        w_minus: [0.0; 3],
+        dv_t: [0.0; 3],
+        dw: [0.0; 3],
         u0: 0.0,
         lambda: 0.0,
     };
@@ -312,7 +321,9 @@ fn path_wall_contact(
 
 /// Exact mid-collision state of an open pair window at time `t` (E27a-c, fixed-normal LSD with
 /// the geometry-consistent normal n'). Returns (x_a, v_a, x_b, v_b, delta) with positions in each
-/// particle's own coordinates. Uniform gravity `g` [m/s^2] moves only the centre of mass.
+/// particle's own coordinates, and the angular velocities (w_a, w_b). Uniform gravity `g`
+/// [m/s^2] moves only the centre of mass. A tangential impulse (friction) is spread over the
+/// contact like the normal one (the impulse fraction f of spec A12).
 #[allow(clippy::too_many_arguments)]
 fn reconstruct_pair(
     wa: &Window,
@@ -323,7 +334,7 @@ fn reconstruct_pair(
     law: &ContactLaw,
     t: f64,
     g: Vec3,
-) -> (Vec3, Vec3, Vec3, Vec3, f64) {
+) -> (Vec3, Vec3, Vec3, Vec3, f64, Vec3, Vec3) {
     let tau = t - wa.tau_c;
     let m = m_a + m_b;
     let m_eff = effective_mass(m_a, m_b);
@@ -356,7 +367,25 @@ fn reconstruct_pair(
     let x_b = vec3::add(vec3::axpy(wb.x_c, -m_a / m, dr), drift);
     let v_a = vec3::axpy(big_v, m_b / m, r_dot);
     let v_b = vec3::axpy(big_v, -m_a / m, r_dot);
-    (x_a, v_a, x_b, v_b, delta)
+    let (f, f_int) = impulse_fraction(law.restitution, wa.u0, delta, delta_dot, tau);
+    (
+        vec3::axpy(x_a, f_int, wa.dv_t),
+        vec3::axpy(v_a, f, wa.dv_t),
+        vec3::axpy(x_b, f_int, wb.dv_t),
+        vec3::axpy(v_b, f, wb.dv_t),
+        delta,
+        vec3::axpy(wa.w_minus, f, wa.dw),
+        vec3::axpy(wb.w_minus, f, wb.dw),
+    )
+}
+
+/// Share f [-] of a binary's impulse delivered `tau` [s] into its contact, from the normal
+/// motion (delta [m], delta_dot [m/s], approach speed u0 [m/s]): f = (u0 - delta_dot) /
+/// ((1 + e) u0); and its integral over the contact so far [s], (u0 tau - delta) / ((1 + e) u0).
+#[inline]
+fn impulse_fraction(e: f64, u0: f64, delta: f64, delta_dot: f64, tau: f64) -> (f64, f64) {
+    let k = 1.0 / ((1.0 + e) * u0);
+    ((u0 - delta_dot) * k, (u0 * tau - delta) * k)
 }
 
 /// Tangential part of `g` with respect to the unit normal `n`.
@@ -368,7 +397,13 @@ fn tangential(g: Vec3, n: Vec3) -> Vec3 {
 /// Exact mid-collision state of an open wall window at `t` (E27d): (x, v, delta). Under gravity
 /// the tangential motion keeps falling; the normal part of gravity is carried by the wall for
 /// the window's duration (the binary wall model, see `binary_pw`).
-fn reconstruct_wall(w: &Window, m: f64, law: &ContactLaw, t: f64, g: Vec3) -> (Vec3, Vec3, f64) {
+fn reconstruct_wall(
+    w: &Window,
+    m: f64,
+    law: &ContactLaw,
+    t: f64,
+    g: Vec3,
+) -> (Vec3, Vec3, f64, Vec3) {
     let tau = t - w.tau_c;
     let n = w.normal;
     let v_t = tangential(w.v_minus, n);
@@ -377,7 +412,63 @@ fn reconstruct_wall(w: &Window, m: f64, law: &ContactLaw, t: f64, g: Vec3) -> (V
     let delta_dot = law.overlap_rate_at(m, w.u0, tau);
     let x = vec3::axpy(fall(w.x_c, v_t, g_t, tau), delta, n);
     let v = vec3::axpy(vec3::axpy(v_t, tau, g_t), delta_dot, n);
-    (x, v, delta)
+    let (f, f_int) = impulse_fraction(law.restitution, w.u0, delta, delta_dot, tau);
+    (
+        vec3::axpy(x, f_int, w.dv_t),
+        vec3::axpy(v, f, w.dv_t),
+        delta,
+        vec3::axpy(w.w_minus, f, w.dw),
+    )
+}
+
+/// Impulse on body a of a binary collision with the 3-parameter model (E18-E22): normal unit
+/// vector `n` from a to b [-], relative contact-point velocity `g` [m/s] at contact, inverse
+/// masses [1/kg] (0 for a wall), radii [m] and inverse moments of inertia [1/(kg m^2)] (0 for a
+/// wall). Returns (J [N s], its tangential part [N s], energy lost [J]: normal, tangential).
+///
+/// The tangential restitution beta is set to e (spec A12): with k_t = 2/7 k_n and eta_t =
+/// 2/7 eta_n the soft tangential spring of a solid-sphere contact oscillates with the normal
+/// period and damping ratio, so a contact that sticks throughout reverses its tangential
+/// velocity with the factor e, as a sticking binary with beta = e does; a sliding one gets
+/// mu times the normal impulse in both models.
+#[allow(clippy::too_many_arguments)]
+fn binary_impulse(
+    law: &ContactLaw,
+    n: Vec3,
+    g: Vec3,
+    inv_m_a: f64,
+    inv_m_b: f64,
+    r_a: f64,
+    r_b: f64,
+    inv_i_a: f64,
+    inv_i_b: f64,
+) -> (Vec3, Vec3, [f64; 2]) {
+    let e = law.restitution;
+    let m_eff = 1.0 / (inv_m_a + inv_m_b);
+    let g_n = vec3::dot(g, n);
+    let j_n = (1.0 + e) * m_eff * g_n;
+    let mut j = vec3::scale(n, -j_n);
+    let loss_n = 0.5 * m_eff * (1.0 - e * e) * g_n * g_n;
+    let mut loss = 0.0;
+    let mut j_t = vec3::ZERO;
+    if law.friction > 0.0 {
+        let beta = e;
+        let g_t = tangential(g, n);
+        let g_t_len = vec3::norm(g_t);
+        let b2 = inv_m_a + inv_m_b + r_a * r_a * inv_i_a + r_b * r_b * inv_i_b;
+        if g_t_len > 0.0 {
+            if (1.0 + beta) * g_t_len / b2 <= law.friction * j_n {
+                j_t = vec3::scale(g_t, -(1.0 + beta) / b2);
+                loss += (1.0 - beta * beta) * g_t_len * g_t_len / (2.0 * b2);
+            } else {
+                let js = law.friction * j_n;
+                j_t = vec3::scale(g_t, -js / g_t_len);
+                loss += js * (g_t_len - 0.5 * js * b2);
+            }
+            j = vec3::add(j, j_t);
+        }
+    }
+    (j, j_t, [loss_n, loss])
 }
 
 /// Union-find over particles.
@@ -427,13 +518,18 @@ struct Binary {
     x2_a: Vec3,
     x2_b: Vec3,
     t_break: f64,
+    /// Angular velocity jumps [rad/s] and tangential velocity jumps [m/s] of a and b (E21).
+    dw_a: Vec3,
+    dw_b: Vec3,
+    dv_t_a: Vec3,
+    dv_t_b: Vec3,
     /// Collision duration of this pair type [s].
     t_coll: f64,
     u0: f64,
     lambda_a: f64,
     lambda_b: f64,
-    /// Energy lost [J] (E22).
-    loss: f64,
+    /// Energy lost [J] (E22), normal and tangential.
+    loss: [f64; 2],
 }
 
 /// Per-step classification flags of a union-find component.
@@ -515,8 +611,15 @@ impl std::ops::Index<usize> for WindowStore {
     }
 }
 
-/// Contacts open at a hand-over: particle pairs (lower index first) and (particle, wall).
-pub type OpenContacts = (Vec<(u32, u32)>, Vec<(u32, u8)>);
+/// Contacts open at a hand-over: particle pairs (lower index first) and (particle, wall), with
+/// their tangential springs [m] (from the first body's side).
+pub type OpenContacts = (Vec<((u32, u32), Vec3)>, Vec<((u32, u8), Vec3)>);
+
+/// Kinetic energy, translational and rotational [J].
+#[inline]
+fn kinetic(m: f64, inv_i: f64, v: Vec3, w: Vec3) -> f64 {
+    0.5 * m * vec3::norm2(v) + 0.5 * vec3::norm2(w) / inv_i
+}
 
 /// A wall impact slower than this many times `g_n t_w` is an enduring contact: gravity would
 /// change its rebound by more than about a tenth (the binary neglects it during the contact).
@@ -540,8 +643,10 @@ pub struct HybridState {
     soft_pairs: BTreeMap<(u32, u32), SoftContact>,
     soft_walls: BTreeMap<(u32, u8), SoftContact>,
     pub counters: HybridCounters,
-    /// Energy dissipated so far, normal [J] (no friction in the hybrid yet).
+    /// Energy dissipated so far [J]: by normal damping (binaries' E22 normal part, clusters'
+    /// dashpots, corrections of absorbed windows), and tangentially (friction).
     pub dissipated: f64,
+    pub dissipated_t: f64,
     uf: UnionFind,
     /// Per particle: binary index + 1, or 0.
     binary_of: Vec<u32>,
@@ -609,6 +714,7 @@ impl HybridState {
             soft_walls: BTreeMap::new(),
             counters: HybridCounters::default(),
             dissipated: 0.0,
+            dissipated_t: 0.0,
             uf: UnionFind::default(),
             binary_of: vec![0; n],
             cluster_of: vec![0; n],
@@ -656,8 +762,10 @@ impl HybridState {
         t: f64,
         g: Vec3,
     ) -> OpenContacts {
-        let mut pairs: Vec<(u32, u32)> = self.soft_pairs.keys().copied().collect();
-        let mut walls: Vec<(u32, u8)> = self.soft_walls.keys().copied().collect();
+        let mut pairs: Vec<((u32, u32), Vec3)> =
+            self.soft_pairs.iter().map(|(k, c)| (*k, c.xi)).collect();
+        let mut walls: Vec<((u32, u8), Vec3)> =
+            self.soft_walls.iter().map(|(k, c)| (*k, c.xi)).collect();
         let mut opened = std::mem::take(&mut self.opened);
         opened.sort_unstable();
         opened.dedup();
@@ -669,34 +777,36 @@ impl HybridState {
                 continue;
             }
             let (ma, xa0, va0) = (p.masses[i], p.positions[i], p.velocities[i]);
-            let stored_a = 0.5 * ma * vec3::norm2(va0);
+            let ia_inv = p.inv_inertias[i];
+            let stored_a = kinetic(ma, ia_inv, va0, p.angular_velocities[i]);
             if w.partner != NONE {
                 let b = w.partner as usize;
                 if i > b {
                     continue;
                 }
                 let (mb, xb0, vb0) = (p.masses[b], p.positions[b], p.velocities[b]);
+                let ib_inv = p.inv_inertias[b];
                 let sigma = p.radii[i] + p.radii[b];
-                let (xa, va, xb, vb, delta) =
+                let (xa, va, xb, vb, delta, wa, wb) =
                     reconstruct_pair(&w, &self.windows[b], ma, mb, sigma, law, t, g);
                 let lift =
                     -ma * vec3::dot(g, vec3::sub(xa, xa0)) - mb * vec3::dot(g, vec3::sub(xb, xb0));
-                let phys = 0.5 * ma * vec3::norm2(va) + 0.5 * mb * vec3::norm2(vb) + lift;
+                let phys = kinetic(ma, ia_inv, va, wa) + kinetic(mb, ib_inv, vb, wb) + lift;
                 correction += phys + 0.5 * law.stiffness * delta * delta
                     - stored_a
-                    - 0.5 * mb * vec3::norm2(vb0);
-                (p.positions[i], p.velocities[i]) = (xa, va);
-                (p.positions[b], p.velocities[b]) = (xb, vb);
-                pairs.push((i as u32, b as u32));
+                    - kinetic(mb, ib_inv, vb0, p.angular_velocities[b]);
+                (p.positions[i], p.velocities[i], p.angular_velocities[i]) = (xa, va, wa);
+                (p.positions[b], p.velocities[b], p.angular_velocities[b]) = (xb, vb, wb);
+                pairs.push(((i as u32, b as u32), vec3::ZERO));
                 self.windows.close(b);
             } else {
-                let (xa, va, delta) = reconstruct_wall(&w, ma, law, t, g);
+                let (xa, va, delta, wa) = reconstruct_wall(&w, ma, law, t, g);
                 let lift = -ma * vec3::dot(g, vec3::sub(xa, xa0));
                 correction +=
-                    0.5 * ma * vec3::norm2(va) + lift + 0.5 * law.stiffness * delta * delta
+                    kinetic(ma, ia_inv, va, wa) + lift + 0.5 * law.stiffness * delta * delta
                         - stored_a;
-                (p.positions[i], p.velocities[i]) = (xa, va);
-                walls.push((i as u32, w.wall));
+                (p.positions[i], p.velocities[i], p.angular_velocities[i]) = (xa, va, wa);
+                walls.push(((i as u32, w.wall), vec3::ZERO));
             }
             self.windows.close(i);
             self.counters.absorbed_windows += 1;
@@ -708,8 +818,8 @@ impl HybridState {
         self.soft_pairs.clear();
         self.soft_walls.clear();
         self.status.iter_mut().for_each(|s| *s = Status::Free);
-        pairs.sort_unstable();
-        walls.sort_unstable();
+        pairs.sort_unstable_by_key(|c| c.0);
+        walls.sort_unstable_by_key(|c| c.0);
         (pairs, walls)
     }
 
@@ -717,15 +827,15 @@ impl HybridState {
     /// (pairs with the lower index first, walls) persist as soft contacts of their particles,
     /// which start the next step as SOFT (clusters); every other particle is FREE. `dissipated`
     /// [J] is what the soft integration dissipated meanwhile.
-    pub fn adopt_from_soft(&mut self, pairs: &[(u32, u32)], walls: &[(u32, u8)], dissipated: f64) {
+    pub fn adopt_from_soft(&mut self, contacts: &OpenContacts, dissipated: f64) {
         self.dissipated += dissipated;
-        for &(a, b) in pairs {
-            self.soft_pairs.insert((a, b), SoftContact::default());
+        for &((a, b), xi) in &contacts.0 {
+            self.soft_pairs.insert((a, b), SoftContact { xi });
             self.status[a as usize] = Status::Soft;
             self.status[b as usize] = Status::Soft;
         }
-        for &(a, w) in walls {
-            self.soft_walls.insert((a, w), SoftContact::default());
+        for &((a, w), xi) in &contacts.1 {
+            self.soft_walls.insert((a, w), SoftContact { xi });
             self.status[a as usize] = Status::Soft;
         }
     }
@@ -1381,13 +1491,30 @@ impl HybridState {
         let xb = fall(vec3::add(p.positions[ib], shift), p.velocities[ib], g, t_c);
         let d = vec3::sub(xb, xa);
         let n = vec3::scale(d, 1.0 / vec3::norm(d));
-        let g = vec3::sub(p.velocities[ia], p.velocities[ib]);
+        let (ra, rb) = (p.radii[ia], p.radii[ib]);
+        let (wa, wb) = (p.angular_velocities[ia], p.angular_velocities[ib]);
+        let spin = vec3::add(vec3::scale(wa, ra), vec3::scale(wb, rb));
+        let g = vec3::add(
+            vec3::sub(p.velocities[ia], p.velocities[ib]),
+            vec3::cross(spin, n),
+        );
         let g_n = vec3::dot(g, n);
         let (ma, mb) = (p.masses[ia], p.masses[ib]);
         let m_eff = effective_mass(ma, mb);
         let e = law.restitution;
-        // E18: J_n on a; with mu = 0 the tangential impulse vanishes (E20).
-        let j = vec3::scale(n, -(1.0 + e) * m_eff * g_n);
+        // E18-E21 (with mu = 0 the tangential impulse vanishes).
+        let (j, j_t, loss) = binary_impulse(
+            law,
+            n,
+            g,
+            p.inv_masses[ia],
+            p.inv_masses[ib],
+            ra,
+            rb,
+            p.inv_inertias[ia],
+            p.inv_inertias[ib],
+        );
+        let n_x_j = vec3::cross(n, j);
         let t_coll = law.collision_time(m_eff);
         // Gravity moves both alike: the impulse applies to the falling-frame velocities, and the
         // post-collision piece meets the pre-collision one at the impulse centroid (E25).
@@ -1414,11 +1541,17 @@ impl HybridState {
                 vec3::sub(p.velocities[ib], v_plus_b),
             ),
             t_break,
+            dw_a: vec3::scale(n_x_j, ra * p.inv_inertias[ia]),
+            dw_b: vec3::scale(n_x_j, rb * p.inv_inertias[ib]),
+            dv_t_a: vec3::scale(j_t, 1.0 / ma),
+            dv_t_b: vec3::scale(j_t, -1.0 / mb),
             t_coll,
             u0: g_n,
-            lambda_a: C_LAMBDA * (mb / (ma + mb)) * g_n * t_coll,
-            lambda_b: C_LAMBDA * (ma / (ma + mb)) * g_n * t_coll,
-            loss: 0.5 * m_eff * (1.0 - e * e) * g_n * g_n,
+            // The tangential impulse moves the particles off the stored lines by at most
+            // |dv_t| t_coll during the contact (E23 is approximate for mu > 0, spec 4.2).
+            lambda_a: C_LAMBDA * (mb / (ma + mb)) * g_n * t_coll + vec3::norm(j_t) / ma * t_coll,
+            lambda_b: C_LAMBDA * (ma / (ma + mb)) * g_n * t_coll + vec3::norm(j_t) / mb * t_coll,
+            loss,
         }
     }
 
@@ -1446,9 +1579,15 @@ impl HybridState {
         let m = p.masses[ia];
         let (x_n, v_n) = (p.positions[ia], p.velocities[ia]);
         let v_c = vec3::axpy(v_n, t_c, g);
+        let r = p.radii[ia];
+        let rel = vec3::add(
+            v_c,
+            vec3::cross(vec3::scale(p.angular_velocities[ia], r), n),
+        );
         let g_n = vec3::dot(v_c, n);
         let e = law.restitution;
-        let j = vec3::scale(n, -(1.0 + e) * m * g_n);
+        let inv_i = p.inv_inertias[ia];
+        let (j, j_t, loss) = binary_impulse(law, n, rel, 1.0 / m, 0.0, r, 0.0, inv_i, 0.0);
         let t_coll = law.collision_time(m);
         let s = e / (1.0 + e);
         let (v_plus, x2) = if g == [0.0; 3] {
@@ -1463,7 +1602,9 @@ impl HybridState {
             let g_t = tangential(g, n);
             let t_e = t_c + t_coll;
             let x_c = fall(x_n, v_n, g, t_c);
-            let x_e = fall(x_c, vec3::axpy(v_c, -g_n, n), g_t, t_coll);
+            // Tangentially the impulse acts at the centroid too (E23, approximate for mu > 0).
+            let v_t = vec3::axpy(vec3::axpy(v_c, -g_n, n), (1.0 - s) / m, j_t);
+            let x_e = fall(x_c, v_t, g_t, t_coll);
             let v_e = vec3::axpy(vec3::axpy(v_c, 1.0 / m, j), t_coll, g_t);
             let v2 = vec3::axpy(v_e, -t_e, g);
             let x2 = vec3::axpy(vec3::axpy(x_e, -t_e, v_e), 0.5 * t_e * t_e, g);
@@ -1481,11 +1622,15 @@ impl HybridState {
             x2_a: x2,
             x2_b: vec3::ZERO,
             t_break: t_c + s * t_coll,
+            dw_a: vec3::scale(vec3::cross(n, j), r * inv_i),
+            dw_b: vec3::ZERO,
+            dv_t_a: vec3::scale(j_t, 1.0 / m),
+            dv_t_b: vec3::ZERO,
             t_coll,
             u0: g_n,
-            lambda_a: C_LAMBDA * g_n * t_coll + sag,
+            lambda_a: C_LAMBDA * g_n * t_coll + sag + vec3::norm(j_t) / m * t_coll,
             lambda_b: 0.0,
-            loss: 0.5 * m * (1.0 - e * e) * g_n * g_n,
+            loss,
         }
     }
 
@@ -1500,8 +1645,17 @@ impl HybridState {
     ) {
         let tau_c = t_n + bin.t_c;
         let g = self.gravity;
-        for (who, x2, v2, normal, lambda, partner) in [
-            (bin.a, bin.x2_a, bin.v_plus_a, bin.n, bin.lambda_a, bin.b),
+        for (who, x2, v2, normal, lambda, partner, dw, dv_t) in [
+            (
+                bin.a,
+                bin.x2_a,
+                bin.v_plus_a,
+                bin.n,
+                bin.lambda_a,
+                bin.b,
+                bin.dw_a,
+                bin.dv_t_a,
+            ),
             (
                 bin.b,
                 bin.x2_b,
@@ -1509,6 +1663,8 @@ impl HybridState {
                 vec3::neg(bin.n),
                 bin.lambda_b,
                 bin.a,
+                bin.dw_b,
+                bin.dv_t_b,
             ),
         ] {
             if who == NONE {
@@ -1530,6 +1686,8 @@ impl HybridState {
                 g,
             };
             (p.positions[i], p.velocities[i]) = post.post(dt);
+            let w_minus = p.angular_velocities[i];
+            p.angular_velocities[i] = vec3::add(w_minus, dw);
             self.opened.push(i as u32);
             self.windows.set(
                 i,
@@ -1541,12 +1699,16 @@ impl HybridState {
                     normal,
                     x_c,
                     v_minus,
+                    w_minus,
+                    dv_t,
+                    dw,
                     u0: bin.u0,
                     lambda,
                 },
             );
         }
-        self.dissipated += bin.loss;
+        self.dissipated += bin.loss[0];
+        self.dissipated_t += bin.loss[1];
         let other = if bin.b == NONE {
             Body::Wall(bin.wall)
         } else {
@@ -1609,8 +1771,17 @@ impl HybridState {
         }
         let mut x: Vec<Vec3> = members.iter().map(|&g| p.positions[g as usize]).collect();
         let mut v: Vec<Vec3> = members.iter().map(|&g| p.velocities[g as usize]).collect();
+        let mut w: Vec<Vec3> = members
+            .iter()
+            .map(|&g| p.angular_velocities[g as usize])
+            .collect();
         let masses: Vec<f64> = members.iter().map(|&g| p.masses[g as usize]).collect();
         let radii: Vec<f64> = members.iter().map(|&g| p.radii[g as usize]).collect();
+        let inv_i: Vec<f64> = members
+            .iter()
+            .map(|&g| p.inv_inertias[g as usize])
+            .collect();
+        let friction = law.friction > 0.0;
         let mut touching_pairs: BTreeMap<(u32, u32), SoftContact> = BTreeMap::new();
         let mut touching_walls: BTreeMap<(u32, u8), SoftContact> = BTreeMap::new();
         // Energy the exact contacts of absorbed windows have yet to dissipate [J].
@@ -1618,21 +1789,21 @@ impl HybridState {
         let mut absorbed = 0;
         for (k, &g) in members.iter().enumerate() {
             let gi = g as usize;
-            let w = self.windows[gi];
-            if !w.open_at(t_n) {
+            let win = self.windows[gi];
+            if !win.open_at(t_n) {
                 continue;
             }
-            let stored_a = 0.5 * masses[k] * vec3::norm2(v[k]);
-            if w.partner != NONE {
-                if g > w.partner {
+            let stored_a = kinetic(masses[k], inv_i[k], v[k], w[k]);
+            if win.partner != NONE {
+                if g > win.partner {
                     continue;
                 }
-                let pb = w.partner as usize;
+                let pb = win.partner as usize;
                 let kb = self.local[pb] as usize;
-                let stored = stored_a + 0.5 * masses[kb] * vec3::norm2(v[kb]);
+                let stored = stored_a + kinetic(masses[kb], inv_i[kb], v[kb], w[kb]);
                 let sigma = radii[k] + radii[kb];
-                let (xa, va, xb, vb, delta) = reconstruct_pair(
-                    &w,
+                let (xa, va, xb, vb, delta, wa, wb) = reconstruct_pair(
+                    &win,
                     &self.windows[pb],
                     masses[k],
                     masses[kb],
@@ -1645,17 +1816,19 @@ impl HybridState {
                 let lift = -masses[k] * vec3::dot(grav, vec3::sub(xa, x[k]))
                     - masses[kb] * vec3::dot(grav, vec3::sub(xb, x[kb]));
                 (x[k], v[k], x[kb], v[kb]) = (xa, va, xb, vb);
-                let phys =
-                    0.5 * masses[k] * vec3::norm2(va) + 0.5 * masses[kb] * vec3::norm2(vb) + lift;
+                (w[k], w[kb]) = (wa, wb);
+                let phys = kinetic(masses[k], inv_i[k], va, wa)
+                    + kinetic(masses[kb], inv_i[kb], vb, wb)
+                    + lift;
                 loss_correction += phys + 0.5 * law.stiffness * delta * delta - stored;
-                touching_pairs.insert((g, w.partner), SoftContact::default());
+                touching_pairs.insert((g, win.partner), SoftContact::default());
             } else {
-                let (xa, va, delta) = reconstruct_wall(&w, masses[k], law, t_n, grav);
+                let (xa, va, delta, wa) = reconstruct_wall(&win, masses[k], law, t_n, grav);
                 let lift = -masses[k] * vec3::dot(grav, vec3::sub(xa, x[k]));
-                (x[k], v[k]) = (xa, va);
-                let phys = 0.5 * masses[k] * vec3::norm2(va) + lift;
+                (x[k], v[k], w[k]) = (xa, va, wa);
+                let phys = kinetic(masses[k], inv_i[k], va, wa) + lift;
                 loss_correction += phys + 0.5 * law.stiffness * delta * delta - stored_a;
-                touching_walls.insert((g, w.wall), SoftContact::default());
+                touching_walls.insert((g, win.wall), SoftContact::default());
             }
             absorbed += 1;
         }
@@ -1697,6 +1870,7 @@ impl HybridState {
         }
         let mut events: Vec<(f64, ContactChange)> = Vec::new();
         let mut dissipated = 0.0;
+        let mut dissipated_t = 0.0;
         // Touching state per member pair and per member wall, as local flags (the maps are only
         // read here and rebuilt at the end).
         let mut pair_touch: Vec<bool> = pairs
@@ -1713,8 +1887,36 @@ impl HybridState {
                     .fold(0u8, |acc, w| acc | (1 << w))
             })
             .collect();
-        let mut forces = |x: &[Vec3], v: &[Vec3], time: f64, hstep: f64, f: &mut Vec<Vec3>| {
+        // Tangential springs [m] of member pairs (from the lower index) and member walls.
+        let mut pair_xi: Vec<Vec3> = pairs
+            .iter()
+            .map(|&(la, lb, _)| {
+                touching_pairs
+                    .get(&(members[la as usize], members[lb as usize]))
+                    .map_or(vec3::ZERO, |c| c.xi)
+            })
+            .collect();
+        let mut wall_xi: Vec<[Vec3; 6]> = members
+            .iter()
+            .map(|&g| {
+                let mut a = [vec3::ZERO; 6];
+                for (wi, slot) in a.iter_mut().enumerate() {
+                    if let Some(c) = touching_walls.get(&(g, wi as u8)) {
+                        *slot = c.xi;
+                    }
+                }
+                a
+            })
+            .collect();
+        let mut forces = |x: &[Vec3],
+                          v: &[Vec3],
+                          w: &[Vec3],
+                          time: f64,
+                          hstep: f64,
+                          f: &mut Vec<Vec3>,
+                          tq: &mut Vec<Vec3>| {
             f.iter_mut().for_each(|fk| *fk = vec3::ZERO);
+            tq.iter_mut().for_each(|t| *t = vec3::ZERO);
             for (q, &(la, lb, shift)) in pairs.iter().enumerate() {
                 let (la, lb) = (la as usize, lb as usize);
                 let d = vec3::sub(vec3::add(x[lb], shift), x[la]);
@@ -1725,20 +1927,22 @@ impl HybridState {
                     let dist = dist2.sqrt();
                     let n = vec3::scale(d, 1.0 / dist);
                     let m_eff = effective_mass(masses[la], masses[lb]);
-                    let mut xi = vec3::ZERO;
-                    let cf = soft_contact(
-                        law,
-                        n,
-                        sigma - dist,
-                        vec3::sub(v[la], v[lb]),
-                        m_eff,
-                        &mut xi,
-                        hstep,
-                        1.0,
-                    );
+                    let spin =
+                        vec3::add(vec3::scale(w[la], radii[la]), vec3::scale(w[lb], radii[lb]));
+                    let g = vec3::add(vec3::sub(v[la], v[lb]), vec3::cross(spin, n));
+                    let cf =
+                        soft_contact(law, n, sigma - dist, g, m_eff, &mut pair_xi[q], hstep, 1.0);
                     f[la] = vec3::add(f[la], cf.force);
                     f[lb] = vec3::sub(f[lb], cf.force);
+                    if friction {
+                        let arm = vec3::cross(n, cf.tangential);
+                        tq[la] = vec3::axpy(tq[la], radii[la], arm);
+                        tq[lb] = vec3::axpy(tq[lb], radii[lb], arm);
+                    }
                     dissipated += cf.dissipated_normal;
+                    dissipated_t += cf.dissipated_tangential;
+                } else {
+                    pair_xi[q] = vec3::ZERO;
                 }
                 if touching != pair_touch[q] {
                     pair_touch[q] = touching;
@@ -1762,12 +1966,19 @@ impl HybridState {
                         let gap = wall.gap(x[k], radii[k], lengths);
                         let touching = gap < 0.0;
                         if touching {
-                            let mut xi = vec3::ZERO;
                             let n = wall.normal();
-                            let cf =
-                                soft_contact(law, n, -gap, v[k], masses[k], &mut xi, hstep, 1.0);
+                            let g = vec3::add(v[k], vec3::cross(vec3::scale(w[k], radii[k]), n));
+                            let xi = &mut wall_xi[k][widx as usize];
+                            let cf = soft_contact(law, n, -gap, g, masses[k], xi, hstep, 1.0);
                             f[k] = vec3::add(f[k], cf.force);
+                            if friction {
+                                let arm = vec3::cross(n, cf.tangential);
+                                tq[k] = vec3::axpy(tq[k], radii[k], arm);
+                            }
                             dissipated += cf.dissipated_normal;
+                            dissipated_t += cf.dissipated_tangential;
+                        } else {
+                            wall_xi[k][widx as usize] = vec3::ZERO;
                         }
                         if touching != (wall_touch[k] & bit != 0) {
                             wall_touch[k] ^= bit;
@@ -1783,13 +1994,17 @@ impl HybridState {
             }
         };
         let mut f = vec![vec3::ZERO; m];
-        forces(&x, &v, t_n, 0.0, &mut f);
+        let mut tq = vec![vec3::ZERO; m];
+        forces(&x, &v, &w, t_n, 0.0, &mut f, &mut tq);
         let mut hits: Vec<u32> = Vec::new();
         for s in 0..n_sub {
             // Velocity Verlet, kick-drift-kick (spec 6.3): no half-step velocities at hand-over.
             for k in 0..m {
                 v[k] = vec3::axpy(vec3::axpy(v[k], 0.5 * h / masses[k], f[k]), 0.5 * h, grav);
                 x[k] = vec3::axpy(x[k], h, v[k]);
+                if friction {
+                    w[k] = vec3::axpy(w[k], 0.5 * h * inv_i[k], tq[k]);
+                }
             }
             let tau = (s + 1) as f64 * h;
             for (o, &(k, j, shift)) in outside.iter().enumerate() {
@@ -1805,39 +2020,53 @@ impl HybridState {
                 hits.dedup();
                 return Err(hits);
             }
-            forces(&x, &v, t_n + tau, h, &mut f);
+            forces(&x, &v, &w, t_n + tau, h, &mut f, &mut tq);
             for k in 0..m {
                 v[k] = vec3::axpy(vec3::axpy(v[k], 0.5 * h / masses[k], f[k]), 0.5 * h, grav);
+                if friction {
+                    w[k] = vec3::axpy(w[k], 0.5 * h * inv_i[k], tq[k]);
+                }
             }
         }
         // Contacts open at the end persist into the next step.
         let touching_pairs: BTreeMap<(u32, u32), SoftContact> = pairs
             .iter()
             .zip(&pair_touch)
-            .filter(|(_, &t)| t)
-            .map(|(&(la, lb, _), _)| {
+            .zip(&pair_xi)
+            .filter(|((_, &t), _)| t)
+            .map(|((&(la, lb, _), _), &xi)| {
                 (
                     (members[la as usize], members[lb as usize]),
-                    SoftContact::default(),
+                    SoftContact { xi },
                 )
             })
             .collect();
         let touching_walls: BTreeMap<(u32, u8), SoftContact> = members
             .iter()
             .zip(&wall_touch)
-            .flat_map(|(&g, &bits)| {
+            .zip(&wall_xi)
+            .flat_map(|((&g, &bits), xis)| {
                 (0..6u8)
-                    .filter(move |w| bits & (1 << w) != 0)
-                    .map(move |w| ((g, w), SoftContact::default()))
+                    .filter(move |wi| bits & (1 << wi) != 0)
+                    .map(move |wi| {
+                        (
+                            (g, wi),
+                            SoftContact {
+                                xi: xis[wi as usize],
+                            },
+                        )
+                    })
             })
             .collect();
         Ok(ClusterOutcome {
             members: members.to_vec(),
             x,
             v,
+            w,
             touching_pairs,
             touching_walls,
             dissipated: dissipated - loss_correction,
+            dissipated_t,
             absorbed,
             events,
         })
@@ -1852,6 +2081,7 @@ impl HybridState {
         events: &mut Vec<(f64, ContactChange)>,
     ) {
         self.dissipated += o.dissipated;
+        self.dissipated_t += o.dissipated_t;
         self.counters.absorbed_windows += o.absorbed;
         self.counters.clusters += 1;
         self.counters.cluster_particle_steps += o.members.len() as u64;
@@ -1860,6 +2090,7 @@ impl HybridState {
             let gi = g as usize;
             p.positions[gi] = o.x[k];
             p.velocities[gi] = o.v[k];
+            p.angular_velocities[gi] = o.w[k];
             self.windows.close(gi);
             self.status[gi] = Status::Free;
             let keys: Vec<(u32, u32)> = self
@@ -1898,10 +2129,13 @@ struct ClusterOutcome {
     members: Vec<u32>,
     x: Vec<Vec3>,
     v: Vec<Vec3>,
+    w: Vec<Vec3>,
     touching_pairs: BTreeMap<(u32, u32), SoftContact>,
     touching_walls: BTreeMap<(u32, u8), SoftContact>,
-    /// Energy dissipated in the cluster minus the loss already booked for absorbed windows [J].
+    /// Energy dissipated in the cluster minus the loss already booked for absorbed windows [J]
+    /// (normal dashpot), and by the tangential dashpot and slip [J].
     dissipated: f64,
+    dissipated_t: f64,
     absorbed: u64,
     events: Vec<(f64, ContactChange)>,
 }

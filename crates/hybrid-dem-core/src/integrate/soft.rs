@@ -109,7 +109,7 @@ fn forces_of<const BAND: bool>(i: usize, inp: &ForceInputs, mut out: ForceOutput
     let w_i = inp.angular_velocities[i];
     let r_i = inp.radii[i];
     let m_i = inp.masses[i];
-    let friction = !out.xi.is_empty();
+    let friction = inp.law.friction > 0.0;
     let mut load = Load::default();
     let mut diss = [0.0; 2];
     for (k, e) in out.entries.iter_mut().enumerate() {

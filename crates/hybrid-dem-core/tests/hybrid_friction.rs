@@ -1,0 +1,128 @@
+//! Frictional binary collisions of the hybrid scheme (issue 7; spec E18-E22, A12).
+//!
+//! The hybrid solves a frictional binary with the 3-parameter impulse model (e, mu, beta = e);
+//! the soft sphere integrates the Cundall-Strack tangential spring (k_t = 2/7 k_n, eta_t = 2/7
+//! eta_n) with a Coulomb cap. Against the soft sphere at dt = t_coll/100: rebound angle and spin
+//! within 2 % (the issue's tolerance), for sliding and sticking impacts, particle-particle and
+//! particle-wall. The hybrid's energy bookkeeping is exact for a binary: kinetic (both kinds) +
+//! dissipated stays constant to round-off.
+
+use hybrid_dem_core::*;
+
+const D: f64 = 3e-3;
+const RHO: f64 = 2500.0;
+
+fn params(scheme: Scheme, mu: f64, e: f64, dt_factor: f64) -> SimulationParams {
+    SimulationParams {
+        restitution: e,
+        friction: mu,
+        scheme,
+        dt_factor,
+        threads: Some(1),
+        ..Default::default()
+    }
+}
+
+/// Runs a pair until 30 contact durations have passed.
+fn pair(scheme: Scheme, mu: f64, e: f64, u: f64, ut: f64, spin: f64) -> Simulation {
+    let gap = 5e-5;
+    let mut p = Particles::new(
+        vec![[0.0; 3], [D + gap, 0.0, 0.0]],
+        vec![[u, ut, 0.0], [-u, -ut, 0.0]],
+        vec![D / 2.0; 2],
+        vec![RHO; 2],
+    )
+    .unwrap();
+    p.angular_velocities = vec![[0.0, 0.0, spin], [0.0; 3]];
+    let dt_factor = if scheme == Scheme::Soft { 100.0 } else { 1.0 };
+    let mut sim =
+        Simulation::new(p, Domain::unbounded(), &params(scheme, mu, e, dt_factor)).unwrap();
+    let t = sim.collision_time() * 30.0 + gap / (2.0 * u);
+    sim.run_until(t, None).unwrap();
+    sim
+}
+
+fn wall(scheme: Scheme, mu: f64, e: f64, u: f64, ut: f64, spin: f64) -> Simulation {
+    let l = 20.0 * D;
+    let mut p = Particles::new(
+        vec![[D / 2.0 + 5e-5, l / 2.0, l / 2.0]],
+        vec![[-u, ut, 0.0]],
+        vec![D / 2.0],
+        vec![RHO],
+    )
+    .unwrap();
+    p.angular_velocities = vec![[0.0, 0.0, spin]];
+    let dt_factor = if scheme == Scheme::Soft { 100.0 } else { 1.0 };
+    let domain = Domain::new(Some([l; 3]), [false; 3]).unwrap();
+    let mut sim = Simulation::new(p, domain, &params(scheme, mu, e, dt_factor)).unwrap();
+    let t = sim.collision_time() * 30.0 + 5e-5 / u;
+    sim.run_until(t, None).unwrap();
+    sim
+}
+
+/// (rebound angle of particle 0's velocity from the x axis [rad], its spin about z [rad/s]).
+fn outcome(s: &Simulation) -> (f64, f64) {
+    let v = s.particles.velocities[0];
+    (v[1].atan2(v[0].abs()), s.particles.angular_velocities[0][2])
+}
+
+#[test]
+fn frictional_binaries_match_the_soft_sphere() {
+    // (mu, e, normal speed, tangential speed [m/s], spin of particle 0 [rad/s]): sliding
+    // impacts (large slip) and sticking ones (small slip, large mu).
+    let cases = [
+        (0.1, 0.9, 0.1, 0.1, 0.0),
+        (0.3, 0.7, 0.1, 0.05, 0.0),
+        (0.5, 0.9, 0.1, 0.01, 0.0),
+        (0.5, 0.8, 0.1, 0.0, 20.0),
+    ];
+    for (kind, run) in [
+        (
+            "pair",
+            pair as fn(Scheme, f64, f64, f64, f64, f64) -> Simulation,
+        ),
+        ("wall", wall),
+    ] {
+        for &(mu, e, u, ut, spin) in &cases {
+            let h = run(Scheme::Hybrid, mu, e, u, ut, spin);
+            let s = run(Scheme::Soft, mu, e, u, ut, spin);
+            assert!(
+                h.collision_statistics().analytic_binaries == 1,
+                "{kind}: one binary"
+            );
+            let (ah, wh) = outcome(&h);
+            let (as_, ws) = outcome(&s);
+            println!(
+                "{kind} mu={mu} e={e} ut={ut} spin={spin}: angle {ah:.5} vs {as_:.5} ({:+.2e}), spin {wh:.3} vs {ws:.3} ({:+.2e})",
+                ah / as_ - 1.0,
+                wh / ws - 1.0
+            );
+            assert!(
+                (ah / as_ - 1.0).abs() < 0.02 || (ah - as_).abs() < 1e-4,
+                "{kind} angle"
+            );
+            assert!((wh / ws - 1.0).abs() < 0.02, "{kind} spin");
+        }
+    }
+}
+
+#[test]
+fn frictional_binary_books_its_energy_exactly() {
+    for run in [
+        pair as fn(Scheme, f64, f64, f64, f64, f64) -> Simulation,
+        wall,
+    ] {
+        for &(mu, e, ut, spin) in &[(0.1, 0.9, 0.1, 0.0), (0.5, 0.8, 0.01, 30.0)] {
+            let before = run(Scheme::Hybrid, mu, e, 0.1, ut, spin);
+            let _ = before;
+            let mut sim = run(Scheme::Hybrid, mu, e, 0.1, ut, spin);
+            let s0 = sim.samples()[0];
+            sim.sample_now();
+            let s1 = *sim.samples().last().unwrap();
+            let e0 = s0.kinetic();
+            let e1 = s1.kinetic() + s1.dissipated();
+            assert!(s1.dissipated_tangential > 0.0);
+            assert!((e1 / e0 - 1.0).abs() < 1e-12, "{e1} vs {e0}");
+        }
+    }
+}
