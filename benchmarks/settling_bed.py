@@ -1,15 +1,17 @@
 """A bed settling under gravity: hybrid vs soft sphere, side by side, over several seeds.
 
     python benchmarks/settling_bed.py [--n 1000] [--restitution 0.3] [--settle 0.45]
-                                      [--hold 0.15] [--seeds 1 2 3 4] [--threads 1]
+                                      [--hold 0.15] [--seeds 1 2 3 4] [--friction 0]
+                                      [--threads 1]
                                       [--out settling_bed.json]
 
 Each seed: the box case (phi = 0.2 gas, closed walls) with gravity -9.81 m/s^2 along z, run
 with both schemes from the same initial state for `--settle` seconds, then `--hold` more seconds
-sampled every 5 ms. Prints per run the wall time, the share of particle-steps the hybrid spends
-in soft-sphere clusters (its global fallback included) and its fallback steps, the bed's mean
-height at the end and the contact count averaged over the hold (a frictionless bed keeps
-rearranging); then the seed means with their standard errors and the hybrid/soft ratios.
+sampled every 5 ms (`--friction`: Coulomb mu of particles and walls). Prints per run the wall
+time, the share of particle-steps the hybrid spends in soft-sphere clusters (its global fallback
+included) and its fallback steps, the bed's mean height at the end and the contact count
+averaged over the hold (a frictionless bed keeps rearranging); then the seed means with their
+standard errors and the hybrid/soft ratios.
 Writes the rows as JSON to --out. Not part of CI (tests/hybrid_bed.rs checks one seed).
 """
 
@@ -34,6 +36,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--n", type=int, default=1000)
     ap.add_argument("--restitution", type=float, default=0.3)
+    ap.add_argument("--friction", type=float, default=0.0)
     ap.add_argument("--settle", type=float, default=0.45, help="[s]")
     ap.add_argument("--hold", type=float, default=0.15, help="[s]")
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3, 4])
@@ -47,7 +50,9 @@ def main() -> None:
         flush=True,
     )
     for seed in a.seeds:
-        case = hd.BoundingBox(n=a.n, solids_fraction=0.2, restitution=a.restitution, seed=seed)
+        case = hd.BoundingBox(
+            n=a.n, solids_fraction=0.2, restitution=a.restitution, friction=a.friction, seed=seed
+        )
         for scheme in ("soft", "hybrid"):
             sim = hd.Simulation.from_case(
                 case, scheme=scheme, threads=a.threads, gravity=(0.0, 0.0, -9.81)
@@ -95,6 +100,7 @@ def main() -> None:
         {
             "n": a.n,
             "restitution": a.restitution,
+            "friction": a.friction,
             "settle": a.settle,
             "hold": a.hold,
             "threads": a.threads,

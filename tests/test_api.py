@@ -145,8 +145,6 @@ def test_hybrid_statistics_and_limits(small_box: hd.BoundingBox) -> None:
     # Elastic box: the hybrid's total energy is conserved to the cluster integration error.
     e = sim.trace.total_energy
     assert abs(e[-1] / e[0] - 1) < 5e-3
-    with pytest.raises(hd.ConfigError, match=r"friction.*hybrid"):
-        hd.Simulation.from_case(hd.BoundingBox(n=50, friction=0.2, equilibration_sweeps=0))
     with pytest.raises(hd.ConfigError, match=r"n_sub = 0"):
         hd.Simulation.from_case(small_box, n_sub=0)
 
@@ -177,3 +175,24 @@ def test_hybrid_under_gravity_falls_freely_and_bounces() -> None:
     apex = sim.positions[0, 2] - d / 2 + vz**2 / (2 * g)
     assert apex == pytest.approx(e**2 * 5e-3, rel=1e-9)
     assert sim.collision_statistics()["wall_contacts"] == 1
+
+
+def test_frictional_hybrid_gas_conserves_momentum_and_books_its_energy() -> None:
+    # A frictional, dissipative gas in a periodic box with the hybrid: binaries with the
+    # 3-parameter model (spin), clusters with tangential springs. Momentum is conserved to
+    # round-off; kinetic (both kinds) + dissipated stays within the clusters' integration error.
+    case = hd.BoundingBox(
+        n=400, solids_fraction=0.3, restitution=0.8, friction=0.3, periodic=(True, True, True)
+    )
+    sim = hd.Simulation.from_case(case, scheme="hybrid")
+    p0 = (sim.velocities * sim.masses[:, None]).sum(axis=0)
+    scale = (np.linalg.norm(sim.velocities, axis=1) * sim.masses).sum()
+    trace = sim.run(0.03, sample_every=0.003)
+    p1 = (sim.velocities * sim.masses[:, None]).sum(axis=0)
+    assert np.all(np.abs(p1 - p0) <= 1e-12 * scale)
+    stats = sim.collision_statistics()
+    assert stats["analytic_binaries"] > 100
+    assert np.abs(sim.angular_velocities).max() > 0, "friction spins the particles"
+    balance = trace.total_energy + trace.dissipated_energy
+    assert np.abs(balance / balance[0] - 1).max() < 5e-3
+    assert trace.dissipated_energy[-1] > 0.1 * trace.total_energy[0]

@@ -145,10 +145,12 @@ def test_too_soft_for_the_speeds_is_refused_and_soft_ish_warned() -> None:
         hd.Simulation(x, v, 1.5e-3, 2500.0, 2e4, 1.0, box=box, skin=1e-6)
 
 
-def test_case_asking_the_hybrid_for_friction_is_refused_before_any_work(tmp_path: Path) -> None:
+def test_case_with_bad_run_parameters_is_refused_before_any_work(tmp_path: Path) -> None:
     f = tmp_path / "c.toml"
     # A million particles: refusing after the packing would cost minutes.
-    f.write_text('[bounding_box]\nn = 1000000\nfriction = 0.3\n[run]\nscheme = "hybrid"\n')
-    with pytest.raises(hd.ConfigError, match="friction") as err:
+    f.write_text(
+        '[bounding_box]\nn = 1000000\nfriction = 0.3\n[run]\nscheme = "hybrid"\nn_sub = 0\n'
+    )
+    with pytest.raises(hd.ConfigError, match="n_sub") as err:
         hd.load_case(f)
-    assert err.value.parameter == "friction"
+    assert err.value.parameter == "n_sub"
