@@ -7,24 +7,27 @@
 //! t_coll / 10, the soft scheme's step); it must leave the same bed.
 //!
 //! Tolerances, from measurements: the bed's mean height agrees within 2 % (measured: 0.005 %
-//! and 1.2 % for two seeds); the time-averaged contact count of one realisation within 10 %,
-//! because two soft-sphere realisations (seeds 1 and 2) already differ by 5 % (2548 and 2687
-//! contacts; hybrid 2676 and 2674); `benchmarks/settling_bed.py` compares seed averages.
-//! Energy: kinetic + elastic + potential + dissipated stays within 2e-2 of M g L through every
+//! to 1.2 %); the time-averaged contact count of one frictionless realisation within 10 %,
+//! because soft-sphere realisations of different seeds differ by up to 10 % (2436 to 2842
+//! contacts over 12 seeds); `benchmarks/settling_bed.py` compares seed averages (within 2.2 %).
+//! Energy: kinetic + elastic + potential + dissipated stays within 3e-2 of M g L through every
 //! hand-over between the hybrid and its fallback. That is the soft integrator's own error in
-//! enduring dissipative contacts at t_coll/10 (its booking of the dashpot's work is second
-//! order per step), measured 8.2e-3 for the soft scheme (8.9e-3 with the plain dashpot) and
-//! 8.1e-3 for the hybrid: the hand-overs add nothing visible.
+//! enduring dissipative contacts at t_coll/10 (its booking of the dashpot's and the tangential
+//! spring's work is second order per step), measured 8.2e-3 (mu = 0; 8.9e-3 with the plain
+//! dashpot) and 1.6e-2 (mu = 0.3) for the soft scheme, 8.1e-3 and 1.5e-2 for the hybrid: the
+//! hand-overs add nothing visible. With friction (mu = 0.3) the bed comes to rest and single
+//! realisations compare more closely (see the second test).
 
 use hybrid_dem_core::*;
 
 const G: f64 = 9.81;
 
-fn bed(scheme: Scheme, seed: u64) -> Simulation {
+fn bed(scheme: Scheme, seed: u64, friction: f64) -> Simulation {
     let b = setup::BoundingBox {
         n: 1000,
         solids_fraction: 0.2,
         restitution: 0.3,
+        friction,
         seed,
         ..Default::default()
     };
@@ -32,6 +35,7 @@ fn bed(scheme: Scheme, seed: u64) -> Simulation {
     let p = Particles::new(c.positions, c.velocities, c.radii, c.densities).unwrap();
     let params = SimulationParams {
         restitution: 0.3,
+        friction,
         scheme,
         gravity: [0.0, 0.0, -G],
         threads: Some(2),
@@ -54,12 +58,12 @@ fn mean_contacts(sim: &Simulation, from: f64) -> f64 {
         / tail.len() as f64
 }
 
-#[test]
-fn settling_bed_matches_the_soft_sphere() {
+/// Settles the bed with both schemes; returns (height, contacts) of soft and hybrid.
+fn settle_both(friction: f64) -> [(f64, f64); 2] {
     let (settle, hold) = (0.45, 0.15);
     let mut runs = Vec::new();
     for scheme in [Scheme::Soft, Scheme::Hybrid] {
-        let mut sim = bed(scheme, 1);
+        let mut sim = bed(scheme, 1, friction);
         let l = sim.domain.lengths.unwrap()[2];
         let scale = sim.particles.masses.iter().sum::<f64>() * G * l;
         let e0 = sim.sample().total();
@@ -74,18 +78,31 @@ fn settling_bed_matches_the_soft_sphere() {
         let (z, c) = (mean_height(&sim), mean_contacts(&sim, settle + 1e-9));
         let st = sim.collision_statistics();
         println!(
-            "{scheme:?}: mean height {z:.5e} m, contacts {c:.1}, max |E + D - E0| / (M g L) {drift:.2e}, fallback entries {}, steps {}",
+            "mu = {friction} {scheme:?}: mean height {z:.5e} m, contacts {c:.1}, max |E + D - E0| / (M g L) {drift:.2e}, fallback entries {}, steps {}",
             st.fallback_entries, st.fallback_steps
         );
-        assert!(drift < 2e-2, "{scheme:?}: energy drift {drift:e}");
-        runs.push((sim, z, c));
+        assert!(drift < 3e-2, "{scheme:?}: energy drift {drift:e}");
+        if scheme == Scheme::Hybrid {
+            assert!(st.fallback_entries > 0, "the bed must use the fallback");
+        }
+        runs.push((z, c));
     }
-    let (zs, cs) = (runs[0].1, runs[0].2);
-    let (zh, ch) = (runs[1].1, runs[1].2);
-    assert!(
-        runs[1].0.collision_statistics().fallback_entries > 0,
-        "the bed must use the fallback"
-    );
+    [runs[0], runs[1]]
+}
+
+#[test]
+fn settling_bed_matches_the_soft_sphere() {
+    let [(zs, cs), (zh, ch)] = settle_both(0.0);
     assert!((zh / zs - 1.0).abs() < 0.02, "height {zh} vs {zs}");
     assert!((ch / cs - 1.0).abs() < 0.10, "contacts {ch} vs {cs}");
+}
+
+#[test]
+fn frictional_settling_bed_matches_the_soft_sphere() {
+    // A frictional bed (mu = 0.3) comes to rest: four seeds gave height ratios 0.998..1.003 and
+    // contact ratios 0.977..0.999 (benchmarks/settling_bed.py --friction 0.3); held to 2 % and
+    // 3 % (the seeds' own spread).
+    let [(zs, cs), (zh, ch)] = settle_both(0.3);
+    assert!((zh / zs - 1.0).abs() < 0.02, "height {zh} vs {zs}");
+    assert!((ch / cs - 1.0).abs() < 0.03, "contacts {ch} vs {cs}");
 }
