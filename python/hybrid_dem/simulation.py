@@ -120,8 +120,8 @@ class Simulation:
     scheme : str
         ``"hybrid"`` (default): the hybrid scheme of Buist et al., dt = t_coll, binary
         collisions solved analytically, multi-body clusters in ``n_sub`` soft-sphere sub-steps
-        (with friction, spin and gravity; a soft-sphere fallback in dense states). ``"soft"``: classic soft sphere,
-        velocity Verlet with dt = t_coll / dt_factor.
+        (with friction, spin and gravity; a soft-sphere fallback in dense states).
+        ``"soft"``: classic soft sphere, velocity Verlet with dt = t_coll / dt_factor.
     dt_factor : float
         Soft-sphere steps per collision time [-], >= 1 (the paper's baseline: 10).
     threads : int, optional
