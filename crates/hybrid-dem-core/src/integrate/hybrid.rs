@@ -541,7 +541,7 @@ struct Component {
     /// A conflict, a SOFT particle or an existing overlap: always a cluster.
     forced: bool,
     /// The predicted contact of a pp binary (first found).
-    pair: (u32, u32, f64),
+    pair: (u32, u32, f64, u8),
     wall: (u32, u8, f64),
 }
 
@@ -907,10 +907,10 @@ impl HybridState {
                 c.particles += 1;
                 c.forced |= self.forced[i as usize];
             }
-            for &(a, b, t_c, _) in &pp_edges {
+            for &(a, b, t_c, image) in &pp_edges {
                 let c = &mut comps[self.slot[self.uf.find(a) as usize] as usize];
                 c.predicted_pp += 1;
-                c.pair = (a, b, t_c);
+                c.pair = (a, b, t_c, image);
             }
             for &(a, w, t_c) in &wall_edges {
                 let c = &mut comps[self.slot[self.uf.find(a) as usize] as usize];
@@ -947,25 +947,29 @@ impl HybridState {
             }
         }
 
-        // 3. Tentative binaries; every other component is a cluster.
-        let mut binaries: Vec<Binary> = Vec::new();
-        for c in &comps {
-            if !is_binary(c) {
-                continue;
-            }
-            binaries.push(if c.predicted_pp == 1 {
-                let (a, b, t_c) = c.pair;
-                let image = pp_edges
-                    .iter()
-                    .find(|e| e.0 == a && e.1 == b)
-                    .map(|e| e.3)
-                    .expect("edge");
-                self.binary_pp(p, law, a, b, t_c, ctx.shifts[image as usize])
-            } else {
-                let (a, w, t_c) = c.wall;
-                self.binary_pw(p, law, a, w, t_c, g)
-            });
-        }
+        // 3. Tentative binaries; every other component is a cluster. Their outcomes are pure
+        // functions of the state: computed in parallel over fixed chunks, kept in order.
+        let binary_comps: Vec<Component> = comps.iter().filter(|c| is_binary(c)).copied().collect();
+        let mut binaries: Vec<Binary> = {
+            let this = &*self;
+            let chunks: Vec<&[Component]> = binary_comps.chunks(par::CHUNK).collect();
+            par::map(chunks, |cs| {
+                cs.iter()
+                    .map(|c| {
+                        if c.predicted_pp == 1 {
+                            let (a, b, t_c, image) = c.pair;
+                            this.binary_pp(p, law, a, b, t_c, ctx.shifts[image as usize])
+                        } else {
+                            let (a, w, t_c) = c.wall;
+                            this.binary_pw(p, law, a, w, t_c, g)
+                        }
+                    })
+                    .collect::<Vec<_>>()
+            })
+            .into_iter()
+            .flatten()
+            .collect()
+        };
         // An involved particle is in a cluster unless its component is one of the binaries.
         // `members` lists the particles marked in `in_cluster`, so that the closure and the
         // grouping below visit them only, not every particle.
@@ -983,61 +987,86 @@ impl HybridState {
 
         // 4. Pass 2 (5.2-3): the neighbours of each tentative binary against its virtual path
         // over [t_c, dt), with the deviation margins; walls too.
-        let mut demote: Vec<(usize, Vec<u32>)> = Vec::new();
-        for (k, bin) in binaries.iter().enumerate() {
-            let mut hit = false;
-            let mut extra = Vec::new();
-            for (who, lam) in [(bin.a, bin.lambda_a), (bin.b, bin.lambda_b)] {
-                if who == NONE {
-                    continue;
-                }
-                let wi = who as usize;
-                let path_w = self.path_of(p, &binaries, wi);
-                for e in nl.of(wi) {
-                    let q = e.j;
-                    if q == bin.a || q == bin.b {
-                        continue;
-                    }
-                    let path_q = self.path_of(p, &binaries, q as usize);
-                    let sigma = p.radii[wi]
-                        + p.radii[q as usize]
-                        + lam
-                        + self.margin(q as usize, t_n, &binaries);
-                    if path_contact(
-                        &path_w,
-                        &path_q,
-                        ctx.shifts[e.image as usize],
-                        sigma,
-                        bin.t_c,
-                        dt,
-                    )
-                    .is_some()
-                    {
-                        hit = true;
-                        extra.push(q);
-                    }
-                }
-                for axis in (0..3).filter(|&k| walled[k]) {
-                    for upper in [false, true] {
-                        let wall = Wall {
-                            axis: axis as u8,
-                            upper,
-                        };
-                        if bin.b == NONE && bin.wall == wall.index() {
+        // Read-only tests: in parallel over fixed chunks of binaries, outcomes kept in order.
+        let demote: Vec<(usize, Vec<u32>)> = {
+            let this = &*self;
+            let binaries = &binaries;
+            let ranges: Vec<(usize, usize)> = (0..binaries.len())
+                .step_by(par::CHUNK)
+                .map(|a| (a, (a + par::CHUNK).min(binaries.len())))
+                .collect();
+            par::map(ranges, |(lo, hi)| {
+                let mut out = Vec::new();
+                for k in lo..hi {
+                    let bin = &binaries[k];
+                    let mut hit = false;
+                    let mut extra = Vec::new();
+                    for (who, lam) in [(bin.a, bin.lambda_a), (bin.b, bin.lambda_b)] {
+                        if who == NONE {
                             continue;
                         }
-                        if path_wall_contact(&path_w, p.radii[wi], wall, lengths, lam, bin.t_c, dt)
+                        let wi = who as usize;
+                        let path_w = this.path_of(p, binaries, wi);
+                        for e in nl.of(wi) {
+                            let q = e.j;
+                            if q == bin.a || q == bin.b {
+                                continue;
+                            }
+                            let path_q = this.path_of(p, binaries, q as usize);
+                            let sigma = p.radii[wi]
+                                + p.radii[q as usize]
+                                + lam
+                                + this.margin(q as usize, t_n, binaries);
+                            if path_contact(
+                                &path_w,
+                                &path_q,
+                                ctx.shifts[e.image as usize],
+                                sigma,
+                                bin.t_c,
+                                dt,
+                            )
                             .is_some()
-                        {
-                            hit = true;
+                            {
+                                hit = true;
+                                extra.push(q);
+                            }
+                        }
+                        for axis in (0..3).filter(|&k| walled[k]) {
+                            for upper in [false, true] {
+                                let wall = Wall {
+                                    axis: axis as u8,
+                                    upper,
+                                };
+                                if bin.b == NONE && bin.wall == wall.index() {
+                                    continue;
+                                }
+                                if path_wall_contact(
+                                    &path_w,
+                                    p.radii[wi],
+                                    wall,
+                                    lengths,
+                                    lam,
+                                    bin.t_c,
+                                    dt,
+                                )
+                                .is_some()
+                                {
+                                    hit = true;
+                                }
+                            }
                         }
                     }
+
+                    if hit {
+                        out.push((k, extra));
+                    }
                 }
-            }
-            if hit {
-                demote.push((k, extra));
-            }
-        }
+                out
+            })
+            .into_iter()
+            .flatten()
+            .collect()
+        };
         self.counters.demotions += demote.len() as u64;
         for (k, extra) in &demote {
             let bin = binaries[*k];
