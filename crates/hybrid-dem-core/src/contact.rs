@@ -162,7 +162,7 @@ pub fn dashpot_weight(delta: f64, g_n: f64, h: f64) -> f64 {
 /// velocity half a step old. This factor phi(x) scales eta_n so that
 /// `0.5 ln(1 - c) / theta(c) = ln(e) / pi` holds exactly for the discrete map; phi -> 1 as
 /// h -> 0 (phi = 0.9695 for e = 0.5 at dt = t_coll/10, 0.9989 for e = 0.9), so the contact law
-/// itself (E1-E6) is unchanged. Tabulated once over x in [0, x_max] (ZETA and the step are fixed
+/// itself (E1-E6) is unchanged. Tabulated once over x in [0, x_max] (zeta and the step are fixed
 /// for a run) and interpolated linearly: the table error is below 1e-7.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct DashpotCorrection {
@@ -237,8 +237,9 @@ pub fn discrete_dashpot_factor(zeta: f64, x: f64) -> f64 {
     if zeta <= 0.0 || x <= 0.0 {
         return 1.0;
     }
-    let target = -zeta / (1.0 - zeta * zeta).sqrt(); // ln(e) / pi, E3
-                                                     // ratio(c) = 0.5 ln(1 - c) / theta(c); None where the map stops oscillating.
+    // ln(e) / pi (E3); ratio(c) = 0.5 ln(1 - c) / theta(c), None where the map stops
+    // oscillating.
+    let target = -zeta / (1.0 - zeta * zeta).sqrt();
     let ratio = |c: f64| {
         let cos_theta = (2.0 - x * x - c) / (2.0 * (1.0 - c).sqrt());
         (c < 1.0 && cos_theta.abs() < 1.0).then(|| 0.5 * (1.0 - c).ln() / cos_theta.acos())

@@ -46,8 +46,10 @@
 //! Dense states: when most particles are in clusters, `Simulation` hands the whole system to
 //! the soft-sphere integrator for a while (`release_to_soft` / `adopt_from_soft`).
 //!
-//! Scope: frictionless (mu = 0); friction is refused at construction with a message (binary
-//! friction needs the 3-parameter model matched to the tangential spring, spec A12).
+//! Friction: binaries use the 3-parameter impulse (E18-E22) with the tangential restitution
+//! beta = e, matched to the soft tangential spring (`binary_impulse`, spec A12); open windows
+//! absorbed into clusters are reconstructed with the impulse fraction f(tau); clusters keep
+//! Cundall-Strack springs and torques across steps.
 
 use crate::collisions::{Body, ContactChange};
 use crate::contact::{effective_mass, soft_contact, ContactLaw};
