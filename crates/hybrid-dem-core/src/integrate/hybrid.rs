@@ -670,6 +670,9 @@ pub struct HybridState {
     /// Uniform gravity of the current step [m/s^2] (from the step context).
     #[serde(skip)]
     gravity: Vec3,
+    /// Particles whose `binary_of` entry is set (scratch, empty between steps).
+    #[serde(skip)]
+    binary_marked: Vec<u32>,
 }
 
 /// The data of one particle that the pair pass reads, gathered once per step.
@@ -727,6 +730,7 @@ impl HybridState {
             forced: vec![false; n],
             in_cluster: vec![false; n],
             gravity: vec3::ZERO,
+            binary_marked: Vec::new(),
         }
     }
 
@@ -1126,7 +1130,7 @@ impl HybridState {
         // 5. Clusters with closure restarts; nothing is committed until every cluster has
         // converged, so absorbing an already integrated cluster only discards its outcome.
         let mut outcomes: Vec<Option<ClusterOutcome>> = vec![None; clusters.len()];
-        self.cluster_of.iter_mut().for_each(|x| *x = 0);
+        // `cluster_of` is all zero between steps (reset from the clusters at the end).
         for (k, c) in clusters.iter().enumerate() {
             for &i in c {
                 self.cluster_of[i as usize] = k as u32 + 1;
@@ -1200,14 +1204,30 @@ impl HybridState {
             }
         }
         let falling = g != [0.0; 3];
-        for i in 0..n {
-            if self.cluster_of[i] == 0 && self.binary_of[i] == 0 {
-                p.positions[i] = fall(p.positions[i], p.velocities[i], g, dt);
-                if falling {
-                    p.velocities[i] = vec3::axpy(p.velocities[i], dt, g);
+        {
+            let cuts = par::chunk_cuts(n);
+            let (cluster_of, binary_of) = (&self.cluster_of, &self.binary_of);
+            let xs = par::split_at_cuts(&mut p.positions, &cuts);
+            let vs = par::split_at_cuts(&mut p.velocities, &cuts);
+            let parts: Vec<_> = xs.into_iter().zip(vs).zip(cuts.windows(2)).collect();
+            par::for_each(parts, |((x, v), c)| {
+                for k in 0..x.len() {
+                    let i = c[0] + k;
+                    if cluster_of[i] == 0 && binary_of[i] == 0 {
+                        x[k] = fall(x[k], v[k], g, dt);
+                        if falling {
+                            v[k] = vec3::axpy(v[k], dt, g);
+                        }
+                    }
                 }
+            });
+        }
+        for c in &clusters {
+            for &i in c {
+                self.cluster_of[i as usize] = 0;
             }
         }
+        self.index_binaries(&[]);
         for &i in &forced {
             self.forced[i as usize] = false;
         }
@@ -1455,11 +1475,18 @@ impl HybridState {
         self.windows.close(i);
     }
 
+    /// Points `binary_of` at `binaries` (and nowhere else: the entries set by the last call are
+    /// cleared, so no per-step pass over every particle is needed).
     fn index_binaries(&mut self, binaries: &[Binary]) {
-        self.binary_of.iter_mut().for_each(|x| *x = 0);
+        for &i in &self.binary_marked {
+            self.binary_of[i as usize] = 0;
+        }
+        self.binary_marked.clear();
         for (k, b) in binaries.iter().enumerate() {
             self.binary_of[b.a as usize] = k as u32 + 1;
+            self.binary_marked.push(b.a);
             if b.b != NONE {
+                self.binary_marked.push(b.b);
                 self.binary_of[b.b as usize] = k as u32 + 1;
             }
         }
