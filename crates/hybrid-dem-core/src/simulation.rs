@@ -91,6 +91,34 @@ pub const FALLBACK_ENTER_SHARE: f64 = 0.15;
 pub const FALLBACK_MIN_STRETCH: u64 = 16;
 pub const FALLBACK_MAX_STRETCH: u64 = 1024;
 
+/// The two largest of a set of non-negative values (squared displacements [m^2]): a pair that
+/// was not in the Verlet list has closed its gap by at most the sum of its two particles'
+/// displacements, so the list stays valid while the two largest displacements sum to less than
+/// the skin (twice the largest would be the cruder bound).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+struct Top2(f64, f64);
+
+impl Top2 {
+    #[inline]
+    fn push(&mut self, x: f64) {
+        if x > self.0 {
+            self.1 = self.0;
+            self.0 = x;
+        } else if x > self.1 {
+            self.1 = x;
+        }
+    }
+    fn merge(mut self, o: Top2) -> Top2 {
+        self.push(o.0);
+        self.push(o.1);
+        self
+    }
+    /// Sum of the square roots [m].
+    fn pair_reach(self) -> f64 {
+        self.0.sqrt() + self.1.sqrt()
+    }
+}
+
 /// State of the hybrid's global soft-sphere fallback for dense states.
 #[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Fallback {
@@ -137,7 +165,8 @@ pub struct Simulation {
     hybrid: Option<HybridState>,
     /// Contact events of the last hybrid step, with their times.
     events: Vec<(f64, ContactChange)>,
-    /// Hybrid: (largest speed [m/s], largest displacement since the list build [m]) after the
+    /// Hybrid: (largest speed [m/s], sum of the two largest displacements since the list build
+    /// [m]) after the
     /// last step; `None` before the first.
     scan: Option<(f64, f64)>,
     /// Hybrid: the global soft-sphere fallback for dense states.
@@ -431,12 +460,11 @@ impl Simulation {
     /// One velocity-Verlet step of length `h` [s] over every particle, the soft scheme's (also
     /// in the hybrid's fallback, so that it is the soft scheme at dt_factor = n_sub).
     fn soft_substep(&mut self, h: f64) -> Result<()> {
-        let (max_disp2, max_speed2) = self.kick_drift(h)?;
+        let (reach, max_speed2) = self.kick_drift(h)?;
         let band = self.gap_band(max_speed2.sqrt(), h);
         // Pairs within the band of contact must be in the list: a pair outside it has come
-        // closer by at most twice the largest displacement since the build.
-        let half_skin = (0.5 * (self.neighbors.skin - band)).max(0.0);
-        if max_disp2 > half_skin * half_skin {
+        // closer by at most the sum of the two largest displacements since the build (`Top2`).
+        if reach > self.neighbors.skin - band {
             self.rebuild_neighbors();
         }
         self.compute_forces(h, h, band);
@@ -597,8 +625,9 @@ impl Simulation {
         // The Verlet list must hold every pair that can touch within this step on the stored
         // lines, the virtual paths and the window margins: gap < 2 v_max dt + 2 lambda_max, with
         // lambda <= 0.2 (2 v_max) sqrt(2) dt (E28); 4 v_max dt covers it. A pair outside the list
-        // had a gap >= skin at the build and has closed it by at most 2 D since. v_max and D come
-        // from the scan at the end of the previous step (`scan_state`).
+        // had a gap >= skin at the build and has closed it by at most D since, the sum of the two
+        // largest displacements (`Top2`). v_max and D come from the scan at the end of the
+        // previous step (`scan_state`).
         let (v_max, d) = match self.scan {
             Some(s) => s,
             None => self.scan_state()?,
@@ -609,7 +638,7 @@ impl Simulation {
         if need > 0.5 * self.neighbors.skin {
             self.neighbors.skin = 2.0 * need;
             self.rebuild_neighbors();
-        } else if 2.0 * d + need > self.neighbors.skin {
+        } else if d + need > self.neighbors.skin {
             self.rebuild_neighbors();
         }
         let ctx = StepContext {
@@ -660,11 +689,11 @@ impl Simulation {
         // of lowest index, as in a serial scan.
         let ranges: Vec<(usize, usize)> = self.cuts.windows(2).map(|w| (w[0], w[1])).collect();
         let parts = par::map(ranges, |(a, b)| {
-            let (mut v2_max, mut d2_max) = (0.0f64, 0.0f64);
+            let (mut v2_max, mut d2_max) = (0.0f64, Top2::default());
             for i in a..b {
                 let (x, r, v) = (p.positions[i], p.radii[i], p.velocities[i]);
                 v2_max = v2_max.max(vec3::norm2(v));
-                d2_max = d2_max.max(vec3::norm2(vec3::sub(x, refs[i])));
+                d2_max.push(vec3::norm2(vec3::sub(x, refs[i])));
                 // NaN fails every comparison; open axes have infinite bounds.
                 let ok = (x[0] > lo[0] - r)
                     & (x[0] < hi[0] + r)
@@ -695,8 +724,8 @@ impl Simulation {
             });
         }
         let v2_max = parts.iter().map(|q| q.0).fold(0.0, f64::max);
-        let d2_max = parts.iter().map(|q| q.1).fold(0.0, f64::max);
-        Ok((v2_max.sqrt(), d2_max.sqrt()))
+        let d2 = parts.iter().map(|q| q.1).fold(Top2::default(), Top2::merge);
+        Ok((v2_max.sqrt(), d2.pair_reach()))
     }
 
     /// Applies a pending second half kick, so that velocities are those at the current time.
@@ -725,9 +754,9 @@ impl Simulation {
 
     /// The pending second half kick of the last step (if any), the first half kick of this one
     /// and the drift in one pass: `v += (F/m + g) h/2` (twice, in that order, so the rounding
-    /// is that of two separate kicks), `x += v h`. Returns the
-    /// largest squared displacement since the last neighbour build [m^2] and the largest squared
-    /// speed [m^2/s^2]; fails on a non-finite position or a particle that left the box.
+    /// is that of two separate kicks), `x += v h`. Returns the sum of the two largest
+    /// displacements since the last neighbour build [m] and the largest squared speed
+    /// [m^2/s^2]; fails on a non-finite position or a particle that left the box.
     fn kick_drift(&mut self, h: f64) -> Result<(f64, f64)> {
         let (lo, hi) = self.wall_planes();
         let p = &mut self.particles;
@@ -748,7 +777,7 @@ impl Simulation {
         // A centre beyond a wall by more than its radius has left the box; the open bounds of
         // other axes are infinite, and NaN fails every comparison, so one test covers both.
         let results = par::map(items, |(((x, v), w), c)| {
-            let mut max2 = 0.0f64;
+            let mut max2 = Top2::default();
             let mut speed2 = 0.0f64;
             let mut bad = None;
             for k in 0..x.len() {
@@ -769,7 +798,7 @@ impl Simulation {
                 if !ok && bad.is_none() {
                     bad = Some(i);
                 }
-                max2 = max2.max(vec3::norm2(vec3::sub(x[k], refs[i])));
+                max2.push(vec3::norm2(vec3::sub(x[k], refs[i])));
             }
             (max2, speed2, bad)
         });
@@ -789,9 +818,10 @@ impl Simulation {
                 what,
             });
         }
-        Ok(results
-            .iter()
-            .fold((0.0, 0.0), |(a, b), r| (f64::max(a, r.0), f64::max(b, r.1))))
+        Ok(results.iter().fold((Top2::default(), 0.0), |(a, b), r| {
+            (a.merge(r.0), f64::max(b, r.1))
+        }))
+        .map(|(d, v2)| (d.pair_reach(), v2))
     }
 
     /// Wall planes per axis [m]: (0, L) on walled axes, (-inf, +inf) on periodic or open ones.
@@ -1195,4 +1225,24 @@ fn validate_geometry(p: &mut Particles, domain: &Domain, skin: f64) -> Result<()
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Top2;
+
+    #[test]
+    fn top2_keeps_the_two_largest_whatever_the_split() {
+        let xs = [4.0, 1.0, 9.0, 9.0, 0.0, 16.0, 2.0];
+        let mut all = Top2::default();
+        xs.iter().for_each(|&x| all.push(x));
+        assert_eq!(all, Top2(16.0, 9.0));
+        assert_eq!(all.pair_reach(), 7.0);
+        for cut in 0..=xs.len() {
+            let (mut a, mut b) = (Top2::default(), Top2::default());
+            xs[..cut].iter().for_each(|&x| a.push(x));
+            xs[cut..].iter().for_each(|&x| b.push(x));
+            assert_eq!(a.merge(b), all, "split at {cut}");
+        }
+    }
 }
