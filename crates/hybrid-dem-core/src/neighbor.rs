@@ -4,8 +4,9 @@
 //! The Verlet list of particle i holds every j != i (and the periodic image of j) whose surface
 //! gap is below `skin`: `|x_j + s - x_i| < R_i + R_j + skin`. Each pair is stored from both
 //! sides, so each particle gathers its own forces in a fixed order: no scatter, no atomics, and
-//! bit-identical results for any thread count. The list stays valid while no particle has moved
-//! more than `skin / 2` since the build (then no pair can have closed the gap unseen).
+//! bit-identical results for any thread count. The list stays valid while the two largest
+//! displacements since the build sum to less than `skin` (then no pair can have closed the gap
+//! unseen).
 //!
 //! Per-entry contact state (`touching`, the tangential spring `xi`) lives beside the entry and is
 //! carried over to the new list at every rebuild, keyed by the partner j (only one image of j can

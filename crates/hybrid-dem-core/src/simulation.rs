@@ -1120,7 +1120,7 @@ fn speed_checks(
         ));
     }
     // The list must hold every pair that can touch within one step (hybrid: 4 v_max dt,
-    // see `hybrid_step`; soft: a rebuild at skin/2 of displacement).
+    // see `hybrid_step`; soft: a rebuild when two displacements sum to the skin).
     let reach = match params.scheme {
         Scheme::Hybrid => 4.0 * v_max * dt,
         Scheme::Soft => 2.0 * v_max * dt,

@@ -6,7 +6,7 @@
 //! step(h):
 //!   v += (F/m + g) h/2;  w += T/I h/2           # first half kick, with F, T from the last step
 //!   x += v h                                    # drift; track max displacement, check finite
-//!   if max |x - x_ref| > skin/2: rebuild Verlet list (cell list), carry contact history
+//!   if the two largest |x - x_ref| sum to > skin: rebuild Verlet list (cell list), carry contact history
 //!   F, T = sum over contacts of E29-E31 at x(t+h), with the half-step velocities
 //!          (dashpot and tangential spring use v(t+h/2), as LAMMPS nve/sphere); the normal
 //!          dashpot is weighted by the share of the kick interval in contact (also for a gap
