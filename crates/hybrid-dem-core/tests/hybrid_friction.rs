@@ -113,8 +113,6 @@ fn frictional_binary_books_its_energy_exactly() {
         wall,
     ] {
         for &(mu, e, ut, spin) in &[(0.1, 0.9, 0.1, 0.0), (0.5, 0.8, 0.01, 30.0)] {
-            let before = run(Scheme::Hybrid, mu, e, 0.1, ut, spin);
-            let _ = before;
             let mut sim = run(Scheme::Hybrid, mu, e, 0.1, ut, spin);
             let s0 = sim.samples()[0];
             sim.sample_now();

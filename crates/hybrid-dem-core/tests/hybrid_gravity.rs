@@ -43,11 +43,7 @@ fn apexes(sim: &mut Simulation, bounces: usize) -> Vec<f64> {
     for _ in 0..2_000_000 {
         sim.run_steps(1, u64::MAX).unwrap();
         let s = sim.sample();
-        let (z, vz) = (
-            sim.particles.positions[0][2],
-            sim.particles.velocities[0][2],
-        );
-        let rising = vz > 0.0 && s.contacts() == 0;
+        let rising = sim.particles.velocities[0][2] > 0.0 && s.contacts() == 0;
         if rising && !was_rising {
             // Let any dashpot band or window finish: read the apex from a later free state.
             sim.run_steps(3, u64::MAX).unwrap();
@@ -60,7 +56,6 @@ fn apexes(sim: &mut Simulation, bounces: usize) -> Vec<f64> {
                 return out;
             }
         }
-        let _ = (z, vz);
         was_rising = rising;
     }
     panic!("only {} bounces", out.len());

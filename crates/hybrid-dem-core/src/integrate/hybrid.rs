@@ -967,7 +967,7 @@ impl HybridState {
                             this.binary_pp(p, law, a, b, t_c, ctx.shifts[image as usize])
                         } else {
                             let (a, w, t_c) = c.wall;
-                            this.binary_pw(p, law, a, w, t_c, g)
+                            this.binary_pw(p, law, a, w, t_c)
                         }
                     })
                     .collect::<Vec<_>>()
@@ -1062,7 +1062,6 @@ impl HybridState {
                             }
                         }
                     }
-
                     if hit {
                         out.push((k, extra));
                     }
@@ -1623,16 +1622,9 @@ impl HybridState {
     /// soft sphere differs by O(g t_w / u0), its restitution becoming speed dependent
     /// (arXiv:2204.10917). Slower impacts than `REST_SPEEDS` g t_w are enduring contacts and go
     /// to clusters (see `contact_graph`).
-    fn binary_pw(
-        &self,
-        p: &Particles,
-        law: &ContactLaw,
-        a: u32,
-        wall: u8,
-        t_c: f64,
-        g: Vec3,
-    ) -> Binary {
+    fn binary_pw(&self, p: &Particles, law: &ContactLaw, a: u32, wall: u8, t_c: f64) -> Binary {
         let ia = a as usize;
+        let g = self.gravity;
         let n = Wall::from_index(wall).normal();
         let m = p.masses[ia];
         let (x_n, v_n) = (p.positions[ia], p.velocities[ia]);
