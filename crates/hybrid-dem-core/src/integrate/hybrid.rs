@@ -261,6 +261,26 @@ fn contact_time(r: Vec3, w: Vec3, sigma: f64, t0: f64, t1: f64) -> Option<f64> {
     (t < t1).then_some(t)
 }
 
+/// Whether `contact_time(r, w, sigma, 0, dt)` can be `Some`: a conservative, branch-free
+/// prefilter. With f(t) = |r + w t|^2 - sigma^2, a contact within [0, dt] needs an overlap
+/// (or touch) at 0, or approach with f(dt) <= 0, or approach with the closest point inside the
+/// step (-b < a dt) and a real root (b^2 >= a c, the same expression as `contact_time`). The
+/// f(dt) test carries a relative tolerance of 1e-9 of the terms' scale, far above their
+/// round-off, so no pair that the exact test accepts is dropped.
+#[inline(always)]
+fn may_touch(r: Vec3, w: Vec3, sigma: f64, dt: f64) -> bool {
+    let s2 = sigma * sigma;
+    let c = vec3::norm2(r) - s2;
+    let b = vec3::dot(r, w);
+    let a = vec3::norm2(w);
+    let f_dt = c + dt * (2.0 * b + a * dt);
+    let tol = 1e-9 * (s2 + a * dt * dt);
+    let overlapping = c <= TOUCH * s2;
+    let ends_inside = f_dt <= tol;
+    let dips_inside = (-b < a * dt) & (b * b - a * c >= 0.0);
+    overlapping | ((b < 0.0) & (ends_inside | dips_inside))
+}
+
 /// First contact time of two paths in `[t0, t1)` at distance `sigma` (`d` = minimum-image offset
 /// added to b's coordinates).
 fn path_contact(a: &Path, b: &Path, d: Vec3, sigma: f64, t0: f64, t1: f64) -> Option<f64> {
@@ -688,6 +708,8 @@ struct Hot {
     /// Partner of an open window (`NONE` when none or a wall).
     partner: u32,
     soft: bool,
+    /// An open window or SOFT: the pair pass takes the full path for this particle's pairs.
+    special: bool,
 }
 
 /// Everything a hybrid step reads besides the mutable state.
@@ -1283,6 +1305,7 @@ impl HybridState {
                 tau_e: f64::NEG_INFINITY,
                 partner: NONE,
                 soft: false,
+                special: false,
             },
         );
         {
@@ -1296,6 +1319,7 @@ impl HybridState {
                     let i = c[0] + k;
                     let w = &windows[i];
                     let open = w.open_at(t_n);
+                    let soft = status[i] == Status::Soft;
                     *rec = Hot {
                         x: p.positions[i],
                         v: p.velocities[i],
@@ -1303,7 +1327,8 @@ impl HybridState {
                         lambda: if open { w.lambda } else { 0.0 },
                         tau_e: if open { w.tau_e } else { f64::NEG_INFINITY },
                         partner: if open { w.partner } else { NONE },
-                        soft: status[i] == Status::Soft,
+                        soft,
+                        special: open || soft,
                     };
                 }
             });
@@ -1326,6 +1351,18 @@ impl HybridState {
                 for e in nl.upper(i) {
                     let j = e.j as usize;
                     let hj = hot[j];
+                    if !(hi.special || hj.special) {
+                        // Two plain lines (most pairs): a branch-free test that keeps every
+                        // pair `contact_time` could accept, so that only the rare candidates
+                        // take the exact path below.
+                        let shift = ctx.shifts[e.image as usize];
+                        let r = vec3::sub(hi.x, vec3::add(hj.x, shift));
+                        let w = vec3::sub(hi.v, hj.v);
+                        let sigma = hi.r + hj.r;
+                        if !may_touch(r, w, sigma, dt) {
+                            continue;
+                        }
+                    }
                     let open_j = hj.tau_e > t_n;
                     if open_i && open_j && hi.partner == j as u32 && hj.partner == i as u32 {
                         continue;
