@@ -2,9 +2,10 @@
 //! search kept as the test oracle.
 //!
 //! The Verlet list of particle i holds every j != i (and the periodic image of j) whose surface
-//! gap is below `skin`: `|x_j + s - x_i| < R_i + R_j + skin`. Each pair is stored from both
-//! sides, so each particle gathers its own forces in a fixed order: no scatter, no atomics, and
-//! bit-identical results for any thread count. The list stays valid while the two largest
+//! gap is below `skin`: `|x_j + s - x_i| < R_i + R_j + skin`. Each pair is found once (a half
+//! stencil over cell-sorted positions) and stored from both sides, so each particle gathers its
+//! own forces in a fixed order: no scatter, no atomics, and bit-identical results for any thread
+//! count. The list stays valid while the two largest
 //! displacements since the build sum to less than `skin` (then no pair can have closed the gap
 //! unseen).
 //!
@@ -178,11 +179,107 @@ impl CellGrid {
         }
     }
 
+    /// The half stencil of every cell as runs of cell-sorted particle positions: the later
+    /// particles of the cell itself and the next cell in x (row dy = dz = 0, dx in {0, 1}), and
+    /// the rows (dy, dz) in {(1, 0), (-1, 1), (0, 1), (1, 1)}, dx in {-1, 0, 1}: the 13 offsets
+    /// that are positive in (z, y, x) order, so each pair (and each periodic image of it) is
+    /// met from exactly one side. Returns CSR offsets per cell and the runs.
+    pub fn half_stencil(&self) -> (Vec<u32>, Vec<Run>) {
+        let cells = self.dims[0] * self.dims[1] * self.dims[2];
+        let mut start = Vec::with_capacity(cells + 1);
+        let mut runs: Vec<Run> = Vec::with_capacity(5 * cells);
+        start.push(0u32);
+        const ROWS: [(i32, i32, i32); 5] =
+            [(0, 0, 0), (1, 0, -1), (-1, 1, -1), (0, 1, -1), (1, 1, -1)];
+        for cell in 0..cells {
+            let c = [
+                (cell % self.dims[0]) as i32,
+                ((cell / self.dims[0]) % self.dims[1]) as i32,
+                (cell / (self.dims[0] * self.dims[1])) as i32,
+            ];
+            for (row, &(dy, dz, dx0)) in ROWS.iter().enumerate() {
+                let mut img = [0i32; 3];
+                let mut yz = [0usize; 2];
+                let mut valid = true;
+                for (slot, (k, o)) in [(1usize, dy), (2, dz)].into_iter().enumerate() {
+                    match self.wrap(k, c[k] + o) {
+                        Some((v, im)) => {
+                            yz[slot] = v;
+                            img[k] = im;
+                        }
+                        None => valid = false,
+                    }
+                }
+                if !valid {
+                    continue;
+                }
+                for dx in dx0..=1 {
+                    let Some((x, im)) = self.wrap(0, c[0] + dx) else {
+                        continue;
+                    };
+                    img[0] = im;
+                    let target = self.cell_index([x, yz[0], yz[1]]);
+                    let image = image_code(img);
+                    let own = row == 0 && dx == 0;
+                    let (lo, hi) = (self.cell_start[target], self.cell_start[target + 1]);
+                    // Cells next to each other in x with the same image: one run.
+                    let here = runs.len() > start[cell] as usize;
+                    if let Some(last) = runs.last_mut() {
+                        if here
+                            && last.image == image
+                            && last.hi == lo
+                            && last.cell + 1 == target as u32
+                        {
+                            last.hi = hi;
+                            last.cell = target as u32;
+                            continue;
+                        }
+                    }
+                    runs.push(Run {
+                        lo,
+                        hi,
+                        cell: target as u32,
+                        image,
+                        own,
+                    });
+                }
+            }
+            start.push(runs.len() as u32);
+        }
+        (start, runs)
+    }
+
+    /// Cell coordinate `v` on axis k, wrapped on a periodic axis (with the image offset), or
+    /// `None` outside a bounded grid.
+    #[inline]
+    fn wrap(&self, k: usize, v: i32) -> Option<(usize, i32)> {
+        let d = self.dims[k] as i32;
+        if (0..d).contains(&v) {
+            Some((v as usize, 0))
+        } else if self.periodic[k] {
+            Some((v.rem_euclid(d) as usize, if v < 0 { -1 } else { 1 }))
+        } else {
+            None
+        }
+    }
+
     /// Particles in cell `c`.
     #[inline]
     pub fn cell(&self, c: usize) -> &[u32] {
         &self.particles[self.cell_start[c] as usize..self.cell_start[c + 1] as usize]
     }
+}
+
+/// A run of cell-sorted particle positions `lo..hi` that a half stencil visits, ending in
+/// cell `cell`, with the periodic image that brings them next to the visiting cell; `own`: it
+/// starts with the visiting cell itself, so only the particles after the visitor count.
+#[derive(Debug, Clone, Copy)]
+pub struct Run {
+    pub lo: u32,
+    pub hi: u32,
+    pub cell: u32,
+    pub image: u8,
+    pub own: bool,
 }
 
 /// Full Verlet list in CSR form, with per-entry contact history.
@@ -195,7 +292,8 @@ pub struct NeighborList {
     pub entries: Vec<Entry>,
     /// Tangential spring of each entry [m] (empty when friction is off).
     pub xi: Vec<Vec3>,
-    /// End of the entries with j > i of particle i (they come first in its list).
+    /// End of the entries of particle i that it found itself (they come first in its list);
+    /// the rest are the transposes of entries found by its neighbours.
     pub upper_end: Vec<u32>,
     /// Positions at the last build [m].
     pub reference: Vec<Vec3>,
@@ -217,15 +315,10 @@ impl NeighborList {
         &self.entries[self.start[i] as usize..self.start[i + 1] as usize]
     }
 
-    /// Entries of particle i with j > i: each pair exactly once over all i. Only for a list
-    /// built with `partition`.
+    /// The entries that particle i found itself: each pair (with each periodic image) exactly
+    /// once over all i, not necessarily with j > i.
     #[inline]
     pub fn upper(&self, i: usize) -> &[Entry] {
-        debug_assert_eq!(
-            self.upper_end.len() + 1,
-            self.start.len(),
-            "list built without partition"
-        );
         &self.entries[self.start[i] as usize..self.upper_end[i] as usize]
     }
 
@@ -238,12 +331,17 @@ impl NeighborList {
         shifts: &[Vec3; 27],
         with_springs: bool,
     ) {
-        self.build_with(positions, radii, domain, shifts, with_springs, true, false)
+        self.build_with(positions, radii, domain, shifts, with_springs, true)
     }
 
     /// As [`NeighborList::build`]; `carry_history = false` skips carrying the per-entry contact
-    /// state over (for users of the list that keep their contacts elsewhere); `partition` puts
-    /// each particle's entries with j > i first, for [`NeighborList::upper`].
+    /// state over (for users of the list that keep their contacts elsewhere).
+    ///
+    /// Each pair is found once, from the particle whose cell comes first (a half stencil of 13
+    /// neighbour cells, and the later particles of its own cell), and the other side's entry is
+    /// its transpose: half the distance tests of a full stencil. Particles are visited in index
+    /// order, but their candidates are read from a copy of the positions in cell order, where a
+    /// row of three neighbouring cells is one contiguous run.
     pub fn build_with(
         &mut self,
         positions: &[Vec3],
@@ -252,7 +350,6 @@ impl NeighborList {
         shifts: &[Vec3; 27],
         with_springs: bool,
         carry_history: bool,
-        partition: bool,
     ) {
         let n = positions.len();
         let r_max = radii.iter().cloned().fold(0.0, f64::max);
@@ -263,73 +360,98 @@ impl NeighborList {
             self.xi = Vec::new();
         }
         let grid = CellGrid::new(positions, domain, 2.0 * r_max + self.skin);
+        let (seg_start, segs) = grid.half_stencil();
+        let packed: Vec<[f64; 4]> = grid
+            .particles
+            .iter()
+            .map(|&j| {
+                let x = positions[j as usize];
+                [x[0], x[1], x[2], radii[j as usize]]
+            })
+            .collect();
+        let mut rank = vec![0u32; n];
+        for (s, &j) in grid.particles.iter().enumerate() {
+            rank[j as usize] = s as u32;
+        }
         let skin = self.skin;
         let cuts = par::chunk_cuts(n);
         let ranges: Vec<(usize, usize)> = cuts.windows(2).map(|w| (w[0], w[1])).collect();
-        let per_chunk: Vec<(Vec<u32>, Vec<Entry>, Vec<u32>)> = par::map(ranges, |(a, b)| {
+        let per_chunk: Vec<(Vec<u32>, Vec<Entry>)> = par::map(ranges, |(a, b)| {
             let mut counts = Vec::with_capacity(b - a);
-            let mut uppers = Vec::with_capacity(b - a);
-            let mut entries = Vec::with_capacity(16 * (b - a));
-            let mut lower: Vec<Entry> = Vec::new();
+            let mut entries = Vec::with_capacity(8 * (b - a));
             for i in a..b {
                 let before = entries.len();
                 let xi = positions[i];
                 let ri = radii[i];
-                grid.for_each_neighbor_cell(grid.cell_of[i] as usize, |c, image| {
-                    let s = shifts[image as usize];
-                    for &j in grid.cell(c) {
-                        if j as usize == i && image == IDENTITY_IMAGE {
-                            continue;
-                        }
-                        let d = vec3::sub(vec3::add(positions[j as usize], s), xi);
-                        let reach = ri + radii[j as usize] + skin;
+                let own = rank[i] + 1;
+                let c = grid.cell_of[i] as usize;
+                for seg in &segs[seg_start[c] as usize..seg_start[c + 1] as usize] {
+                    let s = shifts[seg.image as usize];
+                    let lo = if seg.own { seg.lo.max(own) } else { seg.lo };
+                    for t in lo..seg.hi {
+                        let q = packed[t as usize];
+                        let d = vec3::sub(vec3::add([q[0], q[1], q[2]], s), xi);
+                        let reach = ri + q[3] + skin;
                         if vec3::norm2(d) < reach * reach {
                             entries.push(Entry {
-                                j,
-                                image,
+                                j: grid.particles[t as usize],
+                                image: seg.image,
                                 touching: false,
                             });
                         }
                     }
-                });
-                // j > i first, each half in discovery order (stable, deterministic).
-                let upper = if partition {
-                    // Stable partition in place, with one scratch buffer per chunk.
-                    lower.clear();
-                    let mut w = before;
-                    for r in before..entries.len() {
-                        let e = entries[r];
-                        if e.j as usize > i {
-                            entries[w] = e;
-                            w += 1;
-                        } else {
-                            lower.push(e);
-                        }
-                    }
-                    let upper = (w - before) as u32;
-                    entries[w..].copy_from_slice(&lower);
-                    upper
-                } else {
-                    0
-                };
+                }
                 counts.push((entries.len() - before) as u32);
-                uppers.push(upper);
             }
-            (counts, entries, uppers)
+            (counts, entries)
         });
-        let mut start = Vec::with_capacity(n + 1);
-        start.push(0u32);
-        let total: usize = per_chunk.iter().map(|(_, e, _)| e.len()).sum();
-        let mut entries = Vec::with_capacity(total);
-        let mut upper_end = Vec::with_capacity(n);
-        for (counts, e, uppers) in per_chunk {
-            for (c, u) in counts.into_iter().zip(uppers) {
-                let s0 = *start.last().unwrap();
-                upper_end.push(s0 + u);
-                start.push(s0 + c);
+        // CSR: each particle's own finds first (`upper`), then the transposed ones, in the order
+        // of the particles that found them.
+        let mut lower = vec![0u32; n];
+        for (_, e) in &per_chunk {
+            for x in e {
+                lower[x.j as usize] += 1;
             }
-            entries.extend_from_slice(&e);
         }
+        let mut start = Vec::with_capacity(n + 1);
+        let mut upper_end = Vec::with_capacity(n);
+        start.push(0u32);
+        {
+            let mut i = 0;
+            for (counts, _) in &per_chunk {
+                for &c in counts {
+                    let s0 = *start.last().unwrap();
+                    upper_end.push(s0 + c);
+                    start.push(s0 + c + lower[i]);
+                    i += 1;
+                }
+            }
+        }
+        let total = *start.last().unwrap() as usize;
+        let mut entries = vec![Entry::default(); total];
+        let mut fill = upper_end.clone();
+        {
+            let mut i = 0;
+            for (counts, e) in &per_chunk {
+                let mut k = 0;
+                for &c in counts {
+                    let (s0, c) = (start[i] as usize, c as usize);
+                    entries[s0..s0 + c].copy_from_slice(&e[k..k + c]);
+                    for x in &e[k..k + c] {
+                        let f = &mut fill[x.j as usize];
+                        entries[*f as usize] = Entry {
+                            j: i as u32,
+                            image: 26 - x.image,
+                            touching: false,
+                        };
+                        *f += 1;
+                    }
+                    k += c;
+                    i += 1;
+                }
+            }
+        }
+        drop(per_chunk);
         let mut xi = if with_springs {
             vec![[0.0; 3]; entries.len()]
         } else {

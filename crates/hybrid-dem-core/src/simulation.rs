@@ -862,7 +862,7 @@ impl Simulation {
         }
         let friction = self.law.friction > 0.0;
         // The soft scheme keeps its contact history in the list; the hybrid keeps its soft
-        // contacts in its own maps and walks each pair once from the lower index (`upper`).
+        // contacts in its own maps and walks each pair once, from the side that found it (`upper`).
         let soft = self.scheme == Scheme::Soft || self.fallback.active;
         self.neighbors.build_with(
             &self.particles.positions,
@@ -871,7 +871,6 @@ impl Simulation {
             &self.shifts,
             friction,
             soft,
-            !soft,
         );
     }
 

@@ -1,6 +1,8 @@
 //! The cell list + Verlet list finds exactly the pairs that the O(N^2) search finds, on random
 //! polydisperse configurations in walled, periodic and unbounded domains (property test). Exact
-//! equality: both use the same distance expression, so there is no tolerance.
+//! equality: both use the same distance expression, so there is no tolerance (a pair across a
+//! periodic boundary found from the higher index adds the image shift to the other particle, which
+//! could round differently only for a pair within an ulp of the cut-off, never met by chance).
 
 use hybrid_dem_core::domain::Domain;
 use hybrid_dem_core::neighbor::{brute_force_pairs, NeighborList};
@@ -37,13 +39,26 @@ proptest! {
         list.build(&x, &radii, &domain, &domain.image_shifts(), false);
         let oracle = brute_force_pairs(&x, &radii, &domain, skin);
         prop_assert_eq!(list.pairs(), oracle.clone());
-        // The partitioned list (hybrid): `upper(i)` holds exactly the pairs with j > i.
+        // The found halves (the hybrid's `upper`): every pair exactly once, from either side
+        // (from j's side the image is the inverse one, code 26 - c), and the full list is
+        // symmetric: j lists i with the inverse image whenever i lists j.
         let mut part = NeighborList::new(skin);
-        part.build_with(&x, &radii, &domain, &domain.image_shifts(), false, false, true);
+        part.build_with(&x, &radii, &domain, &domain.image_shifts(), false, false);
         let mut upper: Vec<(u32, u32, u8)> = (0..n)
-            .flat_map(|i| part.upper(i).iter().map(move |e| (i as u32, e.j, e.image)))
+            .flat_map(|i| {
+                part.upper(i).iter().map(move |e| {
+                    let i = i as u32;
+                    if i < e.j { (i, e.j, e.image) } else { (e.j, i, 26 - e.image) }
+                })
+            })
             .collect();
         upper.sort_unstable();
+        for i in 0..n {
+            for e in part.of(i) {
+                let back = part.of(e.j as usize).iter().filter(|b| b.j as usize == i && b.image == 26 - e.image);
+                prop_assert_eq!(back.count(), 1);
+            }
+        }
         prop_assert_eq!(upper, oracle);
     }
 }

@@ -1347,7 +1347,8 @@ impl HybridState {
                 let wi = windows[i];
                 let open_i = wi.open_at(t_n);
                 let hi = hot[i];
-                // Entries with j > i come first in each particle's list (`NeighborList::upper`).
+                // Each pair once, from the side that found it (`NeighborList::upper`; j < i
+                // is possible).
                 for e in nl.upper(i) {
                     let j = e.j as usize;
                     let hj = hot[j];
@@ -1373,7 +1374,7 @@ impl HybridState {
                     let sigma = hi.r + hj.r;
                     if hi.soft || hj.soft {
                         if contact_time(r, w, sigma, 0.0, dt).is_some()
-                            || soft_pairs.contains_key(&(i as u32, j as u32))
+                            || soft_pairs.contains_key(&(i.min(j) as u32, i.max(j) as u32))
                         {
                             out.unions.push((i as u32, j as u32));
                             out.forced.push(i as u32);
