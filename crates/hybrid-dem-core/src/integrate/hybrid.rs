@@ -710,6 +710,8 @@ struct Hot {
     soft: bool,
     /// An open window or SOFT: the pair pass takes the full path for this particle's pairs.
     special: bool,
+    /// Wall of an open window (`NO_WALL` when none or a particle partner).
+    wall: u8,
 }
 
 /// Everything a hybrid step reads besides the mutable state.
@@ -1306,6 +1308,7 @@ impl HybridState {
                 partner: NONE,
                 soft: false,
                 special: false,
+                wall: NO_WALL,
             },
         );
         {
@@ -1317,26 +1320,35 @@ impl HybridState {
             par::for_each(parts, |(h, c)| {
                 for (k, rec) in h.iter_mut().enumerate() {
                     let i = c[0] + k;
-                    let w = &windows[i];
-                    let open = w.open_at(t_n);
                     let soft = status[i] == Status::Soft;
                     *rec = Hot {
                         x: p.positions[i],
                         v: p.velocities[i],
                         r: p.radii[i],
-                        lambda: if open { w.lambda } else { 0.0 },
-                        tau_e: if open { w.tau_e } else { f64::NEG_INFINITY },
-                        partner: if open { w.partner } else { NONE },
+                        lambda: 0.0,
+                        tau_e: f64::NEG_INFINITY,
+                        partner: NONE,
                         soft,
-                        special: open || soft,
+                        special: soft,
+                        wall: NO_WALL,
                     };
+                    // Most particles have no window record: one slot read.
+                    if windows.slot[i] != NONE {
+                        let w = &windows[i];
+                        if w.open_at(t_n) {
+                            rec.lambda = w.lambda;
+                            rec.tau_e = w.tau_e;
+                            rec.partner = w.partner;
+                            rec.wall = w.wall;
+                            rec.special = true;
+                        }
+                    }
                 }
             });
         }
         // The pair and wall tests only read; they run in parallel over fixed chunks of
         // particles, and their outcomes (unions, forced particles, edges) are replayed below in
         // particle order, so the result is the serial one, bit for bit, for any thread count.
-        let (windows, status) = (&self.windows, &self.status);
         let (soft_pairs, soft_walls) = (&self.soft_pairs, &self.soft_walls);
         let hot_ref = &hot;
         let ranges: Vec<(usize, usize)> = cuts.windows(2).map(|w| (w[0], w[1])).collect();
@@ -1344,9 +1356,8 @@ impl HybridState {
             let hot = hot_ref;
             let mut out = GraphChunk::default();
             for i in a..b {
-                let wi = windows[i];
-                let open_i = wi.open_at(t_n);
                 let hi = hot[i];
+                let open_i = hi.tau_e > t_n;
                 // Each pair once, from the side that found it (`NeighborList::upper`; j < i
                 // is possible).
                 for e in nl.upper(i) {
@@ -1404,16 +1415,23 @@ impl HybridState {
                     }
                 }
                 // Walls.
+                // Far from every wall for the whole step (most particles): nothing to test,
+                // decided without a branch per axis.
+                let near = |axis: usize| {
+                    let reach =
+                        hi.v[axis].abs() * dt + 0.5 * g[axis].abs() * dt * dt + hi.lambda.max(0.0);
+                    walled[axis]
+                        & ((hi.x[axis] - hi.r <= reach)
+                            | (lengths[axis] - hi.x[axis] - hi.r <= reach))
+                };
+                if !(hi.soft | near(0) | near(1) | near(2)) {
+                    continue;
+                }
                 for axis in 0..3 {
                     if !walled[axis] {
                         continue;
                     }
-                    // Far from both walls of this axis for the whole step: nothing to test.
-                    let (x, r) = (p.positions[i][axis], p.radii[i]);
-                    let reach = p.velocities[i][axis].abs() * dt
-                        + 0.5 * g[axis].abs() * dt * dt
-                        + wi.lambda.max(0.0);
-                    if status[i] == Status::Free && x - r > reach && lengths[axis] - x - r > reach {
+                    if !hi.soft && !near(axis) {
                         continue;
                     }
                     for upper in [false, true] {
@@ -1422,15 +1440,15 @@ impl HybridState {
                             upper,
                         };
                         let widx = wall.index();
-                        let gap = wall.gap(p.positions[i], p.radii[i], lengths);
+                        let gap = wall.gap(hi.x, hi.r, lengths);
                         let (vn, a) = if upper {
-                            (p.velocities[i][axis], g[axis])
+                            (hi.v[axis], g[axis])
                         } else {
-                            (-p.velocities[i][axis], -g[axis])
+                            (-hi.v[axis], -g[axis])
                         };
                         let closes_within =
                             |gap: f64, t: f64| wall_time(gap, vn, a).is_some_and(|tc| tc < t);
-                        if status[i] == Status::Soft {
+                        if hi.soft {
                             if gap < 0.0
                                 || closes_within(gap, dt)
                                 || soft_walls.contains_key(&(i as u32, widx))
@@ -1440,12 +1458,12 @@ impl HybridState {
                             }
                             continue;
                         }
-                        if open_i && wi.wall == widx {
+                        if open_i && hi.wall == widx {
                             continue; // leaving that wall virtually
                         }
                         if open_i {
-                            let until = (wi.tau_e - t_n).min(dt);
-                            let reduced = gap - wi.lambda;
+                            let until = (hi.tau_e - t_n).min(dt);
+                            let reduced = gap - hi.lambda;
                             if reduced <= 0.0 || closes_within(reduced, until) {
                                 out.forced.push(i as u32);
                                 out.walls.push((i as u32, widx, 0.0));
