@@ -64,6 +64,12 @@ def test_default_run_is_the_papers_case(tmp_path: Path) -> None:
     assert (
         sum(hist.values()) == summary["collisions"]["binary"] + summary["collisions"]["multibody"]
     )
+    # The phase breakdown covers the run: the hybrid's phases took time, the soft scheme's none
+    # (no fallback in this dilute gas), and the phases plus `other` add up to the wall time.
+    t = summary["timings"]
+    assert t["contact_graph"] > 0 and t["neighbor"] > 0 and t["soft"] == 0
+    assert sum(t.values()) == pytest.approx(summary["wall_time"], rel=1e-6)
+    assert "time by phase" in res.stdout
     with open(out / "trace.csv") as f:
         rows = list(csv.DictReader(f))
     assert "time [s]" in rows[0] and "total_energy [J]" in rows[0]

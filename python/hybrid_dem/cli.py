@@ -232,6 +232,7 @@ def _summary(
         "collision_order_histogram": {
             str(k): v for k, v in enumerate(stats["order_histogram"]) if k >= 2
         },
+        "timings": _timings(sim),
         "packing": layout["packing"],
         "warnings": list(sim._sim.warnings),
         "machine": {"python": platform.python_version(), "platform": platform.platform()},
@@ -242,6 +243,13 @@ def _write_results(out: Path, sim: hd.Simulation, summary: dict[str, Any], title
     output.write_json(out / "summary.json", summary)
     output.write_trace_csv(out / "trace.csv", sim.trace)
     output.plot_energy(out / "energy.png", sim.trace, title)
+
+
+def _timings(sim: hd.Simulation) -> dict[str, float]:
+    """Phase times [s] and ``other`` (the rest of the stepping wall time: Python, output)."""
+    t = sim.timings()
+    t["other"] = max(sim.wall_time - sum(t.values()), 0.0)
+    return t
 
 
 def _table(summary: dict[str, Any]) -> str:
@@ -270,6 +278,16 @@ def _table(summary: dict[str, Any]) -> str:
             f"({100 * c['binary_share']:.2f} % binary)",
         ),
     ]
+    t = summary["timings"]
+    total = sum(t.values())
+    if total > 0:
+        top = sorted(((v, k) for k, v in t.items() if v > 0), reverse=True)
+        rows.append(
+            (
+                "time by phase",
+                ", ".join(f"{k} {100 * v / total:.0f} %" for v, k in top if v >= 0.005 * total),
+            )
+        )
     w = max(len(k) for k, _ in rows)
     return "\n".join(f"  {k:<{w}}  {v}" for k, v in rows)
 

@@ -378,6 +378,17 @@ class Simulation:
         soft-sphere fallback for dense states) (zero for the soft scheme)."""
         return json.loads(self._sim.collision_statistics_json())
 
+    def timings(self) -> dict[str, float]:
+        """Wall-clock time per phase of the steps run so far in this process [s], like
+        LAMMPS's timing breakdown: ``neighbor`` (Verlet-list builds), ``soft`` (soft-sphere
+        force passes and updates: the soft scheme and the hybrid's fallback), for the hybrid
+        ``contact_graph`` (swept pair and wall tests), ``classify`` (binaries vs clusters and
+        the binary outcomes), ``pass2`` (re-checks of the binaries' virtual paths),
+        ``clusters`` (sub-stepped soft integration), ``commit`` (binaries, clusters, free
+        flight), then ``bookkeeping`` (contact events, per-step checks) and ``sampling``
+        (energy samples). Not restored from a checkpoint."""
+        return {k: float(v) for k, v in json.loads(self._sim.timings_json()).items()}
+
     def kinetic_energy(self) -> float:
         """Kinetic energy, translational + rotational [J]."""
         return float(self._sim.current()["kinetic_energy"])

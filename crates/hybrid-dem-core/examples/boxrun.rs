@@ -50,4 +50,5 @@ fn main() {
         last.total() / e0, (last.total() + last.dissipated()) / e0
     );
     println!("{:?}", sim.collision_statistics());
+    println!("{:?}", sim.timings());
 }

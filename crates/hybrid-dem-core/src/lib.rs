@@ -50,6 +50,7 @@ pub mod par;
 pub mod setup;
 pub mod simulation;
 pub mod state;
+pub mod timing;
 pub mod vec3;
 
 pub use collisions::CollisionStatistics;
@@ -60,3 +61,4 @@ pub use error::{Error, Result};
 pub use integrate::Scheme;
 pub use simulation::{Simulation, SimulationParams};
 pub use state::Particles;
+pub use timing::Timings;

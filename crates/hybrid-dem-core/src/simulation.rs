@@ -12,7 +12,9 @@ use crate::integrate::Scheme;
 use crate::neighbor::NeighborList;
 use crate::par::{self, split_at_cuts};
 use crate::state::Particles;
+use crate::timing::{lap, Timings};
 use crate::vec3::{self, Vec3};
+use std::time::Instant;
 
 /// Everything but the particles and the domain.
 #[derive(Debug, Clone, PartialEq)]
@@ -177,6 +179,9 @@ pub struct Simulation {
     /// Soft scheme's dashpot correction table (derived from the law and dt; rebuilt on load).
     #[serde(skip)]
     dashpot: DashpotCorrection,
+    /// Wall-clock time per phase of this process's steps (not part of a checkpoint).
+    #[serde(skip)]
+    timings: Timings,
     samples: Vec<Sample>,
     /// Cautions about the input found at construction (see [`Simulation::warnings`]).
     warnings: Vec<String>,
@@ -225,6 +230,7 @@ impl Simulation {
             hybrid: (params.scheme == Scheme::Hybrid).then(|| HybridState::new(n, params.n_sub)),
             events: Vec::new(),
             scan: None,
+            timings: Timings::default(),
             fallback: Fallback::default(),
             threads: std::sync::Arc::new(par::Threads::new(params.threads)?),
             neighbors: NeighborList::new(skin),
@@ -305,6 +311,15 @@ impl Simulation {
             h * v_max * (1.0 + 1e-12)
         } else {
             0.0
+        }
+    }
+
+    /// Wall-clock time per phase of the steps run by this process [s] (see [`Timings`]; not
+    /// restored from a checkpoint).
+    pub fn timings(&self) -> Timings {
+        match &self.hybrid {
+            Some(h) => self.timings.plus(&h.timings),
+            None => self.timings,
         }
     }
 
@@ -405,9 +420,11 @@ impl Simulation {
                 for _ in 0..n {
                     self.step_once()?;
                     if self.step % interval == 0 {
+                        let mut t = Instant::now();
                         self.synchronize();
                         let s = self.sample();
                         self.samples.push(s);
+                        self.timings.sampling += lap(&mut t);
                     }
                 }
                 Ok(())
@@ -460,15 +477,19 @@ impl Simulation {
     /// One velocity-Verlet step of length `h` [s] over every particle, the soft scheme's (also
     /// in the hybrid's fallback, so that it is the soft scheme at dt_factor = n_sub).
     fn soft_substep(&mut self, h: f64) -> Result<()> {
+        let mut t = Instant::now();
         let (reach, max_speed2) = self.kick_drift(h)?;
         let band = self.gap_band(max_speed2.sqrt(), h);
+        self.timings.soft += lap(&mut t);
         // Pairs within the band of contact must be in the list: a pair outside it has come
         // closer by at most the sum of the two largest displacements since the build (`Top2`).
         if reach > self.neighbors.skin - band {
             self.rebuild_neighbors();
+            t = Instant::now();
         }
         self.compute_forces(h, h, band);
         self.pending_kick = true;
+        self.timings.soft += lap(&mut t);
         Ok(())
     }
 
@@ -654,6 +675,7 @@ impl Simulation {
         let state = self.hybrid.as_mut().expect("hybrid state");
         state.step(&mut self.particles, &self.neighbors, &ctx, &mut events);
         // Feed the contact events in time order; at equal times ends first (they never coexisted).
+        let mut t = Instant::now();
         events.sort_by(|a, b| {
             a.0.total_cmp(&b.0)
                 .then(a.1.started.cmp(&b.1.started))
@@ -664,6 +686,7 @@ impl Simulation {
         self.events = events;
         self.step += 1;
         self.scan = Some(self.scan_state()?);
+        self.timings.bookkeeping += lap(&mut t);
         let in_clusters = self
             .hybrid
             .as_ref()
@@ -836,6 +859,7 @@ impl Simulation {
 
     /// Wraps periodic coordinates into `[0, L)` and rebuilds the Verlet list.
     fn rebuild_neighbors(&mut self) {
+        let start = Instant::now();
         if let Some(l) = self.domain.lengths {
             let p = &mut self.particles;
             for k in 0..3 {
@@ -872,6 +896,7 @@ impl Simulation {
             friction,
             soft,
         );
+        self.timings.neighbor += start.elapsed().as_secs_f64();
     }
 
     /// Evaluates all contact forces at the current positions with the current velocities, and

@@ -265,6 +265,11 @@ impl Simulation {
         Ok(d)
     }
 
+    /// Wall-clock time per phase [s] as JSON text.
+    fn timings_json(&self) -> String {
+        serde_json::to_string(&self.inner.timings()).expect("timings serialise")
+    }
+
     /// Collision statistics as JSON text.
     fn collision_statistics_json(&self) -> String {
         serde_json::to_string(&self.inner.collision_statistics()).expect("statistics serialise")

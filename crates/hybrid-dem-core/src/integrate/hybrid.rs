@@ -57,8 +57,10 @@ use crate::domain::{Domain, Wall};
 use crate::neighbor::NeighborList;
 use crate::par;
 use crate::state::Particles;
+use crate::timing::{lap, Timings};
 use crate::vec3::{self, Vec3};
 use std::collections::BTreeMap;
+use std::time::Instant;
 
 /// Constant of the window deviation bound lambda = c_lambda u0 t_coll (E28); the measured maximum
 /// of |delta - delta_virtual| / (u0 t_coll) is 0.182 at e = 1.
@@ -693,6 +695,9 @@ pub struct HybridState {
     /// Particles whose `binary_of` entry is set (scratch, empty between steps).
     #[serde(skip)]
     binary_marked: Vec<u32>,
+    /// Wall-clock time of this process's steps per phase (not part of a checkpoint).
+    #[serde(skip)]
+    pub timings: Timings,
 }
 
 /// The data of one particle that the pair pass reads, gathered once per step.
@@ -755,6 +760,7 @@ impl HybridState {
             in_cluster: vec![false; n],
             gravity: vec3::ZERO,
             binary_marked: Vec::new(),
+            timings: Timings::default(),
         }
     }
 
@@ -911,7 +917,9 @@ impl HybridState {
         let g = ctx.gravity;
 
         // 1. Contact graph of the step.
+        let mut clock = Instant::now();
         let (forced, pp_edges, wall_edges) = self.contact_graph(p, nl, ctx);
+        self.timings.contact_graph += lap(&mut clock);
 
         // 2. Components of the particles that have any edge; window partners of particles in
         // clusters join them (5.2-5). Only involved particles are visited.
@@ -1015,6 +1023,7 @@ impl HybridState {
         }
         self.index_binaries(&binaries);
 
+        self.timings.classify += lap(&mut clock);
         // 4. Pass 2 (5.2-3): the neighbours of each tentative binary against its virtual path
         // over [t_c, dt), with the deviation margins; walls too.
         // Read-only tests: in parallel over fixed chunks of binaries, outcomes kept in order.
@@ -1096,6 +1105,7 @@ impl HybridState {
             .flatten()
             .collect()
         };
+        self.timings.pass2 += lap(&mut clock);
         self.counters.demotions += demote.len() as u64;
         for (k, extra) in &demote {
             let bin = binaries[*k];
@@ -1150,6 +1160,7 @@ impl HybridState {
         }
         self.in_cluster = in_cluster;
 
+        self.timings.classify += lap(&mut clock);
         // 5. Clusters with closure restarts; nothing is committed until every cluster has
         // converged, so absorbing an already integrated cluster only discards its outcome.
         let mut outcomes: Vec<Option<ClusterOutcome>> = vec![None; clusters.len()];
@@ -1216,6 +1227,7 @@ impl HybridState {
                 }
             }
         }
+        self.timings.clusters += lap(&mut clock);
         for outcome in outcomes.into_iter().flatten() {
             self.commit_cluster(p, outcome, events);
         }
@@ -1270,6 +1282,7 @@ impl HybridState {
             open
         });
         self.opened = opened;
+        self.timings.commit += lap(&mut clock);
     }
 
     /// The edges of the step's contact graph (spec 5.2-1, 5.2-2, 5.2-4) and the union-find over
