@@ -183,7 +183,8 @@ impl CellGrid {
     /// particles of the cell itself and the next cell in x (row dy = dz = 0, dx in {0, 1}), and
     /// the rows (dy, dz) in {(1, 0), (-1, 1), (0, 1), (1, 1)}, dx in {-1, 0, 1}: the 13 offsets
     /// that are positive in (z, y, x) order, so each pair (and each periodic image of it) is
-    /// met from exactly one side. Returns CSR offsets per cell and the runs.
+    /// met from exactly one side. Returns CSR offsets per cell and the runs, as cell ranges
+    /// (they depend on the grid's shape only, so a list keeps them across builds).
     pub fn half_stencil(&self) -> (Vec<u32>, Vec<Run>) {
         let cells = self.dims[0] * self.dims[1] * self.dims[2];
         let mut start = Vec::with_capacity(cells + 1);
@@ -221,24 +222,17 @@ impl CellGrid {
                     let target = self.cell_index([x, yz[0], yz[1]]);
                     let image = image_code(img);
                     let own = row == 0 && dx == 0;
-                    let (lo, hi) = (self.cell_start[target], self.cell_start[target + 1]);
                     // Cells next to each other in x with the same image: one run.
                     let here = runs.len() > start[cell] as usize;
                     if let Some(last) = runs.last_mut() {
-                        if here
-                            && last.image == image
-                            && last.hi == lo
-                            && last.cell + 1 == target as u32
-                        {
-                            last.hi = hi;
-                            last.cell = target as u32;
+                        if here && last.image == image && last.end == target as u32 {
+                            last.end += 1;
                             continue;
                         }
                     }
                     runs.push(Run {
-                        lo,
-                        hi,
-                        cell: target as u32,
+                        first: target as u32,
+                        end: target as u32 + 1,
                         image,
                         own,
                     });
@@ -270,16 +264,25 @@ impl CellGrid {
     }
 }
 
-/// A run of cell-sorted particle positions `lo..hi` that a half stencil visits, ending in
-/// cell `cell`, with the periodic image that brings them next to the visiting cell; `own`: it
-/// starts with the visiting cell itself, so only the particles after the visitor count.
-#[derive(Debug, Clone, Copy)]
+/// A run of consecutive cells `first..end` that a half stencil visits (their particles are
+/// one run of cell-sorted positions), with the periodic image that brings them next to the
+/// visiting cell; `own`: it starts with the visiting cell itself, so only the particles after
+/// the visitor count.
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Run {
-    pub lo: u32,
-    pub hi: u32,
-    pub cell: u32,
+    pub first: u32,
+    pub end: u32,
     pub image: u8,
     pub own: bool,
+}
+
+/// The half stencil of a grid shape (see [`CellGrid::half_stencil`]).
+#[derive(Debug, Clone, Default)]
+struct Stencil {
+    dims: [usize; 3],
+    periodic: [bool; 3],
+    start: Vec<u32>,
+    runs: Vec<Run>,
 }
 
 /// Full Verlet list in CSR form, with per-entry contact history.
@@ -299,6 +302,9 @@ pub struct NeighborList {
     pub reference: Vec<Vec3>,
     /// Number of builds so far.
     pub builds: u64,
+    /// The half stencil of the last grid shape.
+    #[serde(skip)]
+    stencil: Stencil,
 }
 
 impl NeighborList {
@@ -360,7 +366,17 @@ impl NeighborList {
             self.xi = Vec::new();
         }
         let grid = CellGrid::new(positions, domain, 2.0 * r_max + self.skin);
-        let (seg_start, segs) = grid.half_stencil();
+        if self.stencil.dims != grid.dims || self.stencil.periodic != grid.periodic {
+            let (start, runs) = grid.half_stencil();
+            self.stencil = Stencil {
+                dims: grid.dims,
+                periodic: grid.periodic,
+                start,
+                runs,
+            };
+        }
+        let (seg_start, segs) = (&self.stencil.start, &self.stencil.runs);
+        let cell_start = &grid.cell_start;
         let packed: Vec<[f64; 4]> = grid
             .particles
             .iter()
@@ -387,8 +403,9 @@ impl NeighborList {
                 let c = grid.cell_of[i] as usize;
                 for seg in &segs[seg_start[c] as usize..seg_start[c + 1] as usize] {
                     let s = shifts[seg.image as usize];
-                    let lo = if seg.own { seg.lo.max(own) } else { seg.lo };
-                    for t in lo..seg.hi {
+                    let (lo, hi) = (cell_start[seg.first as usize], cell_start[seg.end as usize]);
+                    let lo = if seg.own { lo.max(own) } else { lo };
+                    for t in lo..hi {
                         let q = packed[t as usize];
                         let d = vec3::sub(vec3::add([q[0], q[1], q[2]], s), xi);
                         let reach = ri + q[3] + skin;

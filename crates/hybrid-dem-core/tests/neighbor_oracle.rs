@@ -60,5 +60,10 @@ proptest! {
             }
         }
         prop_assert_eq!(upper, oracle);
+        // A list keeps its stencil across builds while the grid's shape stays: a rebuild of
+        // the same list on a contracted configuration (another shape, or the same) is exact too.
+        let y: Vec<[f64; 3]> = x.iter().map(|p| p.map(|c| 0.7 * c)).collect();
+        list.build(&y, &radii, &domain, &domain.image_shifts(), false);
+        prop_assert_eq!(list.pairs(), brute_force_pairs(&y, &radii, &domain, skin));
     }
 }
