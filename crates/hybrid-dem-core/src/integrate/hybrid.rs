@@ -196,6 +196,24 @@ impl Path {
         let v = if t < self.t_break { self.v1 } else { self.v2 };
         vec3::axpy(v, t, self.g)
     }
+    /// Bounds over `[t0, t1]`: the largest speed of its pieces without gravity [m/s], and the
+    /// jump of the position at a break inside the interval [m] (zero for a pair binary, up to
+    /// g t_w^2 / 2 for a wall binary under gravity). Between t0 and t1 the path moves by at most
+    /// speed (t1 - t0) + jump plus gravity's g (t1^2 - t0^2) / 2, which cancels between paths.
+    #[inline]
+    fn reach_bounds(&self, t0: f64, t1: f64) -> (f64, f64) {
+        let jump = if self.t_break > t0 && self.t_break < t1 {
+            let d = vec3::axpy(
+                vec3::sub(self.x2, self.x0),
+                self.t_break,
+                vec3::sub(self.v2, self.v1),
+            );
+            vec3::norm(d)
+        } else {
+            0.0
+        };
+        (vec3::norm(self.v1).max(vec3::norm(self.v2)), jump)
+    }
     /// The post-collision piece at `t`, also before `t_break` (the stored "asymptotic" state of
     /// spec 4.3): position [m] and velocity [m/s].
     #[inline]
@@ -1046,6 +1064,9 @@ impl HybridState {
                         }
                         let wi = who as usize;
                         let path_w = this.path_of(p, binaries, wi);
+                        let x_w = path_w.at(bin.t_c);
+                        let (s_w, j_w) = path_w.reach_bounds(bin.t_c, dt);
+                        let span = dt - bin.t_c;
                         for e in nl.of(wi) {
                             let q = e.j;
                             if q == bin.a || q == bin.b {
@@ -1056,6 +1077,16 @@ impl HybridState {
                                 + p.radii[q as usize]
                                 + lam
                                 + this.margin(q as usize, t_n, binaries);
+                            // Apart at t_c by more than both paths can close over the rest of
+                            // the step (relative motion: speeds and jumps; gravity cancels):
+                            // no contact, without solving the pieces.
+                            let (s_q, j_q) = path_q.reach_bounds(bin.t_c, dt);
+                            let shift = ctx.shifts[e.image as usize];
+                            let gap =
+                                vec3::norm(vec3::sub(x_w, vec3::add(path_q.at(bin.t_c), shift)));
+                            if gap - (s_w + s_q) * span - j_w - j_q > sigma * (1.0 + 1e-9) {
+                                continue;
+                            }
                             if path_contact(
                                 &path_w,
                                 &path_q,
@@ -1071,6 +1102,16 @@ impl HybridState {
                             }
                         }
                         for axis in (0..3).filter(|&k| walled[k]) {
+                            // The same bound against the walls, where gravity does not cancel.
+                            let reach = s_w * span
+                                + j_w
+                                + 0.5 * g[axis].abs() * (dt * dt - bin.t_c * bin.t_c)
+                                + lam;
+                            let (xa, r) = (x_w[axis], p.radii[wi]);
+                            let far = |gap: f64| gap > reach * (1.0 + 1e-9) + 1e-9 * r;
+                            if far(xa - r) && far(lengths[axis] - xa - r) {
+                                continue;
+                            }
                             for upper in [false, true] {
                                 let wall = Wall {
                                     axis: axis as u8,
