@@ -2115,6 +2115,16 @@ impl HybridState {
                 }
             }
             for k in 0..m {
+                // Clear of every wall and touching none: nothing happens at the walls (a
+                // wall's spring is zero whenever its contact flag is off).
+                if wall_touch[k] == 0
+                    && (0..3).all(|a| {
+                        !walled[a]
+                            || (x[k][a] - radii[k] >= 0.0 && lengths[a] - x[k][a] - radii[k] >= 0.0)
+                    })
+                {
+                    continue;
+                }
                 for axis in (0..3).filter(|&a| walled[a]) {
                     for upper in [false, true] {
                         let wall = Wall {
@@ -2157,23 +2167,46 @@ impl HybridState {
         let mut tq = vec![vec3::ZERO; m];
         forces(&x, &v, &w, t_n, 0.0, &mut f, &mut tq);
         let mut hits: Vec<u32> = Vec::new();
+        // Closure slack of each outside neighbour [m]: a lower bound on its surface gap to its
+        // member (minus the margin), lowered every sub-step by how far both can have moved
+        // (the member's actual drift, the path's speed bound and any break jump); only when it
+        // is used up is the gap measured again, so the test is exact at every sub-step.
+        let g_speed = vec3::norm(grav) * ctx.dt;
+        let mut slack: Vec<f64> = vec![-1.0; outside.len()];
+        let drift_of_path: Vec<f64> = paths
+            .iter()
+            .map(|(path, _)| path.reach_bounds(0.0, ctx.dt).0 + g_speed)
+            .collect();
+        let jump_of_path: Vec<f64> = paths
+            .iter()
+            .map(|(path, _)| path.reach_bounds(0.0, ctx.dt).1)
+            .collect();
+        let mut drift = vec![0.0; m];
         for s in 0..n_sub {
             // Velocity Verlet, kick-drift-kick (spec 6.3): no half-step velocities at hand-over.
             for k in 0..m {
                 v[k] = vec3::axpy(vec3::axpy(v[k], 0.5 * h / masses[k], f[k]), 0.5 * h, grav);
                 x[k] = vec3::axpy(x[k], h, v[k]);
+                drift[k] = h * vec3::norm(v[k]);
                 if friction {
                     w[k] = vec3::axpy(w[k], 0.5 * h * inv_i[k], tq[k]);
                 }
             }
             let tau = (s + 1) as f64 * h;
             for (o, &(k, j, shift)) in outside.iter().enumerate() {
+                slack[o] -= drift[k as usize] + drift_of_path[o] * h;
+                if slack[o] > 0.0 {
+                    continue;
+                }
                 let (path, lam) = &paths[o];
                 let xj = vec3::add(path.at(tau), shift);
                 let sigma = radii[k as usize] + p.radii[j as usize] + lam;
-                if vec3::norm2(vec3::sub(xj, x[k as usize])) < sigma * sigma {
+                let d2 = vec3::norm2(vec3::sub(xj, x[k as usize]));
+                if d2 < sigma * sigma {
                     hits.push(j);
                 }
+                // (less 1e-9 sigma, far above the round-off of the drift sums)
+                slack[o] = d2.sqrt() - sigma * (1.0 + 1e-9) - jump_of_path[o];
             }
             if !hits.is_empty() {
                 hits.sort_unstable();
