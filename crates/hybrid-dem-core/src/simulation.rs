@@ -98,11 +98,11 @@ pub const FALLBACK_MAX_STRETCH: u64 = 1024;
 /// displacements, so the list stays valid while the two largest displacements sum to less than
 /// the skin (twice the largest would be the cruder bound).
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
-struct Top2(f64, f64);
+pub(crate) struct Top2(f64, f64);
 
 impl Top2 {
     #[inline]
-    fn push(&mut self, x: f64) {
+    pub(crate) fn push(&mut self, x: f64) {
         if x > self.0 {
             self.1 = self.0;
             self.0 = x;
@@ -110,14 +110,65 @@ impl Top2 {
             self.1 = x;
         }
     }
-    fn merge(mut self, o: Top2) -> Top2 {
+    pub(crate) fn merge(mut self, o: Top2) -> Top2 {
         self.push(o.0);
         self.push(o.1);
         self
     }
     /// Sum of the square roots [m].
-    fn pair_reach(self) -> f64 {
+    pub(crate) fn pair_reach(self) -> f64 {
         self.0.sqrt() + self.1.sqrt()
+    }
+}
+
+/// What a pass over the particles after a hybrid step gathers (see `scan_state`; the hybrid's
+/// free flight fills it on its way): the largest squared speed [m^2/s^2], the two largest
+/// squared displacements since the list build [m^2], and the first particle that is not
+/// healthy (non-finite velocity or position, or a centre beyond a wall by more than its
+/// radius).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub(crate) struct StepScan {
+    pub v2_max: f64,
+    pub d2: Top2,
+    pub bad: Option<usize>,
+}
+
+impl StepScan {
+    /// Adds particle i (visited in ascending order within a chunk); `lo`, `hi` are the wall
+    /// planes (infinite on open axes).
+    #[inline]
+    pub(crate) fn push(
+        &mut self,
+        i: usize,
+        x: Vec3,
+        v: Vec3,
+        r: f64,
+        reference: Vec3,
+        lo: Vec3,
+        hi: Vec3,
+    ) {
+        self.v2_max = self.v2_max.max(vec3::norm2(v));
+        self.d2.push(vec3::norm2(vec3::sub(x, reference)));
+        // NaN fails every comparison; open axes have infinite bounds.
+        let ok = (x[0] > lo[0] - r)
+            & (x[0] < hi[0] + r)
+            & (x[1] > lo[1] - r)
+            & (x[1] < hi[1] + r)
+            & (x[2] > lo[2] - r)
+            & (x[2] < hi[2] + r)
+            & vec3::is_finite(v);
+        if !ok && self.bad.is_none() {
+            self.bad = Some(i);
+        }
+    }
+    /// Merges chunks given in ascending particle order (maxima do not depend on the order;
+    /// the first bad particle is the one of lowest index, as in a serial scan).
+    pub(crate) fn merge(self, o: StepScan) -> StepScan {
+        StepScan {
+            v2_max: self.v2_max.max(o.v2_max),
+            d2: self.d2.merge(o.d2),
+            bad: self.bad.or(o.bad),
+        }
     }
 }
 
@@ -669,11 +720,12 @@ impl Simulation {
             t_n: self.time(),
             dt,
             gravity: self.gravity,
+            planes: self.wall_planes(),
         };
         let mut events = std::mem::take(&mut self.events);
         events.clear();
         let state = self.hybrid.as_mut().expect("hybrid state");
-        state.step(&mut self.particles, &self.neighbors, &ctx, &mut events);
+        let scan = state.step(&mut self.particles, &self.neighbors, &ctx, &mut events);
         // Feed the contact events in time order; at equal times ends first (they never coexisted).
         let mut t = Instant::now();
         events.sort_by(|a, b| {
@@ -685,7 +737,7 @@ impl Simulation {
         self.tracker.apply_ordered(events.iter().map(|e| e.1));
         self.events = events;
         self.step += 1;
-        self.scan = Some(self.scan_state()?);
+        self.scan = Some(self.judge_scan(scan)?);
         self.timings.bookkeeping += lap(&mut t);
         let in_clusters = self
             .hybrid
@@ -712,26 +764,22 @@ impl Simulation {
         // of lowest index, as in a serial scan.
         let ranges: Vec<(usize, usize)> = self.cuts.windows(2).map(|w| (w[0], w[1])).collect();
         let parts = par::map(ranges, |(a, b)| {
-            let (mut v2_max, mut d2_max) = (0.0f64, Top2::default());
+            let mut scan = StepScan::default();
             for i in a..b {
                 let (x, r, v) = (p.positions[i], p.radii[i], p.velocities[i]);
-                v2_max = v2_max.max(vec3::norm2(v));
-                d2_max.push(vec3::norm2(vec3::sub(x, refs[i])));
-                // NaN fails every comparison; open axes have infinite bounds.
-                let ok = (x[0] > lo[0] - r)
-                    & (x[0] < hi[0] + r)
-                    & (x[1] > lo[1] - r)
-                    & (x[1] < hi[1] + r)
-                    & (x[2] > lo[2] - r)
-                    & (x[2] < hi[2] + r)
-                    & vec3::is_finite(v);
-                if !ok {
-                    return (v2_max, d2_max, Some(i));
-                }
+                scan.push(i, x, v, r, refs[i], lo, hi);
             }
-            (v2_max, d2_max, None)
+            scan
         });
-        if let Some(i) = parts.iter().find_map(|q| q.2) {
+        let scan = parts.into_iter().fold(StepScan::default(), StepScan::merge);
+        self.judge_scan(scan)
+    }
+
+    /// The list-check figures of a scan (largest speed [m/s], sum of the two largest
+    /// displacements [m]), or the error for its first unhealthy particle.
+    fn judge_scan(&self, scan: StepScan) -> Result<(f64, f64)> {
+        let p = &self.particles;
+        if let Some(i) = scan.bad {
             let x = p.positions[i];
             let what = if vec3::is_finite(x) && vec3::is_finite(p.velocities[i]) {
                 "left the box through a wall"
@@ -746,9 +794,7 @@ impl Simulation {
                 what: what.to_string(),
             });
         }
-        let v2_max = parts.iter().map(|q| q.0).fold(0.0, f64::max);
-        let d2 = parts.iter().map(|q| q.1).fold(Top2::default(), Top2::merge);
-        Ok((v2_max.sqrt(), d2.pair_reach()))
+        Ok((scan.v2_max.sqrt(), scan.d2.pair_reach()))
     }
 
     /// Applies a pending second half kick, so that velocities are those at the current time.

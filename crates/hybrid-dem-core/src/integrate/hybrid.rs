@@ -56,6 +56,7 @@ use crate::contact::{effective_mass, soft_contact, ContactLaw};
 use crate::domain::{Domain, Wall};
 use crate::neighbor::NeighborList;
 use crate::par;
+use crate::simulation::StepScan;
 use crate::state::Particles;
 use crate::timing::{lap, Timings};
 use crate::vec3::{self, Vec3};
@@ -747,6 +748,8 @@ pub struct StepContext<'a> {
     pub dt: f64,
     /// Uniform gravity [m/s^2].
     pub gravity: Vec3,
+    /// Wall planes per axis [m] (infinite on open and periodic axes), for the end-of-step scan.
+    pub planes: (Vec3, Vec3),
 }
 
 impl HybridState {
@@ -918,13 +921,13 @@ impl HybridState {
 
     /// One hybrid step of length `ctx.dt` from `ctx.t_n` (module docs). Contact starts and ends
     /// are appended to `events` with their times, in no particular order.
-    pub fn step(
+    pub(crate) fn step(
         &mut self,
         p: &mut Particles,
         nl: &NeighborList,
         ctx: &StepContext,
         events: &mut Vec<(f64, ContactChange)>,
-    ) {
+    ) -> StepScan {
         let n = p.len();
         let dt = ctx.dt;
         let t_n = ctx.t_n;
@@ -1279,14 +1282,19 @@ impl HybridState {
                 self.commit_binary(p, bin, t_n, dt, events);
             }
         }
+        // Free flight, and on the way the scan of every particle's final state for the next
+        // step's list check and the health check (every other position is final by now).
         let falling = g != [0.0; 3];
-        {
+        let scan = {
             let cuts = par::chunk_cuts(n);
             let (cluster_of, binary_of) = (&self.cluster_of, &self.binary_of);
+            let (radii, refs) = (&p.radii, &nl.reference);
+            let (lo, hi) = ctx.planes;
             let xs = par::split_at_cuts(&mut p.positions, &cuts);
             let vs = par::split_at_cuts(&mut p.velocities, &cuts);
             let parts: Vec<_> = xs.into_iter().zip(vs).zip(cuts.windows(2)).collect();
-            par::for_each(parts, |((x, v), c)| {
+            par::map(parts, |((x, v), c)| {
+                let mut scan = StepScan::default();
                 for k in 0..x.len() {
                     let i = c[0] + k;
                     if cluster_of[i] == 0 && binary_of[i] == 0 {
@@ -1295,9 +1303,13 @@ impl HybridState {
                             v[k] = vec3::axpy(v[k], dt, g);
                         }
                     }
+                    scan.push(i, x[k], v[k], radii[i], refs[i], lo, hi);
                 }
-            });
-        }
+                scan
+            })
+            .into_iter()
+            .fold(StepScan::default(), StepScan::merge)
+        };
         for c in &clusters {
             for &i in c {
                 self.cluster_of[i as usize] = 0;
@@ -1324,6 +1336,7 @@ impl HybridState {
         });
         self.opened = opened;
         self.timings.commit += lap(&mut clock);
+        scan
     }
 
     /// The edges of the step's contact graph (spec 5.2-1, 5.2-2, 5.2-4) and the union-find over
