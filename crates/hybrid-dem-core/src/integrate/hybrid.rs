@@ -699,8 +699,9 @@ pub struct HybridState {
     local: Vec<u32>,
     /// Per union-find root: component index during classification (`NONE` otherwise).
     slot: Vec<u32>,
-    /// Scratch: the per-particle record of the pair pass.
+    /// Scratch: the per-particle records of the pair pass.
     hot: Vec<Hot>,
+    hot_extra: Vec<HotExtra>,
     /// Particles whose window was opened and may still be open (a superset, possibly with
     /// repeats): the end-of-step close scans these instead of every particle.
     opened: Vec<u32>,
@@ -719,23 +720,40 @@ pub struct HybridState {
     pub timings: Timings,
 }
 
-/// The data of one particle that the pair pass reads, gathered once per step.
-#[derive(Debug, Clone, Copy, serde::Serialize, serde::Deserialize)]
+/// The data of one particle that the pair pass reads, gathered once per step: one cache line.
+#[derive(Debug, Clone, Copy, Default, serde::Serialize, serde::Deserialize)]
+#[repr(C, align(64))]
 struct Hot {
     x: Vec3,
-    v: Vec3,
     r: f64,
+    v: Vec3,
+    /// An open window or SOFT: the pair pass takes the full path for this particle's pairs,
+    /// and reads its [`HotExtra`].
+    special: bool,
+}
+
+/// The rest of a special particle's per-step record (valid only while `Hot::special`).
+#[derive(Debug, Clone, Copy, serde::Serialize, serde::Deserialize)]
+struct HotExtra {
     /// Deviation margin of an open window [m] (0 when none).
     lambda: f64,
     /// End of an open window [s] (-inf when none).
     tau_e: f64,
     /// Partner of an open window (`NONE` when none or a wall).
     partner: u32,
-    soft: bool,
-    /// An open window or SOFT: the pair pass takes the full path for this particle's pairs.
-    special: bool,
     /// Wall of an open window (`NO_WALL` when none or a particle partner).
     wall: u8,
+    soft: bool,
+}
+
+impl HotExtra {
+    const PLAIN: HotExtra = HotExtra {
+        lambda: 0.0,
+        tau_e: f64::NEG_INFINITY,
+        partner: NONE,
+        wall: NO_WALL,
+        soft: false,
+    };
 }
 
 /// Everything a hybrid step reads besides the mutable state.
@@ -776,6 +794,7 @@ impl HybridState {
             local: vec![NONE; n],
             slot: vec![NONE; n],
             hot: Vec::with_capacity(n),
+            hot_extra: Vec::with_capacity(n),
             opened: Vec::new(),
             forced: vec![false; n],
             in_cluster: vec![false; n],
@@ -1364,51 +1383,43 @@ impl HybridState {
         // What the pair pass reads of each particle, in one contiguous record.
         let cuts = par::chunk_cuts(n);
         let mut hot = std::mem::take(&mut self.hot);
-        hot.resize(
-            n,
-            Hot {
-                x: [0.0; 3],
-                v: [0.0; 3],
-                r: 0.0,
-                lambda: 0.0,
-                tau_e: f64::NEG_INFINITY,
-                partner: NONE,
-                soft: false,
-                special: false,
-                wall: NO_WALL,
-            },
-        );
+        let mut extra = std::mem::take(&mut self.hot_extra);
+        hot.resize(n, Hot::default());
+        extra.resize(n, HotExtra::PLAIN);
         {
             let (windows, status) = (&self.windows, &self.status);
             let parts: Vec<_> = par::split_at_cuts(&mut hot, &cuts)
                 .into_iter()
+                .zip(par::split_at_cuts(&mut extra, &cuts))
                 .zip(cuts.windows(2))
                 .collect();
-            par::for_each(parts, |(h, c)| {
+            par::for_each(parts, |((h, ex), c)| {
                 for (k, rec) in h.iter_mut().enumerate() {
                     let i = c[0] + k;
                     let soft = status[i] == Status::Soft;
                     *rec = Hot {
                         x: p.positions[i],
-                        v: p.velocities[i],
                         r: p.radii[i],
-                        lambda: 0.0,
-                        tau_e: f64::NEG_INFINITY,
-                        partner: NONE,
-                        soft,
+                        v: p.velocities[i],
                         special: soft,
-                        wall: NO_WALL,
                     };
                     // Most particles have no window record: one slot read.
+                    let mut e = HotExtra {
+                        soft,
+                        ..HotExtra::PLAIN
+                    };
                     if windows.slot[i] != NONE {
                         let w = &windows[i];
                         if w.open_at(t_n) {
-                            rec.lambda = w.lambda;
-                            rec.tau_e = w.tau_e;
-                            rec.partner = w.partner;
-                            rec.wall = w.wall;
+                            e.lambda = w.lambda;
+                            e.tau_e = w.tau_e;
+                            e.partner = w.partner;
+                            e.wall = w.wall;
                             rec.special = true;
                         }
+                    }
+                    if rec.special {
+                        ex[k] = e;
                     }
                 }
             });
@@ -1417,14 +1428,22 @@ impl HybridState {
         // particles, and their outcomes (unions, forced particles, edges) are replayed below in
         // particle order, so the result is the serial one, bit for bit, for any thread count.
         let (soft_pairs, soft_walls) = (&self.soft_pairs, &self.soft_walls);
-        let hot_ref = &hot;
+        let (hot_ref, extra_ref) = (&hot, &extra);
         let ranges: Vec<(usize, usize)> = cuts.windows(2).map(|w| (w[0], w[1])).collect();
         let chunks = par::map(ranges, |(a, b)| {
             let hot = hot_ref;
+            let ext = |i: usize, h: &Hot| {
+                if h.special {
+                    extra_ref[i]
+                } else {
+                    HotExtra::PLAIN
+                }
+            };
             let mut out = GraphChunk::default();
             for i in a..b {
                 let hi = hot[i];
-                let open_i = hi.tau_e > t_n;
+                let ei = ext(i, &hi);
+                let open_i = ei.tau_e > t_n;
                 // Each pair once, from the side that found it (`NeighborList::upper`; j < i
                 // is possible).
                 for e in nl.upper(i) {
@@ -1442,15 +1461,16 @@ impl HybridState {
                             continue;
                         }
                     }
-                    let open_j = hj.tau_e > t_n;
-                    if open_i && open_j && hi.partner == j as u32 && hj.partner == i as u32 {
+                    let ej = ext(j, &hj);
+                    let open_j = ej.tau_e > t_n;
+                    if open_i && open_j && ei.partner == j as u32 && ej.partner == i as u32 {
                         continue;
                     }
                     let shift = ctx.shifts[e.image as usize];
                     let r = vec3::sub(hi.x, vec3::add(hj.x, shift));
                     let w = vec3::sub(hi.v, hj.v);
                     let sigma = hi.r + hj.r;
-                    if hi.soft || hj.soft {
+                    if ei.soft || ej.soft {
                         if contact_time(r, w, sigma, 0.0, dt).is_some()
                             || soft_pairs.contains_key(&(i.min(j) as u32, i.max(j) as u32))
                         {
@@ -1461,8 +1481,8 @@ impl HybridState {
                         continue;
                     }
                     if open_i || open_j {
-                        let inflate = hi.lambda + hj.lambda;
-                        let until = (hi.tau_e.max(hj.tau_e) - t_n).min(dt);
+                        let inflate = ei.lambda + ej.lambda;
+                        let until = (ei.tau_e.max(ej.tau_e) - t_n).min(dt);
                         if contact_time(r, w, sigma + inflate, 0.0, until).is_some() {
                             out.unions.push((i as u32, j as u32));
                             out.forced.push(i as u32);
@@ -1486,19 +1506,19 @@ impl HybridState {
                 // decided without a branch per axis.
                 let near = |axis: usize| {
                     let reach =
-                        hi.v[axis].abs() * dt + 0.5 * g[axis].abs() * dt * dt + hi.lambda.max(0.0);
+                        hi.v[axis].abs() * dt + 0.5 * g[axis].abs() * dt * dt + ei.lambda.max(0.0);
                     walled[axis]
                         & ((hi.x[axis] - hi.r <= reach)
                             | (lengths[axis] - hi.x[axis] - hi.r <= reach))
                 };
-                if !(hi.soft | near(0) | near(1) | near(2)) {
+                if !(ei.soft | near(0) | near(1) | near(2)) {
                     continue;
                 }
                 for axis in 0..3 {
                     if !walled[axis] {
                         continue;
                     }
-                    if !hi.soft && !near(axis) {
+                    if !ei.soft && !near(axis) {
                         continue;
                     }
                     for upper in [false, true] {
@@ -1515,7 +1535,7 @@ impl HybridState {
                         };
                         let closes_within =
                             |gap: f64, t: f64| wall_time(gap, vn, a).is_some_and(|tc| tc < t);
-                        if hi.soft {
+                        if ei.soft {
                             if gap < 0.0
                                 || closes_within(gap, dt)
                                 || soft_walls.contains_key(&(i as u32, widx))
@@ -1525,12 +1545,12 @@ impl HybridState {
                             }
                             continue;
                         }
-                        if open_i && hi.wall == widx {
+                        if open_i && ei.wall == widx {
                             continue; // leaving that wall virtually
                         }
                         if open_i {
-                            let until = (hi.tau_e - t_n).min(dt);
-                            let reduced = gap - hi.lambda;
+                            let until = (ei.tau_e - t_n).min(dt);
+                            let reduced = gap - ei.lambda;
                             if reduced <= 0.0 || closes_within(reduced, until) {
                                 out.forced.push(i as u32);
                                 out.walls.push((i as u32, widx, 0.0));
@@ -1569,6 +1589,7 @@ impl HybridState {
             wall_edges.extend(c.walls);
         }
         self.hot = hot;
+        self.hot_extra = extra;
         (forced, pp_edges, wall_edges)
     }
 
