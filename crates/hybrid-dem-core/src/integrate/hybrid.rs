@@ -699,8 +699,10 @@ pub struct HybridState {
     local: Vec<u32>,
     /// Per union-find root: component index during classification (`NONE` otherwise).
     slot: Vec<u32>,
-    /// Scratch: the per-particle records of the pair pass.
+    /// Scratch: the per-particle records of the pair pass (rebuilt every step, not saved).
+    #[serde(skip)]
     hot: Vec<Hot>,
+    #[serde(skip)]
     hot_extra: Vec<HotExtra>,
     /// Particles whose window was opened and may still be open (a superset, possibly with
     /// repeats): the end-of-step close scans these instead of every particle.
