@@ -1451,14 +1451,14 @@ impl HybridState {
                 for e in nl.upper(i) {
                     let j = e.j as usize;
                     let hj = hot[j];
+                    let shift = ctx.shifts[e.image as usize];
+                    let r = vec3::sub(hi.x, vec3::add(hj.x, shift));
+                    let w = vec3::sub(hi.v, hj.v);
+                    let sigma = hi.r + hj.r;
                     if !(hi.special || hj.special) {
                         // Two plain lines (most pairs): a branch-free test that keeps every
                         // pair `contact_time` could accept, so that only the rare candidates
                         // take the exact path below.
-                        let shift = ctx.shifts[e.image as usize];
-                        let r = vec3::sub(hi.x, vec3::add(hj.x, shift));
-                        let w = vec3::sub(hi.v, hj.v);
-                        let sigma = hi.r + hj.r;
                         if !may_touch(r, w, sigma, dt) {
                             continue;
                         }
@@ -1468,10 +1468,12 @@ impl HybridState {
                     if open_i && open_j && ei.partner == j as u32 && ej.partner == i as u32 {
                         continue;
                     }
-                    let shift = ctx.shifts[e.image as usize];
-                    let r = vec3::sub(hi.x, vec3::add(hj.x, shift));
-                    let w = vec3::sub(hi.v, hj.v);
-                    let sigma = hi.r + hj.r;
+                    // Open windows without SOFT: both tests below use at most the inflated
+                    // distance over at most the step, so the same prefilter applies to it.
+                    if !(ei.soft || ej.soft) && !may_touch(r, w, sigma + ei.lambda + ej.lambda, dt)
+                    {
+                        continue;
+                    }
                     if ei.soft || ej.soft {
                         if contact_time(r, w, sigma, 0.0, dt).is_some()
                             || soft_pairs.contains_key(&(i.min(j) as u32, i.max(j) as u32))
@@ -1503,6 +1505,11 @@ impl HybridState {
                         }
                     }
                 }
+            }
+            for i in a..b {
+                let hi = hot[i];
+                let ei = ext(i, &hi);
+                let open_i = ei.tau_e > t_n;
                 // Walls.
                 // Far from every wall for the whole step (most particles): nothing to test,
                 // decided without a branch per axis.
