@@ -461,6 +461,10 @@ impl Simulation {
     /// (and at step 0 if nothing has been sampled yet).
     pub fn run_steps(&mut self, n: u64, sample_interval: u64) -> Result<()> {
         let interval = sample_interval.max(1);
+        // The caller may have changed particles since the last run.
+        if let Some(h) = self.hybrid.as_mut() {
+            h.forget_predictions();
+        }
         let threads = self.threads.clone();
         threads.install(|| {
             if self.samples.is_empty() {

@@ -720,6 +720,74 @@ pub struct HybridState {
     /// Wall-clock time of this process's steps per phase (not part of a checkpoint).
     #[serde(skip)]
     pub timings: Timings,
+    /// Line predictions of plain pairs (see [`Predictions`]; not saved, rebuilt as needed).
+    #[serde(skip)]
+    predictions: Predictions,
+}
+
+/// What the pair pass knows about pairs of two plain particles between steps. Two particles
+/// whose stored lines do not change (free flight; uniform gravity moves both alike) keep the
+/// same relative line, so the first step at which they can touch is known once computed: the
+/// pair is skipped until then, or until either line changes (a binary or a cluster commit).
+/// The step is found with the distance inflated by 1e-9 of sigma, far above the round-off
+/// that the repeated free-flight updates add to the positions, so a skipped pair is one the
+/// exact test would have rejected.
+#[derive(Debug, Clone, Default)]
+struct Predictions {
+    /// The hybrid's own step counter.
+    clock: u32,
+    /// List build the records belong to (`None`: nothing is known).
+    builds: Option<u64>,
+    /// Every pair of the list once (the found halves, in particle order), as one stream.
+    pairs: Vec<PairRecord>,
+    /// Start of each particle chunk's pairs in `pairs`.
+    pair_cuts: Vec<usize>,
+    /// Per particle: the last step in which its stored line changed.
+    changed: Vec<u32>,
+}
+
+const STALE: u32 = u32::MAX;
+
+/// A pair of the list with its line prediction.
+#[derive(Debug, Clone, Copy)]
+struct PairRecord {
+    i: u32,
+    j: u32,
+    image: u8,
+    /// Step at which the prediction was made (`STALE`: none), and the first step at which the
+    /// pair must be tested again.
+    made: u32,
+    next: u32,
+}
+
+/// Relative inflation of sigma for the line predictions (see [`Predictions`]).
+const PREDICT_INFLATE: f64 = 1e-9;
+
+/// Steps from now until the first step in which two lines can come within `sigma` (at least
+/// 1: this step was tested), or `u32::MAX` when they never do (E14-E15 on the unbounded line).
+#[inline]
+fn steps_to_contact(r: Vec3, w: Vec3, sigma: f64, dt: f64) -> u32 {
+    let s = sigma * (1.0 + PREDICT_INFLATE);
+    let c = vec3::norm2(r) - s * s;
+    if c <= 0.0 {
+        return 1;
+    }
+    let b = vec3::dot(r, w);
+    if b >= 0.0 {
+        return u32::MAX;
+    }
+    let a = vec3::norm2(w);
+    let disc = b * b - a * c;
+    if disc < 0.0 {
+        return u32::MAX;
+    }
+    let t = c / (-b + disc.sqrt());
+    let m = (t / dt * (1.0 - 1e-9)).floor();
+    if m >= u32::MAX as f64 / 2.0 {
+        u32::MAX / 2
+    } else {
+        (m as u32).max(1)
+    }
 }
 
 /// The data of one particle that the pair pass reads, gathered once per step: one cache line.
@@ -803,6 +871,7 @@ impl HybridState {
             gravity: vec3::ZERO,
             binary_marked: Vec::new(),
             timings: Timings::default(),
+            predictions: Predictions::default(),
         }
     }
 
@@ -814,6 +883,12 @@ impl HybridState {
                 w.x_c = vec3::add(w.x_c, delta);
             }
         }
+    }
+
+    /// Drops every line prediction (for a caller that may have changed particles between
+    /// steps).
+    pub fn forget_predictions(&mut self) {
+        self.predictions.builds = None;
     }
 
     /// Deviation bound [m] of particle i's stored line from its true position at time t.
@@ -1356,6 +1431,7 @@ impl HybridState {
             open
         });
         self.opened = opened;
+        self.predictions.clock = self.predictions.clock.saturating_add(1);
         self.timings.commit += lap(&mut clock);
         scan
     }
@@ -1384,18 +1460,40 @@ impl HybridState {
         let mut wall_edges: Vec<(u32, u8, f64)> = Vec::new();
         // What the pair pass reads of each particle, in one contiguous record.
         let cuts = par::chunk_cuts(n);
+        let pr = &mut self.predictions;
+        if pr.builds != Some(nl.builds) || pr.pair_cuts.len() != cuts.len() {
+            pr.pairs.clear();
+            pr.pair_cuts.clear();
+            for i in 0..n {
+                if i % par::CHUNK == 0 {
+                    pr.pair_cuts.push(pr.pairs.len());
+                }
+                pr.pairs.extend(nl.upper(i).iter().map(|e| PairRecord {
+                    i: i as u32,
+                    j: e.j,
+                    image: e.image,
+                    made: STALE,
+                    next: 0,
+                }));
+            }
+            pr.pair_cuts.push(pr.pairs.len());
+            pr.builds = Some(nl.builds);
+        }
+        pr.changed.resize(n, 0);
         let mut hot = std::mem::take(&mut self.hot);
         let mut extra = std::mem::take(&mut self.hot_extra);
         hot.resize(n, Hot::default());
         extra.resize(n, HotExtra::PLAIN);
         {
             let (windows, status) = (&self.windows, &self.status);
+            let clock = self.predictions.clock;
             let parts: Vec<_> = par::split_at_cuts(&mut hot, &cuts)
                 .into_iter()
                 .zip(par::split_at_cuts(&mut extra, &cuts))
+                .zip(par::split_at_cuts(&mut self.predictions.changed, &cuts))
                 .zip(cuts.windows(2))
                 .collect();
-            par::for_each(parts, |((h, ex), c)| {
+            par::for_each(parts, |(((h, ex), changed), c)| {
                 for (k, rec) in h.iter_mut().enumerate() {
                     let i = c[0] + k;
                     let soft = status[i] == Status::Soft;
@@ -1422,6 +1520,9 @@ impl HybridState {
                     }
                     if rec.special {
                         ex[k] = e;
+                        // A special particle takes the full path: its predictions lapse,
+                        // and the pair pass sees that without reading its record.
+                        changed[k] = clock;
                     }
                 }
             });
@@ -1431,8 +1532,15 @@ impl HybridState {
         // particle order, so the result is the serial one, bit for bit, for any thread count.
         let (soft_pairs, soft_walls) = (&self.soft_pairs, &self.soft_walls);
         let (hot_ref, extra_ref) = (&hot, &extra);
-        let ranges: Vec<(usize, usize)> = cuts.windows(2).map(|w| (w[0], w[1])).collect();
-        let chunks = par::map(ranges, |(a, b)| {
+        let pr = &mut self.predictions;
+        let clock = pr.clock;
+        let changed = &pr.changed;
+        let items: Vec<_> = cuts
+            .windows(2)
+            .zip(par::split_at_cuts(&mut pr.pairs, &pr.pair_cuts))
+            .map(|(c, recs)| (c[0], c[1], recs))
+            .collect();
+        let chunks = par::map(items, |(a, b, recs)| {
             let hot = hot_ref;
             let ext = |i: usize, h: &Hot| {
                 if h.special {
@@ -1442,67 +1550,81 @@ impl HybridState {
                 }
             };
             let mut out = GraphChunk::default();
-            for i in a..b {
+            // The pairs whose prediction has lapsed (a line changed, a special particle, or
+            // the predicted step reached), gathered without a branch per pair; special
+            // particles have `changed` = now.
+            let mut due: Vec<u32> = vec![0; recs.len()];
+            let mut count = 0;
+            for (q, rec) in recs.iter().enumerate() {
+                let known = (rec.made != STALE)
+                    & (rec.made > changed[rec.i as usize])
+                    & (rec.made > changed[rec.j as usize])
+                    & (clock < rec.next);
+                due[count] = q as u32;
+                count += !known as usize;
+            }
+            due.truncate(count);
+            for &q in &due {
+                let rec = &mut recs[q as usize];
+                let (i, j) = (rec.i as usize, rec.j as usize);
+                let image = rec.image;
                 let hi = hot[i];
                 let ei = ext(i, &hi);
                 let open_i = ei.tau_e > t_n;
-                // Each pair once, from the side that found it (`NeighborList::upper`; j < i
-                // is possible).
-                for e in nl.upper(i) {
-                    let j = e.j as usize;
-                    let hj = hot[j];
-                    let shift = ctx.shifts[e.image as usize];
-                    let r = vec3::sub(hi.x, vec3::add(hj.x, shift));
-                    let w = vec3::sub(hi.v, hj.v);
-                    let sigma = hi.r + hj.r;
-                    if !(hi.special || hj.special) {
-                        // Two plain lines (most pairs): a branch-free test that keeps every
-                        // pair `contact_time` could accept, so that only the rare candidates
-                        // take the exact path below.
-                        if !may_touch(r, w, sigma, dt) {
-                            continue;
-                        }
-                    }
-                    let ej = ext(j, &hj);
-                    let open_j = ej.tau_e > t_n;
-                    if open_i && open_j && ei.partner == j as u32 && ej.partner == i as u32 {
+                let hj = hot[j];
+                let plain = !(hi.special || hj.special);
+                let shift = ctx.shifts[image as usize];
+                let r = vec3::sub(hi.x, vec3::add(hj.x, shift));
+                let w = vec3::sub(hi.v, hj.v);
+                let sigma = hi.r + hj.r;
+                if plain {
+                    // Two plain lines (most pairs): a branch-free test that keeps every
+                    // pair `contact_time` could accept, so that only the rare candidates
+                    // take the exact path below; a rejected pair learns when to look again.
+                    if !may_touch(r, w, sigma, dt) {
+                        rec.made = clock;
+                        rec.next = clock.saturating_add(steps_to_contact(r, w, sigma, dt));
                         continue;
                     }
-                    // Open windows without SOFT: both tests below use at most the inflated
-                    // distance over at most the step, so the same prefilter applies to it.
-                    if !(ei.soft || ej.soft) && !may_touch(r, w, sigma + ei.lambda + ej.lambda, dt)
+                }
+                let ej = ext(j, &hj);
+                let open_j = ej.tau_e > t_n;
+                if open_i && open_j && ei.partner == j as u32 && ej.partner == i as u32 {
+                    continue;
+                }
+                // Open windows without SOFT: both tests below use at most the inflated
+                // distance over at most the step, so the same prefilter applies to it.
+                if !(ei.soft || ej.soft || may_touch(r, w, sigma + ei.lambda + ej.lambda, dt)) {
+                    continue;
+                }
+                if ei.soft || ej.soft {
+                    if contact_time(r, w, sigma, 0.0, dt).is_some()
+                        || soft_pairs.contains_key(&(i.min(j) as u32, i.max(j) as u32))
                     {
-                        continue;
-                    }
-                    if ei.soft || ej.soft {
-                        if contact_time(r, w, sigma, 0.0, dt).is_some()
-                            || soft_pairs.contains_key(&(i.min(j) as u32, i.max(j) as u32))
-                        {
-                            out.unions.push((i as u32, j as u32));
-                            out.forced.push(i as u32);
-                            out.forced.push(j as u32);
-                        }
-                        continue;
-                    }
-                    if open_i || open_j {
-                        let inflate = ei.lambda + ej.lambda;
-                        let until = (ei.tau_e.max(ej.tau_e) - t_n).min(dt);
-                        if contact_time(r, w, sigma + inflate, 0.0, until).is_some() {
-                            out.unions.push((i as u32, j as u32));
-                            out.forced.push(i as u32);
-                            out.forced.push(j as u32);
-                            continue;
-                        }
-                    }
-                    if let Some(t_c) = contact_time(r, w, sigma, 0.0, dt) {
                         out.unions.push((i as u32, j as u32));
-                        if vec3::norm2(r) < sigma * sigma * (1.0 - TOUCH) {
-                            // An overlap that is not a window's virtual one: resolve it softly.
-                            out.forced.push(i as u32);
-                            out.forced.push(j as u32);
-                        } else {
-                            out.pp.push((i as u32, j as u32, t_c, e.image));
-                        }
+                        out.forced.push(i as u32);
+                        out.forced.push(j as u32);
+                    }
+                    continue;
+                }
+                if open_i || open_j {
+                    let inflate = ei.lambda + ej.lambda;
+                    let until = (ei.tau_e.max(ej.tau_e) - t_n).min(dt);
+                    if contact_time(r, w, sigma + inflate, 0.0, until).is_some() {
+                        out.unions.push((i as u32, j as u32));
+                        out.forced.push(i as u32);
+                        out.forced.push(j as u32);
+                        continue;
+                    }
+                }
+                if let Some(t_c) = contact_time(r, w, sigma, 0.0, dt) {
+                    out.unions.push((i as u32, j as u32));
+                    if vec3::norm2(r) < sigma * sigma * (1.0 - TOUCH) {
+                        // An overlap that is not a window's virtual one: resolve it softly.
+                        out.forced.push(i as u32);
+                        out.forced.push(j as u32);
+                    } else {
+                        out.pp.push((i as u32, j as u32, t_c, image));
                     }
                 }
             }
@@ -1848,6 +1970,11 @@ impl HybridState {
     ) {
         let tau_c = t_n + bin.t_c;
         let g = self.gravity;
+        let now = self.predictions.clock;
+        self.predictions.changed[bin.a as usize] = now;
+        if bin.b != NONE {
+            self.predictions.changed[bin.b as usize] = now;
+        }
         for (who, x2, v2, normal, lambda, partner, dw, dv_t) in [
             (
                 bin.a,
@@ -2324,6 +2451,7 @@ impl HybridState {
         self.counters.sub_steps += (o.members.len() * self.n_sub) as u64;
         for (k, &g) in o.members.iter().enumerate() {
             let gi = g as usize;
+            self.predictions.changed[gi] = self.predictions.clock;
             p.positions[gi] = o.x[k];
             p.velocities[gi] = o.v[k];
             p.angular_velocities[gi] = o.w[k];
