@@ -405,18 +405,22 @@ impl NeighborList {
                     let s = shifts[seg.image as usize];
                     let (lo, hi) = (cell_start[seg.first as usize], cell_start[seg.end as usize]);
                     let lo = if seg.own { lo.max(own) } else { lo };
+                    // Every candidate is written and kept only if it is within reach: no
+                    // branch per candidate (about one in seven is).
+                    let mut w = entries.len();
+                    entries.resize(w + hi.saturating_sub(lo) as usize, Entry::default());
                     for t in lo..hi {
                         let q = packed[t as usize];
                         let d = vec3::sub(vec3::add([q[0], q[1], q[2]], s), xi);
                         let reach = ri + q[3] + skin;
-                        if vec3::norm2(d) < reach * reach {
-                            entries.push(Entry {
-                                j: grid.particles[t as usize],
-                                image: seg.image,
-                                touching: false,
-                            });
-                        }
+                        entries[w] = Entry {
+                            j: grid.particles[t as usize],
+                            image: seg.image,
+                            touching: false,
+                        };
+                        w += (vec3::norm2(d) < reach * reach) as usize;
                     }
+                    entries.truncate(w);
                 }
                 counts.push((entries.len() - before) as u32);
             }
