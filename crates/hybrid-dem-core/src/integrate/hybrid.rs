@@ -723,6 +723,8 @@ pub struct HybridState {
     /// Line predictions of plain pairs (see [`Predictions`]; not saved, rebuilt as needed).
     #[serde(skip)]
     predictions: Predictions,
+    #[serde(skip)]
+    cluster_scratch: ClusterScratch,
 }
 
 /// What the pair pass knows about pairs of two plain particles between steps. Two particles
@@ -872,6 +874,7 @@ impl HybridState {
             binary_marked: Vec::new(),
             timings: Timings::default(),
             predictions: Predictions::default(),
+            cluster_scratch: ClusterScratch::default(),
         }
     }
 
@@ -2075,6 +2078,40 @@ impl HybridState {
         members: &[u32],
         binaries: &[Binary],
     ) -> std::result::Result<ClusterOutcome, Vec<u32>> {
+        let mut scratch = std::mem::take(&mut self.cluster_scratch);
+        let out = self.integrate_cluster_in(p, nl, ctx, members, binaries, &mut scratch);
+        self.cluster_scratch = scratch;
+        out
+    }
+
+    /// [`HybridState::integrate_cluster`] with the working arrays of an earlier cluster.
+    fn integrate_cluster_in(
+        &mut self,
+        p: &Particles,
+        nl: &NeighborList,
+        ctx: &StepContext,
+        members: &[u32],
+        binaries: &[Binary],
+        scratch: &mut ClusterScratch,
+    ) -> std::result::Result<ClusterOutcome, Vec<u32>> {
+        let ClusterScratch {
+            masses,
+            radii,
+            inv_i,
+            pairs,
+            outside,
+            paths,
+            pair_touch,
+            wall_touch,
+            pair_xi,
+            wall_xi,
+            f,
+            tq,
+            slack,
+            drift,
+            drift_of_path,
+            jump_of_path,
+        } = scratch;
         let law = ctx.law;
         let t_n = ctx.t_n;
         let n_sub = self.n_sub;
@@ -2105,12 +2142,9 @@ impl HybridState {
             .iter()
             .map(|&g| p.angular_velocities[g as usize])
             .collect();
-        let masses: Vec<f64> = members.iter().map(|&g| p.masses[g as usize]).collect();
-        let radii: Vec<f64> = members.iter().map(|&g| p.radii[g as usize]).collect();
-        let inv_i: Vec<f64> = members
-            .iter()
-            .map(|&g| p.inv_inertias[g as usize])
-            .collect();
+        fill(masses, members.iter().map(|&g| p.masses[g as usize]));
+        fill(radii, members.iter().map(|&g| p.radii[g as usize]));
+        fill(inv_i, members.iter().map(|&g| p.inv_inertias[g as usize]));
         let friction = law.friction > 0.0;
         let mut touching_pairs: BTreeMap<(u32, u32), SoftContact> = BTreeMap::new();
         let mut touching_walls: BTreeMap<(u32, u8), SoftContact> = BTreeMap::new();
@@ -2172,8 +2206,8 @@ impl HybridState {
             }
         }
         // Member pairs from the Verlet list (lower index first) and outside neighbours.
-        let mut pairs: Vec<(u32, u32, Vec3)> = Vec::new();
-        let mut outside: Vec<(u32, u32, Vec3)> = Vec::new();
+        pairs.clear();
+        outside.clear();
         for (k, &g) in members.iter().enumerate() {
             for e in nl.of(g as usize) {
                 let shift = ctx.shifts[e.image as usize];
@@ -2186,15 +2220,15 @@ impl HybridState {
                 }
             }
         }
-        let paths: Vec<(Path, f64)> = outside
-            .iter()
-            .map(|&(_, j, _)| {
+        fill(
+            paths,
+            outside.iter().map(|&(_, j, _)| {
                 (
                     self.path_of(p, binaries, j as usize),
                     self.margin(j as usize, t_n, binaries),
                 )
-            })
-            .collect();
+            }),
+        );
         for &g in members {
             self.local[g as usize] = NONE;
         }
@@ -2203,32 +2237,32 @@ impl HybridState {
         let mut dissipated_t = 0.0;
         // Touching state per member pair and per member wall, as local flags (the maps are only
         // read here and rebuilt at the end).
-        let mut pair_touch: Vec<bool> = pairs
-            .iter()
-            .map(|&(la, lb, _)| {
+        fill(
+            pair_touch,
+            pairs.iter().map(|&(la, lb, _)| {
                 touching_pairs.contains_key(&(members[la as usize], members[lb as usize]))
-            })
-            .collect();
-        let mut wall_touch: Vec<u8> = members
-            .iter()
-            .map(|&g| {
+            }),
+        );
+        fill(
+            wall_touch,
+            members.iter().map(|&g| {
                 (0..6u8)
                     .filter(|&w| touching_walls.contains_key(&(g, w)))
                     .fold(0u8, |acc, w| acc | (1 << w))
-            })
-            .collect();
+            }),
+        );
         // Tangential springs [m] of member pairs (from the lower index) and member walls.
-        let mut pair_xi: Vec<Vec3> = pairs
-            .iter()
-            .map(|&(la, lb, _)| {
+        fill(
+            pair_xi,
+            pairs.iter().map(|&(la, lb, _)| {
                 touching_pairs
                     .get(&(members[la as usize], members[lb as usize]))
                     .map_or(vec3::ZERO, |c| c.xi)
-            })
-            .collect();
-        let mut wall_xi: Vec<[Vec3; 6]> = members
-            .iter()
-            .map(|&g| {
+            }),
+        );
+        fill(
+            wall_xi,
+            members.iter().map(|&g| {
                 let mut a = [vec3::ZERO; 6];
                 for (wi, slot) in a.iter_mut().enumerate() {
                     if let Some(c) = touching_walls.get(&(g, wi as u8)) {
@@ -2236,8 +2270,8 @@ impl HybridState {
                     }
                 }
                 a
-            })
-            .collect();
+            }),
+        );
         let mut forces = |x: &[Vec3],
                           v: &[Vec3],
                           w: &[Vec3],
@@ -2333,25 +2367,29 @@ impl HybridState {
                 }
             }
         };
-        let mut f = vec![vec3::ZERO; m];
-        let mut tq = vec![vec3::ZERO; m];
-        forces(&x, &v, &w, t_n, 0.0, &mut f, &mut tq);
+        fill(f, (0..m).map(|_| vec3::ZERO));
+        fill(tq, (0..m).map(|_| vec3::ZERO));
+        forces(&x, &v, &w, t_n, 0.0, f, tq);
         let mut hits: Vec<u32> = Vec::new();
         // Closure slack of each outside neighbour [m]: a lower bound on its surface gap to its
         // member (minus the margin), lowered every sub-step by how far both can have moved
         // (the member's actual drift, the path's speed bound and any break jump); only when it
         // is used up is the gap measured again, so the test is exact at every sub-step.
         let g_speed = vec3::norm(grav) * ctx.dt;
-        let mut slack: Vec<f64> = vec![-1.0; outside.len()];
-        let drift_of_path: Vec<f64> = paths
-            .iter()
-            .map(|(path, _)| path.reach_bounds(0.0, ctx.dt).0 + g_speed)
-            .collect();
-        let jump_of_path: Vec<f64> = paths
-            .iter()
-            .map(|(path, _)| path.reach_bounds(0.0, ctx.dt).1)
-            .collect();
-        let mut drift = vec![0.0; m];
+        fill(slack, outside.iter().map(|_| -1.0));
+        fill(
+            drift_of_path,
+            paths
+                .iter()
+                .map(|(path, _)| path.reach_bounds(0.0, ctx.dt).0 + g_speed),
+        );
+        fill(
+            jump_of_path,
+            paths
+                .iter()
+                .map(|(path, _)| path.reach_bounds(0.0, ctx.dt).1),
+        );
+        fill(drift, (0..m).map(|_| 0.0));
         for s in 0..n_sub {
             // Velocity Verlet, kick-drift-kick (spec 6.3): no half-step velocities at hand-over.
             for k in 0..m {
@@ -2383,7 +2421,7 @@ impl HybridState {
                 hits.dedup();
                 return Err(hits);
             }
-            forces(&x, &v, &w, t_n + tau, h, &mut f, &mut tq);
+            forces(&x, &v, &w, t_n + tau, h, f, tq);
             for k in 0..m {
                 v[k] = vec3::axpy(vec3::axpy(v[k], 0.5 * h / masses[k], f[k]), 0.5 * h, grav);
                 if friction {
@@ -2394,8 +2432,8 @@ impl HybridState {
         // Contacts open at the end persist into the next step.
         let touching_pairs: BTreeMap<(u32, u32), SoftContact> = pairs
             .iter()
-            .zip(&pair_touch)
-            .zip(&pair_xi)
+            .zip(pair_touch.iter())
+            .zip(pair_xi.iter())
             .filter(|((_, &t), _)| t)
             .map(|((&(la, lb, _), _), &xi)| {
                 (
@@ -2406,8 +2444,8 @@ impl HybridState {
             .collect();
         let touching_walls: BTreeMap<(u32, u8), SoftContact> = members
             .iter()
-            .zip(&wall_touch)
-            .zip(&wall_xi)
+            .zip(wall_touch.iter())
+            .zip(wall_xi.iter())
             .flat_map(|((&g, &bits), xis)| {
                 (0..6u8)
                     .filter(move |wi| bits & (1 << wi) != 0)
@@ -2485,6 +2523,34 @@ impl HybridState {
         }
         events.extend(o.events);
     }
+}
+
+/// Working arrays of a cluster integration, kept from one cluster to the next so that a
+/// cluster allocates only what its outcome carries away.
+#[derive(Debug, Clone, Default)]
+struct ClusterScratch {
+    masses: Vec<f64>,
+    radii: Vec<f64>,
+    inv_i: Vec<f64>,
+    pairs: Vec<(u32, u32, Vec3)>,
+    outside: Vec<(u32, u32, Vec3)>,
+    paths: Vec<(Path, f64)>,
+    pair_touch: Vec<bool>,
+    wall_touch: Vec<u8>,
+    pair_xi: Vec<Vec3>,
+    wall_xi: Vec<[Vec3; 6]>,
+    f: Vec<Vec3>,
+    tq: Vec<Vec3>,
+    slack: Vec<f64>,
+    drift: Vec<f64>,
+    drift_of_path: Vec<f64>,
+    jump_of_path: Vec<f64>,
+}
+
+/// Replaces the contents of `v` with `items`, keeping its allocation.
+fn fill<T>(v: &mut Vec<T>, items: impl Iterator<Item = T>) {
+    v.clear();
+    v.extend(items);
 }
 
 /// The result of integrating one cluster over a step, not yet committed.
