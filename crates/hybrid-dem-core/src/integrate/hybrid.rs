@@ -1483,6 +1483,13 @@ impl HybridState {
             pr.builds = Some(nl.builds);
         }
         pr.changed.resize(n, 0);
+        // Within reach of a wall of `axis` during the step (walls only).
+        let near_wall = |hi: &Hot, ei: &HotExtra, axis: usize| {
+            let reach = hi.v[axis].abs() * dt + 0.5 * g[axis].abs() * dt * dt + ei.lambda.max(0.0);
+            walled[axis]
+                & ((hi.x[axis] - hi.r <= reach) | (lengths[axis] - hi.x[axis] - hi.r <= reach))
+        };
+        let wall_due: Vec<Vec<u32>>;
         let mut hot = std::mem::take(&mut self.hot);
         let mut extra = std::mem::take(&mut self.hot_extra);
         hot.resize(n, Hot::default());
@@ -1496,7 +1503,8 @@ impl HybridState {
                 .zip(par::split_at_cuts(&mut self.predictions.changed, &cuts))
                 .zip(cuts.windows(2))
                 .collect();
-            par::for_each(parts, |(((h, ex), changed), c)| {
+            wall_due = par::map(parts, |(((h, ex), changed), c)| {
+                let mut due = Vec::new();
                 for (k, rec) in h.iter_mut().enumerate() {
                     let i = c[0] + k;
                     let soft = status[i] == Status::Soft;
@@ -1527,7 +1535,12 @@ impl HybridState {
                         // and the pair pass sees that without reading its record.
                         changed[k] = clock;
                     }
+                    // Far from every wall for the whole step (most particles): no wall test.
+                    if e.soft | (0..3).any(|axis| near_wall(rec, &e, axis)) {
+                        due.push(i as u32);
+                    }
                 }
+                due
             });
         }
         // The pair and wall tests only read; they run in parallel over fixed chunks of
@@ -1538,12 +1551,11 @@ impl HybridState {
         let pr = &mut self.predictions;
         let clock = pr.clock;
         let changed = &pr.changed;
-        let items: Vec<_> = cuts
-            .windows(2)
-            .zip(par::split_at_cuts(&mut pr.pairs, &pr.pair_cuts))
-            .map(|(c, recs)| (c[0], c[1], recs))
+        let items: Vec<_> = par::split_at_cuts(&mut pr.pairs, &pr.pair_cuts)
+            .into_iter()
+            .zip(&wall_due)
             .collect();
-        let chunks = par::map(items, |(a, b, recs)| {
+        let chunks = par::map(items, |(recs, wall_due)| {
             let hot = hot_ref;
             let ext = |i: usize, h: &Hot| {
                 if h.special {
@@ -1631,28 +1643,17 @@ impl HybridState {
                     }
                 }
             }
-            for i in a..b {
+            // Walls, for the particles near one (or SOFT), gathered with the records.
+            for &iu in wall_due {
+                let i = iu as usize;
                 let hi = hot[i];
                 let ei = ext(i, &hi);
                 let open_i = ei.tau_e > t_n;
-                // Walls.
-                // Far from every wall for the whole step (most particles): nothing to test,
-                // decided without a branch per axis.
-                let near = |axis: usize| {
-                    let reach =
-                        hi.v[axis].abs() * dt + 0.5 * g[axis].abs() * dt * dt + ei.lambda.max(0.0);
-                    walled[axis]
-                        & ((hi.x[axis] - hi.r <= reach)
-                            | (lengths[axis] - hi.x[axis] - hi.r <= reach))
-                };
-                if !(ei.soft | near(0) | near(1) | near(2)) {
-                    continue;
-                }
                 for axis in 0..3 {
                     if !walled[axis] {
                         continue;
                     }
-                    if !ei.soft && !near(axis) {
+                    if !ei.soft && !near_wall(&hi, &ei, axis) {
                         continue;
                     }
                     for upper in [false, true] {
