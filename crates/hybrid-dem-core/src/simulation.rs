@@ -365,6 +365,21 @@ impl Simulation {
         }
     }
 
+    /// Test hook of the hybrid's line predictions (see `HybridState::audit_predictions`):
+    /// turns the audit on or off; `prediction_violations` then counts the skipped pairs that
+    /// the exact test would have accepted (`None` for the soft scheme or without audit).
+    #[doc(hidden)]
+    pub fn audit_predictions(&mut self, on: bool) {
+        if let Some(h) = self.hybrid.as_mut() {
+            h.audit_predictions(on);
+        }
+    }
+
+    #[doc(hidden)]
+    pub fn prediction_violations(&self) -> Option<(u64, u64)> {
+        self.hybrid.as_ref().and_then(|h| h.prediction_violations())
+    }
+
     /// Wall-clock time per phase of the steps run by this process [s] (see [`Timings`]; not
     /// restored from a checkpoint).
     pub fn timings(&self) -> Timings {

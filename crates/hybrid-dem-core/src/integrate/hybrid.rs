@@ -671,6 +671,8 @@ pub const REST_SPEEDS: f64 = 10.0;
 /// What the contact-graph pass found in one chunk of particles, in particle order.
 #[derive(Debug, Default)]
 struct GraphChunk {
+    /// Audit only: pairs skipped, and of those the ones the exact test accepts.
+    audit: (u64, u64),
     unions: Vec<(u32, u32)>,
     forced: Vec<u32>,
     pp: Vec<(u32, u32, f64, u8)>,
@@ -742,10 +744,14 @@ struct Predictions {
     builds: Option<u64>,
     /// Every pair of the list once (the found halves, in particle order), as one stream.
     pairs: Vec<PairRecord>,
-    /// Start of each particle chunk's pairs in `pairs`.
+    /// Start of each particle chunk's pairs in `pairs`, and of each particle's.
     pair_cuts: Vec<usize>,
+    firsts: Vec<u32>,
     /// Per particle: the last step in which its stored line changed.
     changed: Vec<u32>,
+    /// Test hook: when set, every skipped pair is checked with the exact test; the counts of
+    /// pairs skipped and of those the exact test would have accepted (must stay zero).
+    audit: Option<(u64, u64)>,
 }
 
 const STALE: u32 = u32::MAX;
@@ -886,12 +892,29 @@ impl HybridState {
                 w.x_c = vec3::add(w.x_c, delta);
             }
         }
+        // Its pairs change images (and so their keys, which is enough); belt and braces, its
+        // predictions lapse too.
+        if let Some(c) = self.predictions.changed.get_mut(i) {
+            *c = self.predictions.clock;
+        }
     }
 
     /// Drops every line prediction (for a caller that may have changed particles between
     /// steps).
     pub fn forget_predictions(&mut self) {
         self.predictions.builds = None;
+    }
+
+    /// Test hook: checks every pair that a line prediction skips with the exact swept test
+    /// from now on (`true`), or stops (`false`).
+    pub fn audit_predictions(&mut self, on: bool) {
+        self.predictions.audit = on.then_some((0, 0));
+    }
+
+    /// Pairs skipped by a prediction since the audit began, and those of them that the exact
+    /// test would have accepted (see [`HybridState::audit_predictions`]; must be zero).
+    pub fn prediction_violations(&self) -> Option<(u64, u64)> {
+        self.predictions.audit
     }
 
     /// Deviation bound [m] of particle i's stored line from its true position at time t.
@@ -984,6 +1007,8 @@ impl HybridState {
     /// which start the next step as SOFT (clusters); every other particle is FREE. `dissipated`
     /// [J] is what the soft integration dissipated meanwhile.
     pub fn adopt_from_soft(&mut self, contacts: &OpenContacts, dissipated: f64) {
+        // Every line changed while the soft scheme had the particles.
+        self.forget_predictions();
         self.dissipated += dissipated;
         for &((a, b), xi) in &contacts.0 {
             self.soft_pairs.insert((a, b), SoftContact { xi });
@@ -1465,21 +1490,43 @@ impl HybridState {
         let cuts = par::chunk_cuts(n);
         let pr = &mut self.predictions;
         if pr.builds != Some(nl.builds) || pr.pair_cuts.len() != cuts.len() {
-            pr.pairs.clear();
+            // A new list: pairs that were in the old one keep their prediction (found from
+            // either side; from the other one the image is the inverse, code 26 - c).
+            let carry = pr.builds.is_some() && pr.firsts.len() == n + 1;
+            let old = std::mem::take(&mut pr.pairs);
+            let old_firsts = std::mem::take(&mut pr.firsts);
+            let lookup = |a: usize, b: u32, image: u8| {
+                old[old_firsts[a] as usize..old_firsts[a + 1] as usize]
+                    .iter()
+                    .find(|r| r.j == b && r.image == image)
+                    .map(|r| (r.made, r.next))
+            };
             pr.pair_cuts.clear();
+            pr.firsts.clear();
             for i in 0..n {
                 if i % par::CHUNK == 0 {
                     pr.pair_cuts.push(pr.pairs.len());
                 }
-                pr.pairs.extend(nl.upper(i).iter().map(|e| PairRecord {
-                    i: i as u32,
-                    j: e.j,
-                    image: e.image,
-                    made: STALE,
-                    next: 0,
+                pr.firsts.push(pr.pairs.len() as u32);
+                pr.pairs.extend(nl.upper(i).iter().map(|e| {
+                    let (made, next) = if carry {
+                        lookup(i, e.j, e.image)
+                            .or_else(|| lookup(e.j as usize, i as u32, 26 - e.image))
+                            .unwrap_or((STALE, 0))
+                    } else {
+                        (STALE, 0)
+                    };
+                    PairRecord {
+                        i: i as u32,
+                        j: e.j,
+                        image: e.image,
+                        made,
+                        next,
+                    }
                 }));
             }
             pr.pair_cuts.push(pr.pairs.len());
+            pr.firsts.push(pr.pairs.len() as u32);
             pr.builds = Some(nl.builds);
         }
         pr.changed.resize(n, 0);
@@ -1551,6 +1598,7 @@ impl HybridState {
         let pr = &mut self.predictions;
         let clock = pr.clock;
         let changed = &pr.changed;
+        let audit = pr.audit.is_some();
         let items: Vec<_> = par::split_at_cuts(&mut pr.pairs, &pr.pair_cuts)
             .into_iter()
             .zip(&wall_due)
@@ -1579,6 +1627,23 @@ impl HybridState {
                 count += !known as usize;
             }
             due.truncate(count);
+            if audit {
+                let mut next_due = due.iter().peekable();
+                for (q, rec) in recs.iter().enumerate() {
+                    if next_due.peek() == Some(&&(q as u32)) {
+                        next_due.next();
+                        continue;
+                    }
+                    let (hi, hj) = (&hot[rec.i as usize], &hot[rec.j as usize]);
+                    let shift = ctx.shifts[rec.image as usize];
+                    let r = vec3::sub(hi.x, vec3::add(hj.x, shift));
+                    let w = vec3::sub(hi.v, hj.v);
+                    out.audit.0 += 1;
+                    if contact_time(r, w, hi.r + hj.r, 0.0, dt).is_some() {
+                        out.audit.1 += 1;
+                    }
+                }
+            }
             for &q in &due {
                 let rec = &mut recs[q as usize];
                 let (i, j) = (rec.i as usize, rec.j as usize);
@@ -1711,6 +1776,10 @@ impl HybridState {
             out
         });
         for c in chunks {
+            if let Some(v) = self.predictions.audit.as_mut() {
+                v.0 += c.audit.0;
+                v.1 += c.audit.1;
+            }
             for (a, b) in c.unions {
                 self.uf.union(a, b);
             }
