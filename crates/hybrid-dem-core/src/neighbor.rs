@@ -198,6 +198,12 @@ impl CellGrid {
                 ((cell / self.dims[0]) % self.dims[1]) as i32,
                 (cell / (self.dims[0] * self.dims[1])) as i32,
             ];
+            // Interior cells (most) store nothing: their runs are fixed offsets
+            // (`CellGrid::interior_runs`), marked by an empty range.
+            if (0..3).all(|k| c[k] >= 1 && c[k] + 1 < self.dims[k] as i32) {
+                start.push(runs.len() as u32);
+                continue;
+            }
             for (row, &(dy, dz, dx0)) in ROWS.iter().enumerate() {
                 let mut img = [0i32; 3];
                 let mut yz = [0usize; 2];
@@ -241,6 +247,34 @@ impl CellGrid {
             start.push(runs.len() as u32);
         }
         (start, runs)
+    }
+
+    /// The half stencil of an interior cell (no wrap, no image): the cell and the next in x,
+    /// then the four rows of three cells (see [`CellGrid::half_stencil`]).
+    #[inline]
+    pub fn interior_runs(&self, cell: usize) -> [Run; 5] {
+        let (d0, d01) = (self.dims[0], self.dims[0] * self.dims[1]);
+        let row = |dy: usize, dz: usize, back: usize| {
+            let first = (cell + dy + dz - back) as u32;
+            Run {
+                first,
+                end: first + 3,
+                image: IDENTITY_IMAGE,
+                own: false,
+            }
+        };
+        [
+            Run {
+                first: cell as u32,
+                end: cell as u32 + 2,
+                image: IDENTITY_IMAGE,
+                own: true,
+            },
+            row(d0, 0, 1),
+            row(d01, 0, d0 + 1),
+            row(d01, 0, 1),
+            row(d01 + d0, 0, 1),
+        ]
     }
 
     /// Cell coordinate `v` on axis k, wrapped on a periodic axis (with the image offset), or
@@ -401,7 +435,15 @@ impl NeighborList {
                 let ri = radii[i];
                 let own = rank[i] + 1;
                 let c = grid.cell_of[i] as usize;
-                for seg in &segs[seg_start[c] as usize..seg_start[c + 1] as usize] {
+                let interior;
+                let runs = match &segs[seg_start[c] as usize..seg_start[c + 1] as usize] {
+                    [] => {
+                        interior = grid.interior_runs(c);
+                        &interior[..]
+                    }
+                    stored => stored,
+                };
+                for seg in runs {
                     let s = shifts[seg.image as usize];
                     let (lo, hi) = (cell_start[seg.first as usize], cell_start[seg.end as usize]);
                     let lo = if seg.own { lo.max(own) } else { lo };
@@ -426,6 +468,10 @@ impl NeighborList {
             }
             (counts, entries)
         });
+        // The search's copies go before the list is assembled (the peak memory of a build).
+        drop(packed);
+        drop(rank);
+        drop(grid);
         // CSR: each particle's own finds first (`upper`), then the transposed ones, in the order
         // of the particles that found them.
         let mut lower = vec![0u32; n];
