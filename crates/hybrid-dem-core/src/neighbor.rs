@@ -5,9 +5,8 @@
 //! gap is below `skin`: `|x_j + s - x_i| < R_i + R_j + skin`. Each pair is found once (a half
 //! stencil over cell-sorted positions) and stored from both sides, so each particle gathers its
 //! own forces in a fixed order: no scatter, no atomics, and bit-identical results for any thread
-//! count. The list stays valid while the two largest
-//! displacements since the build sum to less than `skin` (then no pair can have closed the gap
-//! unseen).
+//! count. The list stays valid while the two largest displacements since the build sum to less
+//! than `skin` (then no pair can have closed the gap unseen).
 //!
 //! Per-entry contact state (`touching`, the tangential spring `xi`) lives beside the entry and is
 //! carried over to the new list at every rebuild, keyed by the partner j (only one image of j can
@@ -188,7 +187,7 @@ impl CellGrid {
     pub fn half_stencil(&self) -> (Vec<u32>, Vec<Run>) {
         let cells = self.dims[0] * self.dims[1] * self.dims[2];
         let mut start = Vec::with_capacity(cells + 1);
-        let mut runs: Vec<Run> = Vec::with_capacity(5 * cells);
+        let mut runs: Vec<Run> = Vec::new();
         start.push(0u32);
         const ROWS: [(i32, i32, i32); 5] =
             [(0, 0, 0), (1, 0, -1), (-1, 1, -1), (0, 1, -1), (1, 1, -1)];
