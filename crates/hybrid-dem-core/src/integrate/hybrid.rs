@@ -701,9 +701,10 @@ pub struct HybridState {
     local: Vec<u32>,
     /// Per union-find root: component index during classification (`NONE` otherwise).
     slot: Vec<u32>,
-    /// Scratch: the per-particle records of the pair pass (rebuilt every step, not saved).
+    /// Scratch: which particles are special this step (open window or SOFT), and their
+    /// details (rebuilt every step, not saved).
     #[serde(skip)]
-    hot: Vec<Hot>,
+    special: Vec<bool>,
     #[serde(skip)]
     hot_extra: Vec<HotExtra>,
     /// Particles whose window was opened and may still be open (a superset, possibly with
@@ -798,9 +799,8 @@ fn steps_to_contact(r: Vec3, w: Vec3, sigma: f64, dt: f64) -> u32 {
     }
 }
 
-/// The data of one particle that the pair pass reads, gathered once per step: one cache line.
-#[derive(Debug, Clone, Copy, Default, serde::Serialize, serde::Deserialize)]
-#[repr(C, align(64))]
+/// The data of one particle that the pair pass reads.
+#[derive(Debug, Clone, Copy, Default)]
 struct Hot {
     x: Vec3,
     r: f64,
@@ -871,7 +871,7 @@ impl HybridState {
             cluster_of: vec![0; n],
             local: vec![NONE; n],
             slot: vec![NONE; n],
-            hot: Vec::with_capacity(n),
+            special: Vec::with_capacity(n),
             hot_extra: Vec::with_capacity(n),
             opened: Vec::new(),
             forced: vec![false; n],
@@ -1537,25 +1537,25 @@ impl HybridState {
                 & ((hi.x[axis] - hi.r <= reach) | (lengths[axis] - hi.x[axis] - hi.r <= reach))
         };
         let wall_due: Vec<Vec<u32>>;
-        let mut hot = std::mem::take(&mut self.hot);
+        let mut special = std::mem::take(&mut self.special);
         let mut extra = std::mem::take(&mut self.hot_extra);
-        hot.resize(n, Hot::default());
+        special.resize(n, false);
         extra.resize(n, HotExtra::PLAIN);
         {
             let (windows, status) = (&self.windows, &self.status);
             let clock = self.predictions.clock;
-            let parts: Vec<_> = par::split_at_cuts(&mut hot, &cuts)
+            let parts: Vec<_> = par::split_at_cuts(&mut special, &cuts)
                 .into_iter()
                 .zip(par::split_at_cuts(&mut extra, &cuts))
                 .zip(par::split_at_cuts(&mut self.predictions.changed, &cuts))
                 .zip(cuts.windows(2))
                 .collect();
-            wall_due = par::map(parts, |(((h, ex), changed), c)| {
+            wall_due = par::map(parts, |(((sp, ex), changed), c)| {
                 let mut due = Vec::new();
-                for (k, rec) in h.iter_mut().enumerate() {
+                for (k, flag) in sp.iter_mut().enumerate() {
                     let i = c[0] + k;
                     let soft = status[i] == Status::Soft;
-                    *rec = Hot {
+                    let mut rec = Hot {
                         x: p.positions[i],
                         r: p.radii[i],
                         v: p.velocities[i],
@@ -1576,6 +1576,7 @@ impl HybridState {
                             rec.special = true;
                         }
                     }
+                    *flag = rec.special;
                     if rec.special {
                         ex[k] = e;
                         // A special particle takes the full path: its predictions lapse,
@@ -1583,7 +1584,7 @@ impl HybridState {
                         changed[k] = clock;
                     }
                     // Far from every wall for the whole step (most particles): no wall test.
-                    if e.soft | (0..3).any(|axis| near_wall(rec, &e, axis)) {
+                    if e.soft | (0..3).any(|axis| near_wall(&rec, &e, axis)) {
                         due.push(i as u32);
                     }
                 }
@@ -1594,7 +1595,7 @@ impl HybridState {
         // particles, and their outcomes (unions, forced particles, edges) are replayed below in
         // particle order, so the result is the serial one, bit for bit, for any thread count.
         let (soft_pairs, soft_walls) = (&self.soft_pairs, &self.soft_walls);
-        let (hot_ref, extra_ref) = (&hot, &extra);
+        let (special_ref, extra_ref) = (&special, &extra);
         let pr = &mut self.predictions;
         let clock = pr.clock;
         let changed = &pr.changed;
@@ -1604,7 +1605,13 @@ impl HybridState {
             .zip(&wall_due)
             .collect();
         let chunks = par::map(items, |(recs, wall_due)| {
-            let hot = hot_ref;
+            // A particle's record, read where it is needed (most pairs never are).
+            let hot = |i: usize| Hot {
+                x: p.positions[i],
+                r: p.radii[i],
+                v: p.velocities[i],
+                special: special_ref[i],
+            };
             let ext = |i: usize, h: &Hot| {
                 if h.special {
                     extra_ref[i]
@@ -1634,7 +1641,7 @@ impl HybridState {
                         next_due.next();
                         continue;
                     }
-                    let (hi, hj) = (&hot[rec.i as usize], &hot[rec.j as usize]);
+                    let (hi, hj) = (&hot(rec.i as usize), &hot(rec.j as usize));
                     let shift = ctx.shifts[rec.image as usize];
                     let r = vec3::sub(hi.x, vec3::add(hj.x, shift));
                     let w = vec3::sub(hi.v, hj.v);
@@ -1648,10 +1655,10 @@ impl HybridState {
                 let rec = &mut recs[q as usize];
                 let (i, j) = (rec.i as usize, rec.j as usize);
                 let image = rec.image;
-                let hi = hot[i];
+                let hi = hot(i);
                 let ei = ext(i, &hi);
                 let open_i = ei.tau_e > t_n;
-                let hj = hot[j];
+                let hj = hot(j);
                 let plain = !(hi.special || hj.special);
                 let shift = ctx.shifts[image as usize];
                 let r = vec3::sub(hi.x, vec3::add(hj.x, shift));
@@ -1711,7 +1718,7 @@ impl HybridState {
             // Walls, for the particles near one (or SOFT), gathered with the records.
             for &iu in wall_due {
                 let i = iu as usize;
-                let hi = hot[i];
+                let hi = hot(i);
                 let ei = ext(i, &hi);
                 let open_i = ei.tau_e > t_n;
                 for axis in 0..3 {
@@ -1792,7 +1799,7 @@ impl HybridState {
             pp_edges.extend(c.pp);
             wall_edges.extend(c.walls);
         }
-        self.hot = hot;
+        self.special = special;
         self.hot_extra = extra;
         (forced, pp_edges, wall_edges)
     }
