@@ -745,8 +745,7 @@ struct Predictions {
     builds: Option<u64>,
     /// Every pair of the list once (the found halves, in particle order), as one stream.
     pairs: Vec<PairRecord>,
-    /// Start of each particle chunk's pairs in `pairs`, and of each particle's.
-    pair_cuts: Vec<usize>,
+    /// Start of each particle's pairs in `pairs` (n + 1 entries).
     firsts: Vec<u32>,
     /// Per particle: the last step in which its stored line changed.
     changed: Vec<u32>,
@@ -1489,7 +1488,7 @@ impl HybridState {
         // What the pair pass reads of each particle, in one contiguous record.
         let cuts = par::chunk_cuts(n);
         let pr = &mut self.predictions;
-        if pr.builds != Some(nl.builds) || pr.pair_cuts.len() != cuts.len() {
+        if pr.builds != Some(nl.builds) || pr.firsts.len() != n + 1 {
             // A new list: pairs that were in the old one keep their prediction (found from
             // either side; from the other one the image is the inverse, code 26 - c).
             let carry = pr.builds.is_some() && pr.firsts.len() == n + 1;
@@ -1501,12 +1500,8 @@ impl HybridState {
                     .find(|r| r.j == b && r.image == image)
                     .map(|r| (r.made, r.next))
             };
-            pr.pair_cuts.clear();
             pr.firsts.clear();
             for i in 0..n {
-                if i % par::CHUNK == 0 {
-                    pr.pair_cuts.push(pr.pairs.len());
-                }
                 pr.firsts.push(pr.pairs.len() as u32);
                 pr.pairs.extend(nl.upper(i).iter().map(|e| {
                     let (made, next) = if carry {
@@ -1525,7 +1520,6 @@ impl HybridState {
                     }
                 }));
             }
-            pr.pair_cuts.push(pr.pairs.len());
             pr.firsts.push(pr.pairs.len() as u32);
             pr.builds = Some(nl.builds);
         }
@@ -1600,7 +1594,9 @@ impl HybridState {
         let clock = pr.clock;
         let changed = &pr.changed;
         let audit = pr.audit.is_some();
-        let items: Vec<_> = par::split_at_cuts(&mut pr.pairs, &pr.pair_cuts)
+        // The pairs of each particle chunk, in the chunk order of the particles that found them.
+        let pair_cuts: Vec<usize> = cuts.iter().map(|&i| pr.firsts[i] as usize).collect();
+        let items: Vec<_> = par::split_at_cuts(&mut pr.pairs, &pair_cuts)
             .into_iter()
             .zip(&wall_due)
             .collect();
