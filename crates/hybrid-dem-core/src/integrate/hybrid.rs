@@ -1485,7 +1485,6 @@ impl HybridState {
         let mut forced: Vec<u32> = Vec::new();
         let mut pp_edges: Vec<(u32, u32, f64, u8)> = Vec::new();
         let mut wall_edges: Vec<(u32, u8, f64)> = Vec::new();
-        // What the pair pass reads of each particle, in one contiguous record.
         let cuts = par::chunk_cuts(n);
         let pr = &mut self.predictions;
         if pr.builds != Some(nl.builds) || pr.firsts.len() != n + 1 {
