@@ -734,9 +734,10 @@ pub struct HybridState {
 /// whose stored lines do not change (free flight; uniform gravity moves both alike) keep the
 /// same relative line, so the first step at which they can touch is known once computed: the
 /// pair is skipped until then, or until either line changes (a binary or a cluster commit).
-/// The step is found with the distance inflated by 1e-9 of sigma, far above the round-off
-/// that the repeated free-flight updates add to the positions, so a skipped pair is one the
-/// exact test would have rejected.
+/// The step is found with the distance inflated by 1e-7 of sigma (0.3 nm for 3 mm spheres),
+/// far above the round-off that the repeated free-flight updates add to the positions (about
+/// 1e-17 m per step even if it never cancelled, so 1e-11 m after 10^6 steps without a change),
+/// so a skipped pair is one the exact test would have rejected.
 #[derive(Debug, Clone, Default)]
 struct Predictions {
     /// The hybrid's own step counter.
@@ -769,7 +770,7 @@ struct PairRecord {
 }
 
 /// Relative inflation of sigma for the line predictions (see [`Predictions`]).
-const PREDICT_INFLATE: f64 = 1e-9;
+const PREDICT_INFLATE: f64 = 1e-7;
 
 /// Steps from now until the first step in which two lines can come within `sigma` (at least
 /// 1: this step was tested), or `u32::MAX` when they never do (E14-E15 on the unbounded line).
