@@ -127,57 +127,6 @@ impl CellGrid {
         c[0] + self.dims[0] * (c[1] + self.dims[1] * c[2])
     }
 
-    /// Calls `f(cell, image)` for every neighbouring cell of `cell` (itself included) and the
-    /// periodic image offset that brings its particles next to `cell`.
-    #[inline]
-    pub fn for_each_neighbor_cell(&self, cell: usize, mut f: impl FnMut(usize, u8)) {
-        let c = [
-            cell % self.dims[0],
-            (cell / self.dims[0]) % self.dims[1],
-            cell / (self.dims[0] * self.dims[1]),
-        ];
-        // Interior cell: the 27 neighbours are fixed index offsets, no wrap, no image.
-        if (0..3).all(|k| c[k] >= 1 && c[k] + 1 < self.dims[k]) {
-            let (sx, sy) = (1, self.dims[0]);
-            let sz = self.dims[0] * self.dims[1];
-            for oz in 0..3 {
-                for oy in 0..3 {
-                    let base = cell + oz * sz + oy * sy - sz - sy - sx;
-                    for ox in 0..3 {
-                        f(base + ox, IDENTITY_IMAGE);
-                    }
-                }
-            }
-            return;
-        }
-        for oz in -1i32..=1 {
-            for oy in -1i32..=1 {
-                'offset: for ox in -1i32..=1 {
-                    let o = [ox, oy, oz];
-                    let mut nc = [0usize; 3];
-                    let mut img = [0i32; 3];
-                    for k in 0..3 {
-                        let d = self.dims[k] as i32;
-                        let mut v = c[k] as i32 + o[k];
-                        if self.periodic[k] {
-                            if v < 0 {
-                                v += d;
-                                img[k] = -1;
-                            } else if v >= d {
-                                v -= d;
-                                img[k] = 1;
-                            }
-                        } else if v < 0 || v >= d {
-                            continue 'offset;
-                        }
-                        nc[k] = v as usize;
-                    }
-                    f(self.cell_index(nc), image_code(img));
-                }
-            }
-        }
-    }
-
     /// The half stencil of every cell as runs of cell-sorted particle positions: the later
     /// particles of the cell itself and the next cell in x (row dy = dz = 0, dx in {0, 1}), and
     /// the rows (dy, dz) in {(1, 0), (-1, 1), (0, 1), (1, 1)}, dx in {-1, 0, 1}: the 13 offsets
@@ -288,12 +237,6 @@ impl CellGrid {
         } else {
             None
         }
-    }
-
-    /// Particles in cell `c`.
-    #[inline]
-    pub fn cell(&self, c: usize) -> &[u32] {
-        &self.particles[self.cell_start[c] as usize..self.cell_start[c + 1] as usize]
     }
 }
 

@@ -811,7 +811,7 @@ struct Hot {
 }
 
 /// The rest of a special particle's per-step record (valid only while `Hot::special`).
-#[derive(Debug, Clone, Copy, serde::Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, Copy)]
 struct HotExtra {
     /// Deviation margin of an open window [m] (0 when none).
     lambda: f64,
