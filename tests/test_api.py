@@ -88,6 +88,44 @@ def test_run_continues_and_chunking_does_not_change_results(
     assert np.array_equal(a.velocities, b.velocities)
 
 
+@pytest.mark.parametrize("scheme", ["hybrid", "soft"])
+def test_resorted_storage_is_invisible_in_id_order(small_box: hd.BoundingBox, scheme: str) -> None:
+    """Particles given in a scrambled order and re-sorted at every list build: every array
+    comes back in the input's order (ids 0..N-1, radii and masses as given), and the motion is
+    that of a run that never re-sorts up to round-off in the summation order (1e-9 m: a
+    mislabelled particle is off by a diameter, 2e-3 m; the core's tests/sorting.rs bounds the
+    physics more closely)."""
+    order = np.random.default_rng(3).permutation(small_box.positions.shape[0])
+    radii = small_box.radii[order] * np.linspace(0.8, 1.0, order.size)
+    kw = dict(
+        positions=small_box.positions[order],
+        velocities=small_box.velocities[order],
+        radius=radii,
+        density=small_box.densities[order],
+        stiffness=small_box.config["stiffness"],
+        restitution=0.9,
+        box=small_box.box,
+        scheme=scheme,
+        threads=1,
+    )
+    plain = hd.Simulation(**kw, sort_every=0)
+    sorted_ = hd.Simulation(**kw, sort_every=1)
+    for sim in (plain, sorted_):
+        sim.run(0.003)
+    assert plain.sorts == 0 and sorted_.sorts >= 2
+    assert np.array_equal(sorted_.ids, np.arange(order.size))
+    assert np.array_equal(sorted_.radii, radii)
+    np.testing.assert_allclose(sorted_.positions, plain.positions, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(sorted_.velocities, plain.velocities, rtol=0, atol=1e-6)
+    assert sorted_.collision_statistics() == plain.collision_statistics()
+
+
+def test_sort_every_must_not_be_negative(small_box: hd.BoundingBox) -> None:
+    with pytest.raises(hd.ConfigError, match="sort_every") as info:
+        hd.Simulation.from_case(small_box, sort_every=-1)
+    assert info.value.parameter == "sort_every"
+
+
 @pytest.mark.parametrize(("scheme", "tolerance"), [("hybrid", 1e-12), ("soft", 0.01)])
 def test_explicit_particles_head_on_collision(scheme: str, tolerance: float) -> None:
     """Two spheres from the API: restitution (exact for the hybrid's analytic binary, 1 % for

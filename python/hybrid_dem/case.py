@@ -133,7 +133,8 @@ def load_case(path: str | Path) -> dict[str, Any]:
     Returns the complete case with defaults filled in: ``{"bounding_box": {...}, "run": {...}}``
     with the keys of :class:`BoundingBox` and of the run (``scheme``, ``dt_factor``,
     ``end_time`` [s], ``sample_every`` [s], ``gravity`` [m/s^2], ``threads``, ``skin`` [m],
-    ``vtk_every`` [s]). Unknown keys and wrong types raise :class:`ConfigError` naming the key.
+    ``vtk_every`` [s], ``n_sub``, ``sort_every``). Unknown keys and wrong types raise
+    :class:`ConfigError` naming the key.
     """
     p = Path(path)
     try:

@@ -41,6 +41,7 @@ OVERRIDES = {
     "threads": ("run", "threads"),
     "vtk_every": ("run", "vtk_every"),
     "n_sub": ("run", "n_sub"),
+    "sort_every": ("run", "sort_every"),
 }
 
 
@@ -70,6 +71,12 @@ def _parser() -> argparse.ArgumentParser:
         help="collision integration scheme (default hybrid)",
     )
     run.add_argument("--n-sub", type=int, help="hybrid: sub-steps per step in clusters [-]")
+    run.add_argument(
+        "--sort-every",
+        type=int,
+        help="neighbour-list builds between spatial re-sorts of the particle storage "
+        "(0 = never; default: every 10 from 16384 particles on)",
+    )
     run.add_argument("--n", type=int, help="number of particles [-]")
     run.add_argument("--solids-fraction", type=float, help="solids fraction phi [-], (0, 0.6]")
     run.add_argument("--restitution", type=float, help="normal restitution e [-], (0, 1]")
@@ -203,6 +210,7 @@ def _summary(
         "threads": sim.threads,
         "particle_steps_per_second": sim.n * steps / sim.wall_time if sim.wall_time > 0 else None,
         "neighbor_builds": sim.neighbor_builds,
+        "sorts": sim.sorts,
         "kinetic_energy_initial": float(trace.kinetic_energy[0]),
         "kinetic_energy_final": float(trace.kinetic_energy[-1]),
         "total_energy_initial": e0,
@@ -319,6 +327,7 @@ def _start(args: argparse.Namespace) -> tuple[hd.Simulation, dict[str, Any], dic
         gravity=tuple(run["gravity"]),
         skin=run["skin"],
         n_sub=run["n_sub"],
+        sort_every=run["sort_every"],
     )
     return sim, case, {"box": list(box.box), "packing": box.packing}
 
@@ -340,6 +349,7 @@ def _from_lammps(
         threads=run["threads"],
         skin=run["skin"],
         n_sub=run["n_sub"],
+        sort_every=run["sort_every"],
     )
     box = sim.box
     assert box is not None

@@ -133,6 +133,11 @@ class Simulation:
         20-40 when energy accuracy matters).
     angular_velocities : array (N, 3), optional
         Initial angular velocities [rad/s] (default: zero).
+    sort_every : int, optional
+        Neighbour-list builds between re-sorts of the particle storage along a Morton curve,
+        for memory locality [-], >= 0 (0 = never); None = every 10 builds from 16384
+        particles on, never below. Every array this class returns is in id order (the order
+        of the input) whatever the storage order; results change by round-off only.
     """
 
     def __init__(
@@ -154,6 +159,7 @@ class Simulation:
         skin: float | None = None,
         n_sub: int = 10,
         angular_velocities: Any = None,
+        sort_every: int | None = None,
     ) -> None:
         x = to_array("positions", positions)
         n = x.shape[0] if x.ndim >= 1 else 0
@@ -176,6 +182,7 @@ class Simulation:
             None
             if angular_velocities is None
             else to_array("angular_velocities", angular_velocities),
+            to_optional_int("sort_every", sort_every),
         )
         self.stiffness = float(stiffness)
         self.restitution = float(restitution)
@@ -203,6 +210,7 @@ class Simulation:
         gravity: tuple[float, float, float] = (0.0, 0.0, 0.0),
         skin: float | None = None,
         n_sub: int = 10,
+        sort_every: int | None = None,
     ) -> Simulation:
         """A simulation of a generated case (e.g. :class:`BoundingBox`) with its material."""
         return cls(
@@ -221,6 +229,7 @@ class Simulation:
             threads=threads,
             skin=skin,
             n_sub=n_sub,
+            sort_every=sort_every,
         )
 
     @classmethod
@@ -439,6 +448,11 @@ class Simulation:
     @property
     def neighbor_builds(self) -> int:
         return int(self._sim.neighbor_builds)
+
+    @property
+    def sorts(self) -> int:
+        """Spatial re-sorts of the particle storage so far (see ``sort_every``)."""
+        return int(self._sim.sorts)
 
     @property
     def positions(self) -> np.ndarray:

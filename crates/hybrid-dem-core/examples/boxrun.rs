@@ -1,4 +1,7 @@
-//! The paper's box with either scheme: `boxrun N THREADS SCHEME [PHI E END N_SUB SEED]`.
+//! The paper's box with either scheme:
+//! `boxrun N THREADS SCHEME [PHI E END N_SUB SEED SKIN_D SORT_EVERY SHUFFLE]` (SKIN_D in
+//! diameters, `-` for the default; SORT_EVERY in builds, `-` for the default; SHUFFLE = 1
+//! starts from a randomly ordered storage).
 use hybrid_dem_core::*;
 fn main() {
     let a: Vec<String> = std::env::args().collect();
@@ -11,7 +14,10 @@ fn main() {
     let end: f64 = get(6, "0.1").parse().unwrap();
     let n_sub: usize = get(7, "10").parse().unwrap();
     let seed: u64 = get(8, "1").parse().unwrap();
-    let skin: Option<f64> = a.get(9).map(|s| s.parse::<f64>().unwrap() * 3e-3);
+    let opt = |k: usize| a.get(k).filter(|s| s.as_str() != "-");
+    let skin: Option<f64> = opt(9).map(|s| s.parse::<f64>().unwrap() * 3e-3);
+    let sort_every: Option<u64> = opt(10).map(|s| s.parse().unwrap());
+    let shuffle = get(11, "0") == "1";
     let b = setup::BoundingBox {
         n,
         solids_fraction: phi,
@@ -19,7 +25,22 @@ fn main() {
         seed,
         ..Default::default()
     };
-    let c = b.generate().unwrap();
+    let mut c = b.generate().unwrap();
+    if shuffle {
+        // A fixed pseudo-random order (an LCG's), so runs compare.
+        let mut key: Vec<(u64, usize)> = (0..n)
+            .map(|i| {
+                (
+                    (i as u64).wrapping_mul(6364136223846793005).rotate_left(17),
+                    i,
+                )
+            })
+            .collect();
+        key.sort_unstable();
+        let order: Vec<usize> = key.into_iter().map(|k| k.1).collect();
+        c.positions = order.iter().map(|&i| c.positions[i]).collect();
+        c.velocities = order.iter().map(|&i| c.velocities[i]).collect();
+    }
     let p = Particles::new(c.positions, c.velocities, c.radii, c.densities).unwrap();
     let params = SimulationParams {
         threads: Some(threads),
@@ -27,6 +48,7 @@ fn main() {
         restitution: e,
         skin,
         n_sub,
+        sort_every,
         ..Default::default()
     };
     let mut sim = Simulation::new(p, c.domain, &params).unwrap();
@@ -49,6 +71,7 @@ fn main() {
         scheme.name(), sim.steps(), wall, (n as f64 * sim.steps() as f64) / wall, sim.neighbor_builds(), maxdev, kmin,
         last.total() / e0, (last.total() + last.dissipated()) / e0
     );
+    println!("sorts {}", sim.sorts());
     println!("{:?}", sim.collision_statistics());
     println!("{:?}", sim.timings());
 }

@@ -136,6 +136,21 @@ impl CollisionTracker {
         }
     }
 
+    /// Relabels the particles after their storage was permuted (`perm[new] = old`,
+    /// `inv[old] = new`); the events and the statistics do not depend on the labels.
+    pub fn permute(&mut self, perm: &[u32], inv: &[u32]) {
+        self.open_of = perm.iter().map(|&k| self.open_of[k as usize]).collect();
+        self.event_of = perm.iter().map(|&k| self.event_of[k as usize]).collect();
+        for e in &mut self.events {
+            for p in e.particles.iter_mut() {
+                *p = inv[*p as usize];
+            }
+            for w in e.walls.iter_mut() {
+                w.0 = inv[w.0 as usize];
+            }
+        }
+    }
+
     fn new_event(&mut self) -> u32 {
         if let Some(e) = self.free.pop() {
             e
@@ -247,10 +262,24 @@ impl CollisionTracker {
     /// Applies the changes of one force evaluation: all ends first, then all starts, since a
     /// contact that ended and one that started at the same evaluation never coexisted.
     pub fn apply(&mut self, changes: &[ContactChange]) {
-        for c in changes.iter().filter(|c| !c.started) {
+        self.apply_batches(std::slice::from_ref(&changes));
+    }
+
+    /// As [`CollisionTracker::apply`] for the changes of one evaluation reported in batches
+    /// (one per particle chunk): the ends of every batch go before any start.
+    pub fn apply_batches<B: AsRef<[ContactChange]>>(&mut self, batches: &[B]) {
+        for c in batches
+            .iter()
+            .flat_map(|b| b.as_ref())
+            .filter(|c| !c.started)
+        {
             self.contact_ended(c.particle, c.other);
         }
-        for c in changes.iter().filter(|c| c.started) {
+        for c in batches
+            .iter()
+            .flat_map(|b| b.as_ref())
+            .filter(|c| c.started)
+        {
             self.contact_started(c.particle, c.other);
         }
     }

@@ -55,6 +55,9 @@ pub struct RunConfig {
     pub vtk_every: Option<f64>,
     /// Hybrid: soft-sphere sub-steps per step in multi-body clusters [-], >= 1.
     pub n_sub: usize,
+    /// Neighbour-list builds between spatial re-sorts of the particle storage (0 = never);
+    /// `None` = every 10 builds from 16384 particles on (see `SimulationParams::sort_every`).
+    pub sort_every: Option<u64>,
 }
 
 impl Default for RunConfig {
@@ -69,6 +72,7 @@ impl Default for RunConfig {
             skin: None,
             vtk_every: None,
             n_sub: crate::integrate::hybrid::DEFAULT_N_SUB,
+            sort_every: None,
         }
     }
 }
@@ -152,6 +156,7 @@ impl CaseFile {
             skin: self.run.skin,
             threads: self.run.threads,
             n_sub: self.run.n_sub,
+            sort_every: self.run.sort_every,
         }
     }
 }

@@ -517,6 +517,42 @@ impl NeighborList {
         self.builds += 1;
     }
 
+    /// Relabels the particles after their storage was permuted (`perm[new] = old`,
+    /// `inv[old] = new`): rows move with their particles and partners are renamed, so that the
+    /// next build carries the contact history over as before. `upper` keeps its meaning: each
+    /// row's own finds still come first.
+    pub fn permute(&mut self, perm: &[u32], inv: &[u32]) {
+        if self.start.len() != perm.len() + 1 {
+            return;
+        }
+        let mut start = Vec::with_capacity(self.start.len());
+        let mut upper_end = Vec::with_capacity(perm.len());
+        let mut entries = Vec::with_capacity(self.entries.len());
+        let mut xi = Vec::with_capacity(self.xi.len());
+        start.push(0u32);
+        for &old in perm {
+            let (lo, hi) = (
+                self.start[old as usize] as usize,
+                self.start[old as usize + 1] as usize,
+            );
+            let own = self.upper_end[old as usize] as usize - lo;
+            upper_end.push(entries.len() as u32 + own as u32);
+            entries.extend(self.entries[lo..hi].iter().map(|e| Entry {
+                j: inv[e.j as usize],
+                ..*e
+            }));
+            if !self.xi.is_empty() {
+                xi.extend_from_slice(&self.xi[lo..hi]);
+            }
+            start.push(entries.len() as u32);
+        }
+        self.reference = perm.iter().map(|&k| self.reference[k as usize]).collect();
+        self.start = start;
+        self.upper_end = upper_end;
+        self.entries = entries;
+        self.xi = xi;
+    }
+
     /// Largest squared displacement since the last build [m^2].
     pub fn max_displacement2(&self, positions: &[Vec3]) -> f64 {
         positions

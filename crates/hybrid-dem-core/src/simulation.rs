@@ -36,7 +36,20 @@ pub struct SimulationParams {
     pub threads: Option<usize>,
     /// Hybrid: soft-sphere sub-steps per step in multi-body clusters [-], >= 1.
     pub n_sub: usize,
+    /// Neighbour-list builds between re-sorts of the particle storage along a Morton curve
+    /// (0 = never); `None` = every [`DEFAULT_SORT_EVERY`] builds from
+    /// [`SORT_MIN_PARTICLES`] particles on, never below. Particles keep their ids, and every
+    /// output is in id order; results change only by round-off (summation orders).
+    pub sort_every: Option<u64>,
 }
+
+/// Neighbour-list builds between spatial re-sorts of the particle storage by default: a build
+/// follows a displacement of about half the skin, so after ten of them particles have moved
+/// by about a diameter and start to leave their cells' stretch of memory.
+pub const DEFAULT_SORT_EVERY: u64 = 10;
+/// Smallest system that is re-sorted by default: below it the per-particle arrays (about 0.5
+/// kB per particle in all) fit in a core's L2 cache, where the order does not matter.
+pub const SORT_MIN_PARTICLES: usize = 16384;
 
 impl SimulationParams {
     /// Checks the run parameters and their fit to the scheme; case files call it before any
@@ -78,6 +91,7 @@ impl Default for SimulationParams {
             skin: None,
             threads: None,
             n_sub: hybrid::DEFAULT_N_SUB,
+            sort_every: None,
         }
     }
 }
@@ -224,6 +238,9 @@ pub struct Simulation {
     scan: Option<(f64, f64)>,
     /// Hybrid: the global soft-sphere fallback for dense states.
     fallback: Fallback,
+    /// Neighbour-list builds between spatial re-sorts (0 = never), and re-sorts so far.
+    sort_every: u64,
+    sorts: u64,
     /// Not part of a checkpoint: results do not depend on it, and a restart picks its own.
     #[serde(skip)]
     threads: std::sync::Arc<par::Threads>,
@@ -283,6 +300,12 @@ impl Simulation {
             scan: None,
             timings: Timings::default(),
             fallback: Fallback::default(),
+            sort_every: params.sort_every.unwrap_or(if n >= SORT_MIN_PARTICLES {
+                DEFAULT_SORT_EVERY
+            } else {
+                0
+            }),
+            sorts: 0,
             threads: std::sync::Arc::new(par::Threads::new(params.threads)?),
             neighbors: NeighborList::new(skin),
             dashpot: DashpotCorrection::default(),
@@ -303,7 +326,7 @@ impl Simulation {
         sim.restore_derived();
         let threads = sim.threads.clone();
         threads.install(|| {
-            sim.rebuild_neighbors();
+            sim.rebuild_neighbors_sorted();
             if sim.scheme == Scheme::Soft {
                 let v_max = sim.particles.velocities.iter().map(|&v| vec3::norm2(v));
                 let band = sim.gap_band(v_max.fold(0.0, f64::max).sqrt(), sim.dt);
@@ -554,7 +577,7 @@ impl Simulation {
         // Pairs within the band of contact must be in the list: a pair outside it has come
         // closer by at most the sum of the two largest displacements since the build (`Top2`).
         if reach > self.neighbors.skin - band {
-            self.rebuild_neighbors();
+            self.rebuild_neighbors_sorted();
             t = Instant::now();
         }
         self.compute_forces(h, h, band);
@@ -728,9 +751,9 @@ impl Simulation {
         let need = 4.0 * v_max * dt;
         if need > 0.5 * self.neighbors.skin {
             self.neighbors.skin = 2.0 * need;
-            self.rebuild_neighbors();
+            self.rebuild_neighbors_sorted();
         } else if d + need > self.neighbors.skin {
-            self.rebuild_neighbors();
+            self.rebuild_neighbors_sorted();
         }
         let ctx = StepContext {
             law: &self.law,
@@ -922,9 +945,61 @@ impl Simulation {
         )
     }
 
-    /// Wraps periodic coordinates into `[0, L)` and rebuilds the Verlet list.
-    fn rebuild_neighbors(&mut self) {
-        let start = Instant::now();
+    /// As [`Simulation::rebuild_neighbors`], re-sorting the particle storage first when it is
+    /// due (see [`SimulationParams::sort_every`]). Only between steps, where no index is held
+    /// outside the simulation's own records.
+    fn rebuild_neighbors_sorted(&mut self) {
+        let b = self.neighbors.builds;
+        if self.sort_every > 0 && b % self.sort_every == 0 {
+            let start = Instant::now();
+            self.wrap_periodic();
+            self.sort_particles();
+            self.timings.neighbor += start.elapsed().as_secs_f64();
+        }
+        self.rebuild_neighbors();
+    }
+
+    /// Number of spatial re-sorts of the particle storage so far.
+    pub fn sorts(&self) -> u64 {
+        self.sorts
+    }
+
+    /// Moves the particles into Morton order of the neighbour cells (ties keep the present
+    /// order, so the result is deterministic), and relabels every record that holds a storage
+    /// index. Nothing is done if the order is already right.
+    pub fn sort_particles(&mut self) {
+        let r_max = self.particles.max_radius();
+        let perm = crate::setup::spatial_order(
+            &self.particles.positions,
+            2.0 * r_max + self.neighbors.skin,
+        );
+        if perm.iter().enumerate().all(|(k, &i)| k == i as usize) {
+            return;
+        }
+        let mut inv = vec![0u32; perm.len()];
+        for (k, &i) in perm.iter().enumerate() {
+            inv[i as usize] = k as u32;
+        }
+        fn gather<T: Copy>(v: &mut Vec<T>, perm: &[u32]) {
+            if v.len() == perm.len() {
+                *v = perm.iter().map(|&k| v[k as usize]).collect();
+            }
+        }
+        self.particles.permute(&perm);
+        self.neighbors.permute(&perm, &inv);
+        self.tracker.permute(&perm, &inv);
+        gather(&mut self.loads, &perm);
+        gather(&mut self.dissipated, &perm);
+        gather(&mut self.wall_touching, &perm);
+        gather(&mut self.wall_xi, &perm);
+        if let Some(h) = self.hybrid.as_mut() {
+            h.permute(&perm, &inv);
+        }
+        self.sorts += 1;
+    }
+
+    /// Wraps periodic coordinates into `[0, L)` (a no-op for particles already inside).
+    fn wrap_periodic(&mut self) {
         if let Some(l) = self.domain.lengths {
             let p = &mut self.particles;
             for k in 0..3 {
@@ -949,6 +1024,12 @@ impl Simulation {
                 }
             }
         }
+    }
+
+    /// Wraps periodic coordinates into `[0, L)` and rebuilds the Verlet list.
+    fn rebuild_neighbors(&mut self) {
+        let start = Instant::now();
+        self.wrap_periodic();
         let friction = self.law.friction > 0.0;
         // The soft scheme keeps its contact history in the list; the hybrid keeps its soft
         // contacts in its own maps and walks each pair once, from the side that found it (`upper`).
@@ -1054,9 +1135,9 @@ impl Simulation {
                 );
             }
         });
-        for ch in &self.change_buffers {
-            self.tracker.apply(ch);
-        }
+        // All ends of this evaluation before any start, whatever chunk reported them: a
+        // contact that ended and one that started here never coexisted.
+        self.tracker.apply_batches(&self.change_buffers);
     }
 
     /// Energies and contact counts of the current state.

@@ -123,6 +123,33 @@ impl Particles {
         1.0 / self.inv_inertias[i]
     }
 
+    /// Moves particle `perm[k]` to storage index k for every k (`perm` a permutation of the
+    /// storage indices); ids travel with their particles.
+    pub fn permute(&mut self, perm: &[u32]) {
+        fn gather<T: Copy>(v: &mut Vec<T>, perm: &[u32]) {
+            *v = perm.iter().map(|&k| v[k as usize]).collect();
+        }
+        gather(&mut self.ids, perm);
+        gather(&mut self.positions, perm);
+        gather(&mut self.velocities, perm);
+        gather(&mut self.angular_velocities, perm);
+        gather(&mut self.radii, perm);
+        gather(&mut self.masses, perm);
+        gather(&mut self.inv_masses, perm);
+        gather(&mut self.inv_inertias, perm);
+        gather(&mut self.images, perm);
+    }
+
+    /// The values of a per-particle array `v` (in storage order) in id order: entry k is that
+    /// of the particle with id k. Ids are always a permutation of 0..n.
+    pub fn by_id<T: Copy + Default>(&self, v: &[T]) -> Vec<T> {
+        let mut out = vec![T::default(); v.len()];
+        for (x, &id) in v.iter().zip(&self.ids) {
+            out[id as usize] = *x;
+        }
+        out
+    }
+
     /// Total linear momentum [kg m/s], summed in index order (deterministic).
     pub fn momentum(&self) -> Vec3 {
         let mut p = [0.0; 3];

@@ -1,7 +1,8 @@
 //! Same seed and inputs give bit-identical results whatever the thread count: the packing (its
 //! Monte-Carlo cells draw from per-cell streams), a frictional, dissipative soft-sphere run with
 //! gravity, walls on two axes and one periodic axis, and a dissipative hybrid run (its parallel
-//! contact-graph pass replays its findings in particle order).
+//! contact-graph pass replays its findings in particle order), which also re-sorts its particle
+//! storage every other neighbour-list build.
 
 use hybrid_dem_core::vec3::Vec3;
 use hybrid_dem_core::*;
@@ -15,6 +16,7 @@ fn run(
     box_: setup::BoundingBox,
     gravity: Vec3,
     steps: u64,
+    sort_every: Option<u64>,
 ) -> Outcome {
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
@@ -29,6 +31,7 @@ fn run(
             gravity,
             threads: Some(threads),
             scheme,
+            sort_every,
             ..Default::default()
         };
         let mut sim = Simulation::new(p, c.domain, &params).unwrap();
@@ -49,9 +52,15 @@ fn run(
     })
 }
 
-fn assert_thread_independent(scheme: Scheme, box_: setup::BoundingBox, gravity: Vec3, steps: u64) {
-    let a = run(1, scheme, box_.clone(), gravity, steps);
-    let b = run(2, scheme, box_, gravity, steps);
+fn assert_thread_independent(
+    scheme: Scheme,
+    box_: setup::BoundingBox,
+    gravity: Vec3,
+    steps: u64,
+    sort_every: Option<u64>,
+) {
+    let a = run(1, scheme, box_.clone(), gravity, steps, sort_every);
+    let b = run(2, scheme, box_, gravity, steps, sort_every);
     assert!(
         a.0 == b.0,
         "{scheme:?}: the state differs between 1 and 2 threads"
@@ -73,7 +82,7 @@ fn one_and_two_threads_are_bit_identical() {
         equilibration_sweeps: 100,
         ..Default::default()
     };
-    assert_thread_independent(Scheme::Soft, b, [0.0, -9.81, 0.0], 600);
+    assert_thread_independent(Scheme::Soft, b, [0.0, -9.81, 0.0], 600, None);
 }
 
 #[test]
@@ -86,5 +95,5 @@ fn hybrid_one_and_two_threads_are_bit_identical() {
         equilibration_sweeps: 100,
         ..Default::default()
     };
-    assert_thread_independent(Scheme::Hybrid, b, [0.0; 3], 150);
+    assert_thread_independent(Scheme::Hybrid, b, [0.0; 3], 150, Some(2));
 }

@@ -5,12 +5,18 @@
 //!
 //! The cases cover what changes lines or images: binaries and clusters (the paper's box, and a
 //! dissipative dense box), periodic wraps at list rebuilds (a periodic frictional gas), and the
-//! hand-overs to and from the soft-sphere fallback under gravity (a settling bed).
+//! hand-overs to and from the soft-sphere fallback under gravity (a settling bed); the last two
+//! also re-sort the particle storage every other list build (relabelling drops predictions).
 
 use hybrid_dem_core::vec3::Vec3;
 use hybrid_dem_core::*;
 
-fn audited(b: setup::BoundingBox, gravity: Vec3, end: f64) -> (u64, u64, u64, u64) {
+fn audited(
+    b: setup::BoundingBox,
+    gravity: Vec3,
+    end: f64,
+    sort_every: Option<u64>,
+) -> (u64, u64, u64, u64) {
     let c = b.generate().unwrap();
     let p = Particles::new(c.positions, c.velocities, c.radii, c.densities).unwrap();
     let params = SimulationParams {
@@ -19,6 +25,7 @@ fn audited(b: setup::BoundingBox, gravity: Vec3, end: f64) -> (u64, u64, u64, u6
         scheme: Scheme::Hybrid,
         gravity,
         threads: Some(2),
+        sort_every,
         ..Default::default()
     };
     let mut sim = Simulation::new(p, c.domain, &params).unwrap();
@@ -46,7 +53,7 @@ fn papers_box_and_a_dense_dissipative_box() {
         ..Default::default()
     };
     // About 2.2 of the 2.8 pairs per particle are skipped per step (measured).
-    check("paper box", audited(b, [0.0; 3], 0.03), 4000, 1.0);
+    check("paper box", audited(b, [0.0; 3], 0.03, None), 4000, 1.0);
     let b = setup::BoundingBox {
         n: 2000,
         solids_fraction: 0.5,
@@ -54,7 +61,7 @@ fn papers_box_and_a_dense_dissipative_box() {
         seed: 3,
         ..Default::default()
     };
-    check("dense box", audited(b, [0.0; 3], 0.03), 2000, 0.5);
+    check("dense box", audited(b, [0.0; 3], 0.03, None), 2000, 0.5);
 }
 
 #[test]
@@ -69,7 +76,12 @@ fn periodic_gas_and_settling_bed_with_fallback() {
         seed: 5,
         ..Default::default()
     };
-    check("periodic gas", audited(b, [0.0; 3], 0.02), 1500, 0.5);
+    check(
+        "periodic gas",
+        audited(b, [0.0; 3], 0.02, Some(2)),
+        1500,
+        0.5,
+    );
     let b = setup::BoundingBox {
         n: 1000,
         solids_fraction: 0.2,
@@ -77,7 +89,7 @@ fn periodic_gas_and_settling_bed_with_fallback() {
         seed: 1,
         ..Default::default()
     };
-    let r = audited(b, [0.0, 0.0, -9.81], 0.15);
+    let r = audited(b, [0.0, 0.0, -9.81], 0.15, Some(2));
     assert!(r.3 > 0, "the bed must enter the fallback");
     check("settling bed", r, 1000, 0.2);
 }

@@ -129,7 +129,7 @@ impl Simulation {
     #[new]
     #[pyo3(signature = (positions, velocities, radius, density, stiffness, restitution, box_lengths,
                         periodic, friction, gravity, scheme, dt_factor, threads, skin, n_sub,
-                        angular_velocities=None))]
+                        angular_velocities=None, sort_every=None))]
     fn new(
         py: Python<'_>,
         positions: PyReadonlyArrayDyn<f64>,
@@ -148,9 +148,19 @@ impl Simulation {
         skin: Option<f64>,
         n_sub: i64,
         angular_velocities: Option<PyReadonlyArrayDyn<f64>>,
+        sort_every: Option<i64>,
     ) -> PyResult<Self> {
         if n_sub < 1 {
             return Err(config_err("n_sub", n_sub, "must be >= 1"));
+        }
+        if let Some(k) = sort_every {
+            if k < 0 {
+                return Err(config_err(
+                    "sort_every",
+                    k,
+                    "must be >= 0 neighbour-list builds (0 = never; None = automatic)",
+                ));
+            }
         }
         let x = vectors("positions", &positions, None)?;
         let n = x.len();
@@ -180,6 +190,7 @@ impl Simulation {
             skin,
             threads,
             n_sub: n_sub as usize,
+            sort_every: sort_every.map(|k| k as u64),
         };
         let domain = core::Domain::new(
             box_lengths.map(|b| [b.0, b.1, b.2]),
@@ -299,6 +310,11 @@ impl Simulation {
     fn neighbor_builds(&self) -> u64 {
         self.inner.neighbor_builds()
     }
+    /// Spatial re-sorts of the particle storage so far.
+    #[getter]
+    fn sorts(&self) -> u64 {
+        self.inner.sorts()
+    }
     #[getter]
     fn skin(&self) -> f64 {
         self.inner.skin()
@@ -313,7 +329,8 @@ impl Simulation {
     }
     #[getter]
     fn positions<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
-        to_numpy(py, &self.inner.particles.positions)
+        let p = &self.inner.particles;
+        to_numpy(py, &p.by_id(&p.positions))
     }
     /// Positions with periodic images undone [m].
     #[getter]
@@ -326,27 +343,32 @@ impl Simulation {
             .zip(&p.images)
             .map(|(x, img)| [0, 1, 2].map(|k| x[k] + img[k] as f64 * l[k]))
             .collect();
-        to_numpy(py, &u)
+        to_numpy(py, &p.by_id(&u))
     }
     #[getter]
     fn velocities<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
-        to_numpy(py, &self.inner.particles.velocities)
+        let p = &self.inner.particles;
+        to_numpy(py, &p.by_id(&p.velocities))
     }
     #[getter]
     fn angular_velocities<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
-        to_numpy(py, &self.inner.particles.angular_velocities)
+        let p = &self.inner.particles;
+        to_numpy(py, &p.by_id(&p.angular_velocities))
     }
     #[getter]
     fn radii<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
-        PyArray1::from_vec(py, self.inner.particles.radii.clone())
+        let p = &self.inner.particles;
+        PyArray1::from_vec(py, p.by_id(&p.radii))
     }
     #[getter]
     fn masses<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
-        PyArray1::from_vec(py, self.inner.particles.masses.clone())
+        let p = &self.inner.particles;
+        PyArray1::from_vec(py, p.by_id(&p.masses))
     }
     #[getter]
     fn ids<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<u64>> {
-        PyArray1::from_vec(py, self.inner.particles.ids.clone())
+        let p = &self.inner.particles;
+        PyArray1::from_vec(py, p.by_id(&p.ids))
     }
     #[getter]
     fn box_lengths(&self) -> Option<(f64, f64, f64)> {

@@ -884,6 +884,57 @@ impl HybridState {
         }
     }
 
+    /// Relabels the particles between steps after their storage was permuted (`perm[new] =
+    /// old`, `inv[old] = new`): per-particle records move with their particles, partners are
+    /// renamed, soft-contact keys keep the lower index first (a swapped pair's spring, kept
+    /// from the lower index's side, changes sign) and the line predictions lapse.
+    pub fn permute(&mut self, perm: &[u32], inv: &[u32]) {
+        fn gather<T: Copy>(v: &mut Vec<T>, perm: &[u32]) {
+            if v.len() == perm.len() {
+                *v = perm.iter().map(|&k| v[k as usize]).collect();
+            }
+        }
+        let rename = |k: u32| if k == NONE { NONE } else { inv[k as usize] };
+        gather(&mut self.status, perm);
+        gather(&mut self.windows.slot, perm);
+        for w in self.windows.pool.iter_mut() {
+            w.partner = rename(w.partner);
+        }
+        self.soft_pairs = std::mem::take(&mut self.soft_pairs)
+            .into_iter()
+            .map(|((a, b), c)| {
+                let (a, b) = (inv[a as usize], inv[b as usize]);
+                if a < b {
+                    ((a, b), c)
+                } else {
+                    (
+                        (b, a),
+                        SoftContact {
+                            xi: vec3::neg(c.xi),
+                        },
+                    )
+                }
+            })
+            .collect();
+        self.soft_walls = std::mem::take(&mut self.soft_walls)
+            .into_iter()
+            .map(|((a, w), c)| ((inv[a as usize], w), c))
+            .collect();
+        for i in self.opened.iter_mut() {
+            *i = inv[*i as usize];
+        }
+        // Scratch that is in its reset state between steps: uniform, so moving it is enough.
+        gather(&mut self.binary_of, perm);
+        gather(&mut self.cluster_of, perm);
+        gather(&mut self.local, perm);
+        gather(&mut self.slot, perm);
+        gather(&mut self.forced, perm);
+        gather(&mut self.in_cluster, perm);
+        debug_assert!(self.binary_marked.is_empty());
+        gather(&mut self.predictions.changed, perm);
+        self.forget_predictions();
+    }
+
     /// Keeps the window records consistent when a particle's coordinates are shifted by a
     /// periodic wrap.
     pub fn shift_particle(&mut self, i: usize, delta: Vec3) {
