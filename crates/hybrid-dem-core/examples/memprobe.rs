@@ -1,4 +1,6 @@
-//! Resident memory at each stage of a run: `memprobe N SCHEME STEPS`.
+//! Resident memory at each stage of a run, in bytes per particle above what was resident
+//! before the simulation was built (as `hybrid-dem bench` counts it, the input arrays
+//! included), and the cost of a spatial re-sort: `memprobe N SCHEME STEPS [SORT_EVERY]` (Linux, glibc).
 use hybrid_dem_core::*;
 fn status(key: &str) -> f64 {
     let s = std::fs::read_to_string("/proc/self/status").unwrap();
@@ -16,7 +18,15 @@ fn status(key: &str) -> f64 {
     }
     0.0
 }
+/// Hands freed heap back to the OS (as `hybrid-dem bench` does), then resets the peak counter.
 fn reset() {
+    unsafe extern "C" {
+        fn malloc_trim(pad: usize) -> i32;
+    }
+    // SAFETY: glibc's malloc_trim only walks its own free lists.
+    unsafe {
+        malloc_trim(0);
+    }
     std::fs::write("/proc/self/clear_refs", "5").unwrap();
 }
 fn main() {
@@ -24,17 +34,20 @@ fn main() {
     let n: usize = a[1].parse().unwrap();
     let scheme = Scheme::parse(&a[2]).unwrap();
     let steps: u64 = a[3].parse().unwrap();
+    let sort_every: Option<u64> = a.get(4).map(|s| s.parse().unwrap());
     let b = setup::BoundingBox {
         n,
         ..Default::default()
     };
     let c = b.generate().unwrap();
-    let base = status("VmRSS") + (n * (24 + 24 + 8 + 8)) as f64; // as if the input were copied (Python)
     reset();
+    // As if the input were copied (from Python's arrays).
+    let base = status("VmRSS") - (n * (24 + 24 + 8 + 8)) as f64;
     let p = Particles::new(c.positions, c.velocities, c.radii, c.densities).unwrap();
     let params = SimulationParams {
         threads: Some(2),
         scheme,
+        sort_every,
         ..Default::default()
     };
     let mut sim = Simulation::new(p, c.domain, &params).unwrap();

@@ -139,8 +139,9 @@ impl CollisionTracker {
     /// Relabels the particles after their storage was permuted (`perm[new] = old`,
     /// `inv[old] = new`); the events and the statistics do not depend on the labels.
     pub fn permute(&mut self, perm: &[u32], inv: &[u32]) {
-        self.open_of = perm.iter().map(|&k| self.open_of[k as usize]).collect();
-        self.event_of = perm.iter().map(|&k| self.event_of[k as usize]).collect();
+        let mut done = Vec::new();
+        crate::state::permute_in_place(&mut self.open_of, perm, &mut done);
+        crate::state::permute_in_place(&mut self.event_of, perm, &mut done);
         for e in &mut self.events {
             for p in e.particles.iter_mut() {
                 *p = inv[*p as usize];

@@ -40,12 +40,29 @@ pub struct CellGrid {
     pub particles: Vec<u32>,
     /// Cell of every particle.
     pub cell_of: Vec<u32>,
+    /// The counting sort's cursors (kept only to be handed back by `into_buffers`).
+    fill_spare: Vec<u32>,
+}
+
+/// The arrays of a [`CellGrid`], kept between builds.
+#[derive(Debug, Clone, Default)]
+pub struct GridBuffers {
+    cell_start: Vec<u32>,
+    particles: Vec<u32>,
+    cell_of: Vec<u32>,
+    fill: Vec<u32>,
 }
 
 impl CellGrid {
     /// Buckets `positions` into cells no narrower than `cell` [m]. Positions on periodic axes
     /// must lie in `[0, L)` up to the drift allowed by the skin.
     pub fn new(positions: &[Vec3], domain: &Domain, cell: f64) -> Self {
+        Self::new_in(positions, domain, cell, GridBuffers::default())
+    }
+
+    /// As [`CellGrid::new`], in the arrays of an earlier grid (no allocation once they are
+    /// large enough); [`CellGrid::into_buffers`] gives them back.
+    pub fn new_in(positions: &[Vec3], domain: &Domain, cell: f64, mut buf: GridBuffers) -> Self {
         let n = positions.len();
         let mut origin = [0.0; 3];
         let mut extent = [0.0; 3];
@@ -84,14 +101,22 @@ impl CellGrid {
                 extent[k].max(cell)
             };
         }
+        let reset = |v: &mut Vec<u32>, len: usize| {
+            v.clear();
+            v.resize(len, 0);
+        };
+        reset(&mut buf.cell_start, dims[0] * dims[1] * dims[2] + 1);
+        reset(&mut buf.particles, n);
+        reset(&mut buf.cell_of, n);
         let mut grid = CellGrid {
             origin,
             width,
             dims,
             periodic: domain.periodic,
-            cell_start: vec![0; dims[0] * dims[1] * dims[2] + 1],
-            particles: vec![0; n],
-            cell_of: vec![0; n],
+            cell_start: buf.cell_start,
+            particles: buf.particles,
+            cell_of: buf.cell_of,
+            fill_spare: Vec::new(),
         };
         for i in 0..n {
             let c = grid.cell_index(grid.coords(positions[i]));
@@ -101,13 +126,28 @@ impl CellGrid {
         for c in 0..grid.cell_start.len() - 1 {
             grid.cell_start[c + 1] += grid.cell_start[c];
         }
-        let mut fill = grid.cell_start.clone();
+        // The counting sort's cursors: the start of each cell, moved along in `particles`'
+        // array itself would lose the starts, so a copy (in the spare array).
+        let mut fill = buf.fill;
+        fill.clear();
+        fill.extend_from_slice(&grid.cell_start);
         for i in 0..n {
             let c = grid.cell_of[i] as usize;
             grid.particles[fill[c] as usize] = i as u32;
             fill[c] += 1;
         }
+        grid.fill_spare = fill;
         grid
+    }
+
+    /// The grid's arrays, for the next [`CellGrid::new_in`].
+    pub fn into_buffers(self) -> GridBuffers {
+        GridBuffers {
+            cell_start: self.cell_start,
+            particles: self.particles,
+            cell_of: self.cell_of,
+            fill: self.fill_spare,
+        }
     }
 
     #[inline]
@@ -281,6 +321,28 @@ pub struct NeighborList {
     /// The half stencil of the last grid shape.
     #[serde(skip)]
     stencil: Stencil,
+    /// The arrays of a build, kept for the next one (see [`BuildBuffers`]).
+    #[serde(skip)]
+    spare: BuildBuffers,
+}
+
+/// The working arrays of a list build, and the previous list's CSR arrays (the history is
+/// carried over from them), kept from one build to the next: a build then allocates nothing
+/// in proportion to N once the arrays are large enough, so the memory a build frees is never
+/// handed back to the allocator in pieces that it cannot reuse (glibc's malloc keeps such
+/// pieces resident: measured at 2e5 particles, a hybrid run's peak was ~600 bytes per
+/// particle with fresh arrays per build).
+#[derive(Debug, Clone, Default)]
+struct BuildBuffers {
+    grid: GridBuffers,
+    packed: Vec<[f64; 4]>,
+    rank: Vec<u32>,
+    lower: Vec<u32>,
+    fill: Vec<u32>,
+    start: Vec<u32>,
+    upper_end: Vec<u32>,
+    entries: Vec<Entry>,
+    xi: Vec<Vec3>,
 }
 
 impl NeighborList {
@@ -335,13 +397,19 @@ impl NeighborList {
     ) {
         let n = positions.len();
         let r_max = radii.iter().cloned().fold(0.0, f64::max);
+        let mut spare = std::mem::take(&mut self.spare);
         if !carry_history {
-            // Nothing is carried over: free the old list first, so that the old and the new one
-            // never coexist (the peak memory of a rebuild).
-            self.entries = Vec::new();
-            self.xi = Vec::new();
+            // Nothing is carried over: the new list goes into the old one's array, so that
+            // the two never coexist (the peak memory of a rebuild).
+            spare.entries = std::mem::take(&mut self.entries);
+            spare.xi = std::mem::take(&mut self.xi);
         }
-        let grid = CellGrid::new(positions, domain, 2.0 * r_max + self.skin);
+        let grid = CellGrid::new_in(
+            positions,
+            domain,
+            2.0 * r_max + self.skin,
+            std::mem::take(&mut spare.grid),
+        );
         if self.stencil.dims != grid.dims || self.stencil.periodic != grid.periodic {
             let (start, runs) = grid.half_stencil();
             self.stencil = Stencil {
@@ -353,15 +421,15 @@ impl NeighborList {
         }
         let (seg_start, segs) = (&self.stencil.start, &self.stencil.runs);
         let cell_start = &grid.cell_start;
-        let packed: Vec<[f64; 4]> = grid
-            .particles
-            .iter()
-            .map(|&j| {
-                let x = positions[j as usize];
-                [x[0], x[1], x[2], radii[j as usize]]
-            })
-            .collect();
-        let mut rank = vec![0u32; n];
+        let mut packed = std::mem::take(&mut spare.packed);
+        packed.clear();
+        packed.extend(grid.particles.iter().map(|&j| {
+            let x = positions[j as usize];
+            [x[0], x[1], x[2], radii[j as usize]]
+        }));
+        let mut rank = std::mem::take(&mut spare.rank);
+        rank.clear();
+        rank.resize(n, 0);
         for (s, &j) in grid.particles.iter().enumerate() {
             rank[j as usize] = s as u32;
         }
@@ -410,20 +478,23 @@ impl NeighborList {
             }
             (counts, entries)
         });
-        // The search's copies go before the list is assembled (the peak memory of a build).
-        drop(packed);
-        drop(rank);
-        drop(grid);
+        spare.packed = packed;
+        spare.rank = rank;
+        spare.grid = grid.into_buffers();
         // CSR: each particle's own finds first (`upper`), then the transposed ones, in the order
         // of the particles that found them.
-        let mut lower = vec![0u32; n];
+        let mut lower = std::mem::take(&mut spare.lower);
+        lower.clear();
+        lower.resize(n, 0);
         for (_, e) in &per_chunk {
             for x in e {
                 lower[x.j as usize] += 1;
             }
         }
-        let mut start = Vec::with_capacity(n + 1);
-        let mut upper_end = Vec::with_capacity(n);
+        let mut start = std::mem::take(&mut spare.start);
+        let mut upper_end = std::mem::take(&mut spare.upper_end);
+        start.clear();
+        upper_end.clear();
         start.push(0u32);
         {
             let mut i = 0;
@@ -437,8 +508,12 @@ impl NeighborList {
             }
         }
         let total = *start.last().unwrap() as usize;
-        let mut entries = vec![Entry::default(); total];
-        let mut fill = upper_end.clone();
+        let mut entries = std::mem::take(&mut spare.entries);
+        entries.clear();
+        entries.resize(total, Entry::default());
+        let mut fill = std::mem::take(&mut spare.fill);
+        fill.clear();
+        fill.extend_from_slice(&upper_end);
         {
             let mut i = 0;
             for (counts, e) in &per_chunk {
@@ -461,11 +536,13 @@ impl NeighborList {
             }
         }
         drop(per_chunk);
-        let mut xi = if with_springs {
-            vec![[0.0; 3]; entries.len()]
-        } else {
-            Vec::new()
-        };
+        spare.lower = lower;
+        spare.fill = fill;
+        let mut xi = std::mem::take(&mut spare.xi);
+        xi.clear();
+        if with_springs {
+            xi.resize(entries.len(), [0.0; 3]);
+        }
 
         if carry_history && self.start.len() == n + 1 {
             // Carry the contact history over, matching partners by j.
@@ -509,11 +586,14 @@ impl NeighborList {
                 }
             });
         }
-        self.start = start;
-        self.upper_end = upper_end;
-        self.entries = entries;
-        self.xi = xi;
-        self.reference = positions.to_vec();
+        // The old CSR arrays become the next build's spares (their contents are dead).
+        spare.start = std::mem::replace(&mut self.start, start);
+        spare.upper_end = std::mem::replace(&mut self.upper_end, upper_end);
+        spare.entries = std::mem::replace(&mut self.entries, entries);
+        spare.xi = std::mem::replace(&mut self.xi, xi);
+        self.spare = spare;
+        self.reference.clear();
+        self.reference.extend_from_slice(positions);
         self.builds += 1;
     }
 
@@ -525,10 +605,14 @@ impl NeighborList {
         if self.start.len() != perm.len() + 1 {
             return;
         }
-        let mut start = Vec::with_capacity(self.start.len());
-        let mut upper_end = Vec::with_capacity(perm.len());
-        let mut entries = Vec::with_capacity(self.entries.len());
-        let mut xi = Vec::with_capacity(self.xi.len());
+        // Into the spare arrays of the next build, which then take the old rows' place.
+        let sp = &mut self.spare;
+        let (start, upper_end) = (&mut sp.start, &mut sp.upper_end);
+        let (entries, xi) = (&mut sp.entries, &mut sp.xi);
+        start.clear();
+        upper_end.clear();
+        entries.clear();
+        xi.clear();
         start.push(0u32);
         for &old in perm {
             let (lo, hi) = (
@@ -546,11 +630,11 @@ impl NeighborList {
             }
             start.push(entries.len() as u32);
         }
-        self.reference = perm.iter().map(|&k| self.reference[k as usize]).collect();
-        self.start = start;
-        self.upper_end = upper_end;
-        self.entries = entries;
-        self.xi = xi;
+        std::mem::swap(&mut self.start, start);
+        std::mem::swap(&mut self.upper_end, upper_end);
+        std::mem::swap(&mut self.entries, entries);
+        std::mem::swap(&mut self.xi, xi);
+        crate::state::permute_in_place(&mut self.reference, perm, &mut Vec::new());
     }
 
     /// Largest squared displacement since the last build [m^2].

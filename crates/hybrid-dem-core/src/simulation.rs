@@ -11,7 +11,7 @@ use crate::integrate::soft::{self, ForceInputs, ForceOutputs, Load};
 use crate::integrate::Scheme;
 use crate::neighbor::NeighborList;
 use crate::par::{self, split_at_cuts};
-use crate::state::Particles;
+use crate::state::{permute_in_place, Particles};
 use crate::timing::{lap, Timings};
 use crate::vec3::{self, Vec3};
 use std::time::Instant;
@@ -333,6 +333,8 @@ impl Simulation {
                 sim.compute_forces(0.0, sim.dt, band);
             }
         });
+        // The phase times are those of the steps (the set-up is timed by the caller).
+        sim.timings = Timings::default();
         Ok(sim)
     }
 
@@ -770,7 +772,7 @@ impl Simulation {
         let scan = state.step(&mut self.particles, &self.neighbors, &ctx, &mut events);
         // Feed the contact events in time order; at equal times ends first (they never coexisted).
         let mut t = Instant::now();
-        events.sort_by(|a, b| {
+        events.sort_unstable_by(|a, b| {
             a.0.total_cmp(&b.0)
                 .then(a.1.started.cmp(&b.1.started))
                 .then(a.1.particle.cmp(&b.1.particle))
@@ -980,18 +982,14 @@ impl Simulation {
         for (k, &i) in perm.iter().enumerate() {
             inv[i as usize] = k as u32;
         }
-        fn gather<T: Copy>(v: &mut Vec<T>, perm: &[u32]) {
-            if v.len() == perm.len() {
-                *v = perm.iter().map(|&k| v[k as usize]).collect();
-            }
-        }
+        let mut done = Vec::new();
         self.particles.permute(&perm);
         self.neighbors.permute(&perm, &inv);
         self.tracker.permute(&perm, &inv);
-        gather(&mut self.loads, &perm);
-        gather(&mut self.dissipated, &perm);
-        gather(&mut self.wall_touching, &perm);
-        gather(&mut self.wall_xi, &perm);
+        permute_in_place(&mut self.loads, &perm, &mut done);
+        permute_in_place(&mut self.dissipated, &perm, &mut done);
+        permute_in_place(&mut self.wall_touching, &perm, &mut done);
+        permute_in_place(&mut self.wall_xi, &perm, &mut done);
         if let Some(h) = self.hybrid.as_mut() {
             h.permute(&perm, &inv);
         }

@@ -30,6 +30,34 @@ pub struct Particles {
     pub images: Vec<[i32; 3]>,
 }
 
+/// `v[k] = v_old[perm[k]]` for every k, in place by following the permutation's cycles (no
+/// copy of `v`: a copy per array, freed again, is what fragments the heap at 10^6 particles).
+/// `done` is scratch (one flag per entry). Arrays of another length are left alone.
+pub fn permute_in_place<T: Copy>(v: &mut [T], perm: &[u32], done: &mut Vec<bool>) {
+    if v.len() != perm.len() {
+        return;
+    }
+    done.clear();
+    done.resize(v.len(), false);
+    for start in 0..v.len() {
+        if done[start] {
+            continue;
+        }
+        let first = v[start];
+        let mut k = start;
+        loop {
+            done[k] = true;
+            let src = perm[k] as usize;
+            if src == start {
+                v[k] = first;
+                break;
+            }
+            v[k] = v[src];
+            k = src;
+        }
+    }
+}
+
 impl Particles {
     /// Builds solid spheres from radii [m] and densities [kg/m^3], validating every value.
     pub fn new(
@@ -126,18 +154,16 @@ impl Particles {
     /// Moves particle `perm[k]` to storage index k for every k (`perm` a permutation of the
     /// storage indices); ids travel with their particles.
     pub fn permute(&mut self, perm: &[u32]) {
-        fn gather<T: Copy>(v: &mut Vec<T>, perm: &[u32]) {
-            *v = perm.iter().map(|&k| v[k as usize]).collect();
-        }
-        gather(&mut self.ids, perm);
-        gather(&mut self.positions, perm);
-        gather(&mut self.velocities, perm);
-        gather(&mut self.angular_velocities, perm);
-        gather(&mut self.radii, perm);
-        gather(&mut self.masses, perm);
-        gather(&mut self.inv_masses, perm);
-        gather(&mut self.inv_inertias, perm);
-        gather(&mut self.images, perm);
+        let mut done = Vec::new();
+        permute_in_place(&mut self.ids, perm, &mut done);
+        permute_in_place(&mut self.positions, perm, &mut done);
+        permute_in_place(&mut self.velocities, perm, &mut done);
+        permute_in_place(&mut self.angular_velocities, perm, &mut done);
+        permute_in_place(&mut self.radii, perm, &mut done);
+        permute_in_place(&mut self.masses, perm, &mut done);
+        permute_in_place(&mut self.inv_masses, perm, &mut done);
+        permute_in_place(&mut self.inv_inertias, perm, &mut done);
+        permute_in_place(&mut self.images, perm, &mut done);
     }
 
     /// The values of a per-particle array `v` (in storage order) in id order: entry k is that

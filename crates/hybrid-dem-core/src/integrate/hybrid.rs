@@ -57,7 +57,7 @@ use crate::domain::{Domain, Wall};
 use crate::neighbor::NeighborList;
 use crate::par;
 use crate::simulation::StepScan;
-use crate::state::Particles;
+use crate::state::{permute_in_place, Particles};
 use crate::timing::{lap, Timings};
 use crate::vec3::{self, Vec3};
 use std::collections::BTreeMap;
@@ -728,6 +728,8 @@ pub struct HybridState {
     predictions: Predictions,
     #[serde(skip)]
     cluster_scratch: ClusterScratch,
+    #[serde(skip)]
+    buffers: StepBuffers,
 }
 
 /// What the pair pass knows about pairs of two plain particles between steps. Two particles
@@ -750,6 +752,8 @@ struct Predictions {
     firsts: Vec<u32>,
     /// Per particle: the last step in which its stored line changed.
     changed: Vec<u32>,
+    /// The arrays of the previous list's `pairs` and `firsts`, reused at the next list.
+    spare: (Vec<PairRecord>, Vec<u32>),
     /// Test hook: when set, every skipped pair is checked with the exact test; the counts of
     /// pairs skipped and of those the exact test would have accepted (must stay zero).
     audit: Option<(u64, u64)>,
@@ -881,6 +885,7 @@ impl HybridState {
             timings: Timings::default(),
             predictions: Predictions::default(),
             cluster_scratch: ClusterScratch::default(),
+            buffers: StepBuffers::default(),
         }
     }
 
@@ -889,14 +894,10 @@ impl HybridState {
     /// renamed, soft-contact keys keep the lower index first (a swapped pair's spring, kept
     /// from the lower index's side, changes sign) and the line predictions lapse.
     pub fn permute(&mut self, perm: &[u32], inv: &[u32]) {
-        fn gather<T: Copy>(v: &mut Vec<T>, perm: &[u32]) {
-            if v.len() == perm.len() {
-                *v = perm.iter().map(|&k| v[k as usize]).collect();
-            }
-        }
+        let mut done = Vec::new();
         let rename = |k: u32| if k == NONE { NONE } else { inv[k as usize] };
-        gather(&mut self.status, perm);
-        gather(&mut self.windows.slot, perm);
+        permute_in_place(&mut self.status, perm, &mut done);
+        permute_in_place(&mut self.windows.slot, perm, &mut done);
         for w in self.windows.pool.iter_mut() {
             w.partner = rename(w.partner);
         }
@@ -924,14 +925,14 @@ impl HybridState {
             *i = inv[*i as usize];
         }
         // Scratch that is in its reset state between steps: uniform, so moving it is enough.
-        gather(&mut self.binary_of, perm);
-        gather(&mut self.cluster_of, perm);
-        gather(&mut self.local, perm);
-        gather(&mut self.slot, perm);
-        gather(&mut self.forced, perm);
-        gather(&mut self.in_cluster, perm);
+        permute_in_place(&mut self.binary_of, perm, &mut done);
+        permute_in_place(&mut self.cluster_of, perm, &mut done);
+        permute_in_place(&mut self.local, perm, &mut done);
+        permute_in_place(&mut self.slot, perm, &mut done);
+        permute_in_place(&mut self.forced, perm, &mut done);
+        permute_in_place(&mut self.in_cluster, perm, &mut done);
         debug_assert!(self.binary_marked.is_empty());
-        gather(&mut self.predictions.changed, perm);
+        permute_in_place(&mut self.predictions.changed, perm, &mut done);
         self.forget_predictions();
     }
 
@@ -1119,7 +1120,8 @@ impl HybridState {
 
         // 2. Components of the particles that have any edge; window partners of particles in
         // clusters join them (5.2-5). Only involved particles are visited.
-        let mut involved: Vec<u32> = Vec::with_capacity(2 * pp_edges.len() + wall_edges.len());
+        let mut involved = std::mem::take(&mut self.buffers.involved);
+        involved.clear();
         for &(a, b, _, _) in &pp_edges {
             involved.push(a);
             involved.push(b);
@@ -1128,7 +1130,7 @@ impl HybridState {
         involved.extend(&forced);
         involved.sort_unstable();
         involved.dedup();
-        let mut comps: Vec<Component> = Vec::new();
+        let mut comps = std::mem::take(&mut self.buffers.comps);
         loop {
             comps.clear();
             for &i in &involved {
@@ -1183,11 +1185,17 @@ impl HybridState {
 
         // 3. Tentative binaries; every other component is a cluster. Their outcomes are pure
         // functions of the state: computed in parallel over fixed chunks, kept in order.
-        let binary_comps: Vec<Component> = comps.iter().filter(|c| is_binary(c)).copied().collect();
-        let mut binaries: Vec<Binary> = {
+        let mut binary_comps = std::mem::take(&mut self.buffers.binary_comps);
+        fill(
+            &mut binary_comps,
+            comps.iter().filter(|c| is_binary(c)).copied(),
+        );
+        let mut binaries = std::mem::take(&mut self.buffers.binaries);
+        binaries.clear();
+        {
             let this = &*self;
             let chunks: Vec<&[Component]> = binary_comps.chunks(par::CHUNK).collect();
-            par::map(chunks, |cs| {
+            let chunks = par::map(chunks, |cs| {
                 cs.iter()
                     .map(|c| {
                         if c.predicted_pp == 1 {
@@ -1199,17 +1207,22 @@ impl HybridState {
                         }
                     })
                     .collect::<Vec<_>>()
-            })
-            .into_iter()
-            .flatten()
-            .collect()
-        };
+            });
+            for c in chunks {
+                binaries.extend(c);
+            }
+        }
         // An involved particle is in a cluster unless its component is one of the binaries.
         // `members` lists the particles marked in `in_cluster`, so that the closure and the
         // grouping below visit them only, not every particle.
         let mut in_cluster = std::mem::take(&mut self.in_cluster);
-        let mut members: Vec<u32> = Vec::new();
-        let mut binary_roots: Vec<u32> = binaries.iter().map(|b| self.uf.find(b.a)).collect();
+        let mut members = std::mem::take(&mut self.buffers.members);
+        members.clear();
+        let mut binary_roots = std::mem::take(&mut self.buffers.binary_roots);
+        binary_roots.clear();
+        for b in &binaries {
+            binary_roots.push(self.uf.find(b.a));
+        }
         binary_roots.sort_unstable();
         for &i in &involved {
             if binary_roots.binary_search(&self.uf.find(i)).is_err() && !in_cluster[i as usize] {
@@ -1382,7 +1395,9 @@ impl HybridState {
         self.timings.classify += lap(&mut clock);
         // 5. Clusters with closure restarts; nothing is committed until every cluster has
         // converged, so absorbing an already integrated cluster only discards its outcome.
-        let mut outcomes: Vec<Option<ClusterOutcome>> = vec![None; clusters.len()];
+        let mut outcomes = std::mem::take(&mut self.buffers.outcomes);
+        outcomes.clear();
+        outcomes.resize_with(clusters.len(), || None);
         // `cluster_of` is all zero between steps (reset from the clusters at the end).
         for (k, c) in clusters.iter().enumerate() {
             for &i in c {
@@ -1447,7 +1462,7 @@ impl HybridState {
             }
         }
         self.timings.clusters += lap(&mut clock);
-        for outcome in outcomes.into_iter().flatten() {
+        for outcome in outcomes.drain(..).flatten() {
             self.commit_cluster(p, outcome, events);
         }
 
@@ -1511,6 +1526,19 @@ impl HybridState {
         });
         self.opened = opened;
         self.predictions.clock = self.predictions.clock.saturating_add(1);
+        let b = &mut self.buffers;
+        for (v, keep) in [
+            (&mut b.forced, forced),
+            (&mut b.involved, involved),
+            (&mut b.members, members),
+            (&mut b.binary_roots, binary_roots),
+        ] {
+            *v = keep;
+            v.clear();
+        }
+        (b.pp_edges, b.wall_edges) = (pp_edges, wall_edges);
+        (b.comps, b.binary_comps) = (comps, binary_comps);
+        (b.binaries, b.outcomes) = (binaries, outcomes);
         self.timings.commit += lap(&mut clock);
         scan
     }
@@ -1534,17 +1562,21 @@ impl HybridState {
         let g = ctx.gravity;
         let law = ctx.law;
         self.uf.reset(n);
-        let mut forced: Vec<u32> = Vec::new();
-        let mut pp_edges: Vec<(u32, u32, f64, u8)> = Vec::new();
-        let mut wall_edges: Vec<(u32, u8, f64)> = Vec::new();
+        let mut forced = std::mem::take(&mut self.buffers.forced);
+        let mut pp_edges = std::mem::take(&mut self.buffers.pp_edges);
+        let mut wall_edges = std::mem::take(&mut self.buffers.wall_edges);
+        forced.clear();
+        pp_edges.clear();
+        wall_edges.clear();
         let cuts = par::chunk_cuts(n);
         let pr = &mut self.predictions;
         if pr.builds != Some(nl.builds) || pr.firsts.len() != n + 1 {
             // A new list: pairs that were in the old one keep their prediction (found from
             // either side; from the other one the image is the inverse, code 26 - c).
             let carry = pr.builds.is_some() && pr.firsts.len() == n + 1;
-            let old = std::mem::take(&mut pr.pairs);
-            let old_firsts = std::mem::take(&mut pr.firsts);
+            let old = std::mem::replace(&mut pr.pairs, std::mem::take(&mut pr.spare.0));
+            let old_firsts = std::mem::replace(&mut pr.firsts, std::mem::take(&mut pr.spare.1));
+            pr.pairs.clear();
             let lookup = |a: usize, b: u32, image: u8| {
                 old[old_firsts[a] as usize..old_firsts[a + 1] as usize]
                     .iter()
@@ -1573,6 +1605,8 @@ impl HybridState {
             }
             pr.firsts.push(pr.pairs.len() as u32);
             pr.builds = Some(nl.builds);
+            // The old records' arrays hold the next list's records (no allocation per build).
+            pr.spare = (old, old_firsts);
         }
         pr.changed.resize(n, 0);
         // Within reach of a wall of `axis` during the step (walls only).
@@ -2646,6 +2680,29 @@ impl HybridState {
             self.soft_walls.insert(key, c);
         }
         events.extend(o.events);
+    }
+}
+
+/// The per-step lists of a hybrid step, kept from one step to the next so that a step does not
+/// allocate in proportion to N (only their contents are per step; empty between steps).
+#[derive(Debug, Default)]
+struct StepBuffers {
+    forced: Vec<u32>,
+    pp_edges: Vec<(u32, u32, f64, u8)>,
+    wall_edges: Vec<(u32, u8, f64)>,
+    involved: Vec<u32>,
+    comps: Vec<Component>,
+    binary_comps: Vec<Component>,
+    binaries: Vec<Binary>,
+    binary_roots: Vec<u32>,
+    members: Vec<u32>,
+    outcomes: Vec<Option<ClusterOutcome>>,
+}
+
+impl Clone for StepBuffers {
+    /// Buffers hold nothing between steps: a clone starts empty.
+    fn clone(&self) -> Self {
+        StepBuffers::default()
     }
 }
 
