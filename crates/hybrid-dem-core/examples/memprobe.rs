@@ -2,6 +2,36 @@
 //! before the simulation was built (as `hybrid-dem bench` counts it, the input arrays
 //! included), and the cost of a spatial re-sort: `memprobe N SCHEME STEPS [SORT_EVERY]` (Linux, glibc).
 use hybrid_dem_core::*;
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicUsize, Ordering::Relaxed};
+
+/// The system allocator, counting the bytes live (to tell the engine's data from the heap's
+/// overhead and fragmentation).
+struct Counting;
+static LIVE: AtomicUsize = AtomicUsize::new(0);
+static PEAK: AtomicUsize = AtomicUsize::new(0);
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
+        let now = LIVE.fetch_add(l.size(), Relaxed) + l.size();
+        PEAK.fetch_max(now, Relaxed);
+        // SAFETY: forwarded unchanged.
+        unsafe { System.alloc(l) }
+    }
+    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
+        LIVE.fetch_sub(l.size(), Relaxed);
+        // SAFETY: forwarded unchanged.
+        unsafe { System.dealloc(p, l) }
+    }
+    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
+        let now = LIVE.fetch_add(n, Relaxed) + n;
+        PEAK.fetch_max(now, Relaxed);
+        LIVE.fetch_sub(l.size(), Relaxed);
+        // SAFETY: forwarded unchanged.
+        unsafe { System.realloc(p, l, n) }
+    }
+}
+#[global_allocator]
+static GLOBAL: Counting = Counting;
 fn status(key: &str) -> f64 {
     let s = std::fs::read_to_string("/proc/self/status").unwrap();
     for l in s.lines() {
@@ -43,6 +73,8 @@ fn main() {
     reset();
     // As if the input were copied (from Python's arrays).
     let base = status("VmRSS") - (n * (24 + 24 + 8 + 8)) as f64;
+    let live0 = LIVE.load(Relaxed) as f64 - (n * (24 + 24 + 8 + 8)) as f64;
+    PEAK.store(0, Relaxed);
     let p = Particles::new(c.positions, c.velocities, c.radii, c.densities).unwrap();
     let params = SimulationParams {
         threads: Some(2),
@@ -53,9 +85,11 @@ fn main() {
     let mut sim = Simulation::new(p, c.domain, &params).unwrap();
     let pr = |what: &str, base: f64| {
         println!(
-            "{what:<24} rss {:>7.0} B/p  hwm {:>7.0} B/p",
+            "{what:<24} rss {:>5.0} B/p  hwm {:>5.0} B/p  live {:>5.0} B/p  peak live {:>5.0} B/p",
             (status("VmRSS") - base) / n as f64,
-            (status("VmHWM") - base) / n as f64
+            (status("VmHWM") - base) / n as f64,
+            (LIVE.load(Relaxed) as f64 - live0) / n as f64,
+            (PEAK.load(Relaxed) as f64 - live0) / n as f64,
         )
     };
     pr("after new", base);

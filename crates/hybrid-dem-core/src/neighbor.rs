@@ -44,6 +44,17 @@ pub struct CellGrid {
     fill_spare: Vec<u32>,
 }
 
+/// Makes the capacity of the empty `v` about `len`: exact when it grows (the amortised doubling
+/// of a plain resize would leave up to twice the memory the list needs), and shrunk when it
+/// holds more than a quarter too much.
+pub(crate) fn fit<T>(v: &mut Vec<T>, len: usize) {
+    if v.capacity() < len {
+        v.reserve_exact(len);
+    } else if v.capacity() > len + len / 4 + 1024 {
+        v.shrink_to(len);
+    }
+}
+
 /// The arrays of a [`CellGrid`], kept between builds.
 #[derive(Debug, Clone, Default)]
 pub struct GridBuffers {
@@ -510,6 +521,7 @@ impl NeighborList {
         let total = *start.last().unwrap() as usize;
         let mut entries = std::mem::take(&mut spare.entries);
         entries.clear();
+        fit(&mut entries, total);
         entries.resize(total, Entry::default());
         let mut fill = std::mem::take(&mut spare.fill);
         fill.clear();
@@ -541,6 +553,7 @@ impl NeighborList {
         let mut xi = std::mem::take(&mut spare.xi);
         xi.clear();
         if with_springs {
+            fit(&mut xi, entries.len());
             xi.resize(entries.len(), [0.0; 3]);
         }
 

@@ -752,8 +752,6 @@ struct Predictions {
     firsts: Vec<u32>,
     /// Per particle: the last step in which its stored line changed.
     changed: Vec<u32>,
-    /// The arrays of the previous list's `pairs` and `firsts`, reused at the next list.
-    spare: (Vec<PairRecord>, Vec<u32>),
     /// Test hook: when set, every skipped pair is checked with the exact test; the counts of
     /// pairs skipped and of those the exact test would have accepted (must stay zero).
     audit: Option<(u64, u64)>,
@@ -1574,9 +1572,8 @@ impl HybridState {
             // A new list: pairs that were in the old one keep their prediction (found from
             // either side; from the other one the image is the inverse, code 26 - c).
             let carry = pr.builds.is_some() && pr.firsts.len() == n + 1;
-            let old = std::mem::replace(&mut pr.pairs, std::mem::take(&mut pr.spare.0));
-            let old_firsts = std::mem::replace(&mut pr.firsts, std::mem::take(&mut pr.spare.1));
-            pr.pairs.clear();
+            let old = std::mem::take(&mut pr.pairs);
+            let old_firsts = std::mem::take(&mut pr.firsts);
             let lookup = |a: usize, b: u32, image: u8| {
                 old[old_firsts[a] as usize..old_firsts[a + 1] as usize]
                     .iter()
@@ -1584,6 +1581,9 @@ impl HybridState {
                     .map(|r| (r.made, r.next))
             };
             pr.firsts.clear();
+            crate::neighbor::fit(&mut pr.firsts, n + 1);
+            // Every pair once: half the list's entries.
+            crate::neighbor::fit(&mut pr.pairs, nl.entries.len() / 2);
             for i in 0..n {
                 pr.firsts.push(pr.pairs.len() as u32);
                 pr.pairs.extend(nl.upper(i).iter().map(|e| {
@@ -1605,8 +1605,6 @@ impl HybridState {
             }
             pr.firsts.push(pr.pairs.len() as u32);
             pr.builds = Some(nl.builds);
-            // The old records' arrays hold the next list's records (no allocation per build).
-            pr.spare = (old, old_firsts);
         }
         pr.changed.resize(n, 0);
         // Within reach of a wall of `axis` during the step (walls only).
