@@ -1,6 +1,6 @@
 //! Resident memory at each stage of a run, in bytes per particle above what was resident
 //! before the simulation was built (as `hybrid-dem bench` counts it, the input arrays
-//! included), and the cost of a spatial re-sort: `memprobe N SCHEME STEPS [SORT_EVERY]` (Linux, glibc).
+//! included), and the cost of a spatial re-sort: `memprobe N SCHEME STEPS [SORT_EVERY or -]` (Linux, glibc).
 use hybrid_dem_core::*;
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicUsize, Ordering::Relaxed};
@@ -64,7 +64,10 @@ fn main() {
     let n: usize = a[1].parse().unwrap();
     let scheme = Scheme::parse(&a[2]).unwrap();
     let steps: u64 = a[3].parse().unwrap();
-    let sort_every: Option<u64> = a.get(4).map(|s| s.parse().unwrap());
+    let sort_every: Option<u64> = a
+        .get(4)
+        .filter(|s| s.as_str() != "-")
+        .map(|s| s.parse().unwrap());
     let b = setup::BoundingBox {
         n,
         ..Default::default()

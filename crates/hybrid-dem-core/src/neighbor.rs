@@ -40,8 +40,6 @@ pub struct CellGrid {
     pub particles: Vec<u32>,
     /// Cell of every particle.
     pub cell_of: Vec<u32>,
-    /// The counting sort's cursors (kept only to be handed back by `into_buffers`).
-    fill_spare: Vec<u32>,
 }
 
 /// Makes the capacity of the empty `v` about `len`: exact when it grows (the amortised doubling
@@ -55,25 +53,10 @@ pub(crate) fn fit<T>(v: &mut Vec<T>, len: usize) {
     }
 }
 
-/// The arrays of a [`CellGrid`], kept between builds.
-#[derive(Debug, Clone, Default)]
-pub struct GridBuffers {
-    cell_start: Vec<u32>,
-    particles: Vec<u32>,
-    cell_of: Vec<u32>,
-    fill: Vec<u32>,
-}
-
 impl CellGrid {
     /// Buckets `positions` into cells no narrower than `cell` [m]. Positions on periodic axes
     /// must lie in `[0, L)` up to the drift allowed by the skin.
     pub fn new(positions: &[Vec3], domain: &Domain, cell: f64) -> Self {
-        Self::new_in(positions, domain, cell, GridBuffers::default())
-    }
-
-    /// As [`CellGrid::new`], in the arrays of an earlier grid (no allocation once they are
-    /// large enough); [`CellGrid::into_buffers`] gives them back.
-    pub fn new_in(positions: &[Vec3], domain: &Domain, cell: f64, mut buf: GridBuffers) -> Self {
         let n = positions.len();
         let mut origin = [0.0; 3];
         let mut extent = [0.0; 3];
@@ -112,22 +95,14 @@ impl CellGrid {
                 extent[k].max(cell)
             };
         }
-        let reset = |v: &mut Vec<u32>, len: usize| {
-            v.clear();
-            v.resize(len, 0);
-        };
-        reset(&mut buf.cell_start, dims[0] * dims[1] * dims[2] + 1);
-        reset(&mut buf.particles, n);
-        reset(&mut buf.cell_of, n);
         let mut grid = CellGrid {
             origin,
             width,
             dims,
             periodic: domain.periodic,
-            cell_start: buf.cell_start,
-            particles: buf.particles,
-            cell_of: buf.cell_of,
-            fill_spare: Vec::new(),
+            cell_start: vec![0; dims[0] * dims[1] * dims[2] + 1],
+            particles: vec![0; n],
+            cell_of: vec![0; n],
         };
         for i in 0..n {
             let c = grid.cell_index(grid.coords(positions[i]));
@@ -137,28 +112,13 @@ impl CellGrid {
         for c in 0..grid.cell_start.len() - 1 {
             grid.cell_start[c + 1] += grid.cell_start[c];
         }
-        // The counting sort's cursors: the start of each cell, moved along in `particles`'
-        // array itself would lose the starts, so a copy (in the spare array).
-        let mut fill = buf.fill;
-        fill.clear();
-        fill.extend_from_slice(&grid.cell_start);
+        let mut fill = grid.cell_start.clone();
         for i in 0..n {
             let c = grid.cell_of[i] as usize;
             grid.particles[fill[c] as usize] = i as u32;
             fill[c] += 1;
         }
-        grid.fill_spare = fill;
         grid
-    }
-
-    /// The grid's arrays, for the next [`CellGrid::new_in`].
-    pub fn into_buffers(self) -> GridBuffers {
-        GridBuffers {
-            cell_start: self.cell_start,
-            particles: self.particles,
-            cell_of: self.cell_of,
-            fill: self.fill_spare,
-        }
     }
 
     #[inline]
@@ -337,19 +297,13 @@ pub struct NeighborList {
     spare: BuildBuffers,
 }
 
-/// The working arrays of a list build, and the previous list's CSR arrays (the history is
-/// carried over from them), kept from one build to the next: a build then allocates nothing
-/// in proportion to N once the arrays are large enough, so the memory a build frees is never
-/// handed back to the allocator in pieces that it cannot reuse (glibc's malloc keeps such
-/// pieces resident: measured at 2e5 particles, a hybrid run's peak was ~600 bytes per
-/// particle with fresh arrays per build).
+/// The previous list's CSR arrays, kept from one build to the next as the arrays of the next
+/// list (their contents are dead once the history has been carried over): the list's arrays,
+/// the largest of a build, are then never freed and reallocated, sized exactly. (The search's
+/// scratch arrays are freed after each build: keeping them too was measured to raise the
+/// resident peak of a hybrid run at 2e5 particles, 634 against 550 bytes per particle.)
 #[derive(Debug, Clone, Default)]
 struct BuildBuffers {
-    grid: GridBuffers,
-    packed: Vec<[f64; 4]>,
-    rank: Vec<u32>,
-    lower: Vec<u32>,
-    fill: Vec<u32>,
     start: Vec<u32>,
     upper_end: Vec<u32>,
     entries: Vec<Entry>,
@@ -415,12 +369,7 @@ impl NeighborList {
             spare.entries = std::mem::take(&mut self.entries);
             spare.xi = std::mem::take(&mut self.xi);
         }
-        let grid = CellGrid::new_in(
-            positions,
-            domain,
-            2.0 * r_max + self.skin,
-            std::mem::take(&mut spare.grid),
-        );
+        let grid = CellGrid::new(positions, domain, 2.0 * r_max + self.skin);
         if self.stencil.dims != grid.dims || self.stencil.periodic != grid.periodic {
             let (start, runs) = grid.half_stencil();
             self.stencil = Stencil {
@@ -432,15 +381,15 @@ impl NeighborList {
         }
         let (seg_start, segs) = (&self.stencil.start, &self.stencil.runs);
         let cell_start = &grid.cell_start;
-        let mut packed = std::mem::take(&mut spare.packed);
-        packed.clear();
-        packed.extend(grid.particles.iter().map(|&j| {
-            let x = positions[j as usize];
-            [x[0], x[1], x[2], radii[j as usize]]
-        }));
-        let mut rank = std::mem::take(&mut spare.rank);
-        rank.clear();
-        rank.resize(n, 0);
+        let packed: Vec<[f64; 4]> = grid
+            .particles
+            .iter()
+            .map(|&j| {
+                let x = positions[j as usize];
+                [x[0], x[1], x[2], radii[j as usize]]
+            })
+            .collect();
+        let mut rank = vec![0u32; n];
         for (s, &j) in grid.particles.iter().enumerate() {
             rank[j as usize] = s as u32;
         }
@@ -489,14 +438,13 @@ impl NeighborList {
             }
             (counts, entries)
         });
-        spare.packed = packed;
-        spare.rank = rank;
-        spare.grid = grid.into_buffers();
+        // The search's copies go before the list is assembled (the peak memory of a build).
+        drop(packed);
+        drop(rank);
+        drop(grid);
         // CSR: each particle's own finds first (`upper`), then the transposed ones, in the order
         // of the particles that found them.
-        let mut lower = std::mem::take(&mut spare.lower);
-        lower.clear();
-        lower.resize(n, 0);
+        let mut lower = vec![0u32; n];
         for (_, e) in &per_chunk {
             for x in e {
                 lower[x.j as usize] += 1;
@@ -523,9 +471,7 @@ impl NeighborList {
         entries.clear();
         fit(&mut entries, total);
         entries.resize(total, Entry::default());
-        let mut fill = std::mem::take(&mut spare.fill);
-        fill.clear();
-        fill.extend_from_slice(&upper_end);
+        let mut fill = upper_end.clone();
         {
             let mut i = 0;
             for (counts, e) in &per_chunk {
@@ -548,8 +494,8 @@ impl NeighborList {
             }
         }
         drop(per_chunk);
-        spare.lower = lower;
-        spare.fill = fill;
+        drop(lower);
+        drop(fill);
         let mut xi = std::mem::take(&mut spare.xi);
         xi.clear();
         if with_springs {
@@ -626,6 +572,8 @@ impl NeighborList {
         upper_end.clear();
         entries.clear();
         xi.clear();
+        fit(entries, self.entries.len());
+        fit(xi, self.xi.len());
         start.push(0u32);
         for &old in perm {
             let (lo, hi) = (
