@@ -701,10 +701,12 @@ pub struct HybridState {
     local: Vec<u32>,
     /// Per union-find root: component index during classification (`NONE` otherwise).
     slot: Vec<u32>,
-    /// Scratch: which particles are special this step (open window or SOFT), and their
-    /// details (rebuilt every step, not saved).
+    /// Scratch: which particles are special this step (open window or SOFT), as each one's
+    /// entry in `hot_extra` (`NONE` for a plain particle), and their details, in particle
+    /// order (rebuilt every step, not saved; 4 bytes per particle, the details only for the
+    /// few special ones).
     #[serde(skip)]
-    special: Vec<bool>,
+    special: Vec<u32>,
     #[serde(skip)]
     hot_extra: Vec<HotExtra>,
     /// Particles whose window was opened and may still be open (a superset, possibly with
@@ -874,7 +876,7 @@ impl HybridState {
             local: vec![NONE; n],
             slot: vec![NONE; n],
             special: Vec::with_capacity(n),
-            hot_extra: Vec::with_capacity(n),
+            hot_extra: Vec::new(),
             opened: Vec::new(),
             forced: vec![false; n],
             in_cluster: vec![false; n],
@@ -1616,19 +1618,19 @@ impl HybridState {
         let wall_due: Vec<Vec<u32>>;
         let mut special = std::mem::take(&mut self.special);
         let mut extra = std::mem::take(&mut self.hot_extra);
-        special.resize(n, false);
-        extra.resize(n, HotExtra::PLAIN);
+        special.resize(n, NONE);
+        extra.clear();
         {
             let (windows, status) = (&self.windows, &self.status);
             let clock = self.predictions.clock;
             let parts: Vec<_> = par::split_at_cuts(&mut special, &cuts)
                 .into_iter()
-                .zip(par::split_at_cuts(&mut extra, &cuts))
                 .zip(par::split_at_cuts(&mut self.predictions.changed, &cuts))
                 .zip(cuts.windows(2))
                 .collect();
-            wall_due = par::map(parts, |(((sp, ex), changed), c)| {
+            let found = par::map(parts, |((sp, changed), c)| {
                 let mut due = Vec::new();
+                let mut ex = Vec::new();
                 for (k, flag) in sp.iter_mut().enumerate() {
                     let i = c[0] + k;
                     let soft = status[i] == Status::Soft;
@@ -1653,9 +1655,11 @@ impl HybridState {
                             rec.special = true;
                         }
                     }
-                    *flag = rec.special;
+                    *flag = NONE;
                     if rec.special {
-                        ex[k] = e;
+                        // Numbered within the chunk here, globally below.
+                        *flag = ex.len() as u32;
+                        ex.push(e);
                         // A special particle takes the full path: its predictions lapse,
                         // and the pair pass sees that without reading its record.
                         changed[k] = clock;
@@ -1665,7 +1669,24 @@ impl HybridState {
                         due.push(i as u32);
                     }
                 }
-                due
+                (due, ex)
+            });
+            let mut offsets = Vec::with_capacity(found.len());
+            let mut due_lists = Vec::with_capacity(found.len());
+            for (due, ex) in found {
+                offsets.push(extra.len() as u32);
+                extra.extend(ex);
+                due_lists.push(due);
+            }
+            wall_due = due_lists;
+            let parts: Vec<_> = par::split_at_cuts(&mut special, &cuts)
+                .into_iter()
+                .zip(offsets)
+                .collect();
+            par::for_each(parts, |(sp, offset)| {
+                for s in sp.iter_mut().filter(|s| **s != NONE) {
+                    *s += offset;
+                }
             });
         }
         // The pair and wall tests only read; they run in parallel over fixed chunks of
@@ -1689,11 +1710,11 @@ impl HybridState {
                 x: p.positions[i],
                 r: p.radii[i],
                 v: p.velocities[i],
-                special: special_ref[i],
+                special: special_ref[i] != NONE,
             };
             let ext = |i: usize, h: &Hot| {
                 if h.special {
-                    extra_ref[i]
+                    extra_ref[special_ref[i] as usize]
                 } else {
                     HotExtra::PLAIN
                 }
