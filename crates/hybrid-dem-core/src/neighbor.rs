@@ -304,6 +304,9 @@ pub struct NeighborList {
 /// resident peak of a hybrid run at 2e5 particles, 634 against 550 bytes per particle.)
 #[derive(Debug, Clone, Default)]
 struct BuildBuffers {
+    /// Each particle chunk's own finds (counts per particle, entries), kept so that the
+    /// worker threads do not allocate (and their heaps retain) them anew at every build.
+    chunks: Vec<(Vec<u32>, Vec<Entry>)>,
     start: Vec<u32>,
     upper_end: Vec<u32>,
     entries: Vec<Entry>,
@@ -396,9 +399,13 @@ impl NeighborList {
         let skin = self.skin;
         let cuts = par::chunk_cuts(n);
         let ranges: Vec<(usize, usize)> = cuts.windows(2).map(|w| (w[0], w[1])).collect();
-        let per_chunk: Vec<(Vec<u32>, Vec<Entry>)> = par::map(ranges, |(a, b)| {
-            let mut counts = Vec::with_capacity(b - a);
-            let mut entries = Vec::with_capacity(8 * (b - a));
+        let mut bufs = std::mem::take(&mut spare.chunks);
+        bufs.resize_with(ranges.len(), Default::default);
+        let items: Vec<_> = ranges.into_iter().zip(bufs).collect();
+        let per_chunk: Vec<(Vec<u32>, Vec<Entry>)> = par::map(items, |((a, b), buf)| {
+            let (mut counts, mut entries): (Vec<u32>, Vec<Entry>) = buf;
+            counts.clear();
+            entries.clear();
             for i in a..b {
                 let before = entries.len();
                 let xi = positions[i];
@@ -493,7 +500,7 @@ impl NeighborList {
                 }
             }
         }
-        drop(per_chunk);
+        spare.chunks = per_chunk;
         drop(lower);
         drop(fill);
         let mut xi = std::mem::take(&mut spare.xi);
