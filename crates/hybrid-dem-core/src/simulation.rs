@@ -46,7 +46,7 @@ pub struct SimulationParams {
 /// Neighbour-list builds between spatial re-sorts of the particle storage by default: a build
 /// follows when the fastest particles have moved about half the skin, so in ten builds they
 /// move about a diameter, one cell, and the order is restored before it decays further. A
-/// re-sort costs about one step (21 - 50 ms at 2e5 particles, a hybrid step 32 ms).
+/// re-sort costs one or two steps (20 - 70 ms at 2e5 particles, a hybrid step 32 - 42 ms).
 pub const DEFAULT_SORT_EVERY: u64 = 10;
 /// Smallest system that is re-sorted by default: below it the whole state (about 0.5 kB per
 /// particle, 8 MB at this size) stays in the last-level cache, where the order matters little.
