@@ -420,27 +420,33 @@ impl NeighborList {
                     }
                     stored => stored,
                 };
-                for seg in runs {
-                    let s = shifts[seg.image as usize];
+                // Room for every candidate of the particle at once; each is written and kept
+                // only if it is within reach: no branch per candidate (about one in seven is).
+                let range = |seg: &Run| {
                     let (lo, hi) = (cell_start[seg.first as usize], cell_start[seg.end as usize]);
                     let lo = if seg.own { lo.max(own) } else { lo };
-                    // Every candidate is written and kept only if it is within reach: no
-                    // branch per candidate (about one in seven is).
-                    let mut w = entries.len();
-                    entries.resize(w + hi.saturating_sub(lo) as usize, Entry::default());
-                    for t in lo..hi {
-                        let q = packed[t as usize];
+                    (lo as usize, (hi as usize).max(lo as usize))
+                };
+                let candidates: usize = runs.iter().map(&range).map(|(lo, hi)| hi - lo).sum();
+                entries.resize(before + candidates, Entry::default());
+                let out = &mut entries[before..];
+                let mut w = 0;
+                for seg in runs {
+                    let s = shifts[seg.image as usize];
+                    let (lo, hi) = range(seg);
+                    let (qs, js) = (&packed[lo..hi], &grid.particles[lo..hi]);
+                    for (q, &j) in qs.iter().zip(js) {
                         let d = vec3::sub(vec3::add([q[0], q[1], q[2]], s), xi);
                         let reach = ri + q[3] + skin;
-                        entries[w] = Entry {
-                            j: grid.particles[t as usize],
+                        out[w] = Entry {
+                            j,
                             image: seg.image,
                             touching: false,
                         };
                         w += (vec3::norm2(d) < reach * reach) as usize;
                     }
-                    entries.truncate(w);
                 }
+                entries.truncate(before + w);
                 counts.push((entries.len() - before) as u32);
             }
             (counts, entries)

@@ -108,6 +108,26 @@ pub const FALLBACK_ENTER_SHARE: f64 = 0.15;
 pub const FALLBACK_MIN_STRETCH: u64 = 16;
 pub const FALLBACK_MAX_STRETCH: u64 = 1024;
 
+/// `max` as one instruction: a select, without `f64::max`'s NaN handling (the scans that use
+/// it report non-finite values by their own test).
+#[inline(always)]
+pub(crate) fn larger(a: f64, b: f64) -> f64 {
+    if b > a {
+        b
+    } else {
+        a
+    }
+}
+
+#[inline(always)]
+fn smaller(a: f64, b: f64) -> f64 {
+    if b < a {
+        b
+    } else {
+        a
+    }
+}
+
 /// The two largest of a set of non-negative values (squared displacements [m^2]): a pair that
 /// was not in the Verlet list has closed its gap by at most the sum of its two particles'
 /// displacements, so the list stays valid while the two largest displacements sum to less than
@@ -116,14 +136,14 @@ pub const FALLBACK_MAX_STRETCH: u64 = 1024;
 pub(crate) struct Top2(f64, f64);
 
 impl Top2 {
+    /// Branch-free (the per-particle scans of both schemes run it for every particle): the
+    /// largest of the old pair and x, and the larger of the old second and the smaller of the
+    /// old first and x, which is the same pair as the obvious branches give.
     #[inline]
     pub(crate) fn push(&mut self, x: f64) {
-        if x > self.0 {
-            self.1 = self.0;
-            self.0 = x;
-        } else if x > self.1 {
-            self.1 = x;
-        }
+        let first = self.0;
+        self.0 = larger(first, x);
+        self.1 = larger(self.1, smaller(first, x));
     }
     pub(crate) fn merge(mut self, o: Top2) -> Top2 {
         self.push(o.0);
@@ -141,14 +161,30 @@ impl Top2 {
 /// squared displacements since the list build [m^2], and the first particle that is not
 /// healthy (non-finite velocity or position, or a centre beyond a wall by more than its
 /// radius).
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub(crate) struct StepScan {
     pub v2_max: f64,
     pub d2: Top2,
-    pub bad: Option<usize>,
+    /// Index of the first unhealthy particle (`usize::MAX`: none).
+    first_bad: usize,
+}
+
+impl Default for StepScan {
+    fn default() -> Self {
+        StepScan {
+            v2_max: 0.0,
+            d2: Top2::default(),
+            first_bad: usize::MAX,
+        }
+    }
 }
 
 impl StepScan {
+    /// The first unhealthy particle, if any.
+    pub(crate) fn bad(&self) -> Option<usize> {
+        (self.first_bad != usize::MAX).then_some(self.first_bad)
+    }
+
     /// Adds particle i (visited in ascending order within a chunk); `lo`, `hi` are the wall
     /// planes (infinite on open axes).
     #[inline]
@@ -162,19 +198,19 @@ impl StepScan {
         lo: Vec3,
         hi: Vec3,
     ) {
-        self.v2_max = self.v2_max.max(vec3::norm2(v));
+        self.v2_max = larger(self.v2_max, vec3::norm2(v));
         self.d2.push(vec3::norm2(vec3::sub(x, reference)));
-        // NaN fails every comparison; open axes have infinite bounds.
+        // NaN fails every comparison; open axes have infinite bounds. A finite sum of the
+        // components is a finite vector (an infinite or NaN one makes the sum infinite or NaN).
         let ok = (x[0] > lo[0] - r)
             & (x[0] < hi[0] + r)
             & (x[1] > lo[1] - r)
             & (x[1] < hi[1] + r)
             & (x[2] > lo[2] - r)
             & (x[2] < hi[2] + r)
-            & vec3::is_finite(v);
-        if !ok && self.bad.is_none() {
-            self.bad = Some(i);
-        }
+            & (v[0].abs() + v[1].abs() + v[2].abs()).is_finite();
+        // The first bad particle, without a branch per particle.
+        self.first_bad = self.first_bad.min(if ok { usize::MAX } else { i });
     }
     /// Merges chunks given in ascending particle order (maxima do not depend on the order;
     /// the first bad particle is the one of lowest index, as in a serial scan).
@@ -182,7 +218,7 @@ impl StepScan {
         StepScan {
             v2_max: self.v2_max.max(o.v2_max),
             d2: self.d2.merge(o.d2),
-            bad: self.bad.or(o.bad),
+            first_bad: self.first_bad.min(o.first_bad),
         }
     }
 }
@@ -824,7 +860,7 @@ impl Simulation {
     /// displacements [m]), or the error for its first unhealthy particle.
     fn judge_scan(&self, scan: StepScan) -> Result<(f64, f64)> {
         let p = &self.particles;
-        if let Some(i) = scan.bad {
+        if let Some(i) = scan.bad() {
             let x = p.positions[i];
             let what = if vec3::is_finite(x) && vec3::is_finite(p.velocities[i]) {
                 "left the box through a wall"
@@ -893,7 +929,7 @@ impl Simulation {
         let results = par::map(items, |(((x, v), w), c)| {
             let mut max2 = Top2::default();
             let mut speed2 = 0.0f64;
-            let mut bad = None;
+            let mut first_bad = usize::MAX;
             for k in 0..x.len() {
                 let i = c[0] + k;
                 if pending {
@@ -901,7 +937,7 @@ impl Simulation {
                 }
                 soft::half_kick(&mut v[k], &mut w[k], &loads[i], im[i], ii[i], g, h, rotate);
                 x[k] = vec3::axpy(x[k], h, v[k]);
-                speed2 = speed2.max(vec3::norm2(v[k]));
+                speed2 = larger(speed2, vec3::norm2(v[k]));
                 let (p, r) = (x[k], radii[i]);
                 let ok = (p[0] > lo[0] - r)
                     & (p[0] < hi[0] + r)
@@ -909,12 +945,10 @@ impl Simulation {
                     & (p[1] < hi[1] + r)
                     & (p[2] > lo[2] - r)
                     & (p[2] < hi[2] + r);
-                if !ok && bad.is_none() {
-                    bad = Some(i);
-                }
+                first_bad = first_bad.min(if ok { usize::MAX } else { i });
                 max2.push(vec3::norm2(vec3::sub(x[k], refs[i])));
             }
-            (max2, speed2, bad)
+            (max2, speed2, (first_bad != usize::MAX).then_some(first_bad))
         });
         self.pending_kick = false;
         if let Some(i) = results.iter().find_map(|r| r.2) {

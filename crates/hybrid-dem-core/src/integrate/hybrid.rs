@@ -1634,38 +1634,49 @@ impl HybridState {
                 for (k, flag) in sp.iter_mut().enumerate() {
                     let i = c[0] + k;
                     let soft = status[i] == Status::Soft;
-                    let mut rec = Hot {
-                        x: p.positions[i],
-                        r: p.radii[i],
-                        v: p.velocities[i],
-                        special: soft,
-                    };
-                    // Most particles have no window record: one slot read.
-                    let mut e = HotExtra {
-                        soft,
-                        ..HotExtra::PLAIN
-                    };
-                    if windows.slot[i] != NONE {
-                        let w = &windows[i];
-                        if w.open_at(t_n) {
-                            e.lambda = w.lambda;
-                            e.tau_e = w.tau_e;
-                            e.partner = w.partner;
-                            e.wall = w.wall;
-                            rec.special = true;
-                        }
-                    }
+                    let slot = windows.slot[i];
                     *flag = NONE;
-                    if rec.special {
-                        // Numbered within the chunk here, globally below.
-                        *flag = ex.len() as u32;
-                        ex.push(e);
-                        // A special particle takes the full path: its predictions lapse,
-                        // and the pair pass sees that without reading its record.
-                        changed[k] = clock;
+                    let mut lambda = 0.0;
+                    if soft | (slot != NONE) {
+                        // Most particles have neither a window record nor SOFT.
+                        let mut e = HotExtra {
+                            soft,
+                            ..HotExtra::PLAIN
+                        };
+                        let mut special = soft;
+                        if slot != NONE {
+                            let w = &windows.pool[slot as usize];
+                            if w.open_at(t_n) {
+                                e.lambda = w.lambda;
+                                e.tau_e = w.tau_e;
+                                e.partner = w.partner;
+                                e.wall = w.wall;
+                                special = true;
+                            }
+                        }
+                        if special {
+                            // Numbered within the chunk here, globally below.
+                            *flag = ex.len() as u32;
+                            ex.push(e);
+                            // A special particle takes the full path: its predictions lapse,
+                            // and the pair pass sees that without reading its record.
+                            changed[k] = clock;
+                        }
+                        if soft {
+                            due.push(i as u32);
+                            continue;
+                        }
+                        lambda = e.lambda.max(0.0);
                     }
                     // Far from every wall for the whole step (most particles): no wall test.
-                    if e.soft | (0..3).any(|axis| near_wall(&rec, &e, axis)) {
+                    let (x, v, r) = (p.positions[i], p.velocities[i], p.radii[i]);
+                    let mut near = false;
+                    for axis in 0..3 {
+                        let reach = v[axis].abs() * dt + 0.5 * g[axis].abs() * dt * dt + lambda;
+                        near |= walled[axis]
+                            & ((x[axis] - r <= reach) | (lengths[axis] - x[axis] - r <= reach));
+                    }
+                    if near {
                         due.push(i as u32);
                     }
                 }
