@@ -21,6 +21,7 @@ from hybrid_dem.errors import (
     HybridDemWarning,
     NumericalError,
 )
+from hybrid_dem.memory import set_malloc_mmap_threshold
 from hybrid_dem.simulation import Simulation, Trace
 
 __all__ = [
@@ -34,5 +35,6 @@ __all__ = [
     "Trace",
     "__version__",
     "load_case",
+    "set_malloc_mmap_threshold",
     "validate_case",
 ]

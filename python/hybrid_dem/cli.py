@@ -20,6 +20,7 @@ import numpy as np
 import hybrid_dem as hd
 from hybrid_dem import _core, lammps, output
 from hybrid_dem.errors import ConfigError, HybridDemError, HybridDemWarning, NumericalError
+from hybrid_dem.memory import set_malloc_mmap_threshold
 
 #: CLI option -> (case-file section, key).
 OVERRIDES = {
@@ -619,6 +620,8 @@ def _show_warning(message: Any, category: Any, *args: Any, **kwargs: Any) -> Non
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    # Large arrays freed at every list rebuild go back to the OS (see hybrid_dem.memory).
+    set_malloc_mmap_threshold()
     try:
         with warnings.catch_warnings():
             warnings.showwarning = _show_warning
