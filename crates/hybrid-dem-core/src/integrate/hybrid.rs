@@ -742,6 +742,13 @@ pub struct HybridState {
 /// far above the round-off that the repeated free-flight updates add to the positions (about
 /// 1e-17 m per step even if it never cancelled, so 1e-11 m after 10^6 steps without a change),
 /// so a skipped pair is one the exact test would have rejected.
+///
+/// Stamps, in the hybrid's clock c of the step that sets them: a prediction made in step c is
+/// valid from step c + 1 (`made` = c + 1), as is a line changed by a commit in step c (that
+/// change comes after the step's predictions: `changed` = c + 1); a special particle (an open
+/// window or SOFT in step c) gets `changed` = c, so that no prediction made before holds in
+/// step c, while one made in step c from its stored line (the true path once its window has
+/// closed) holds from step c + 1 unless it is special again.
 #[derive(Debug, Clone, Default)]
 struct Predictions {
     /// The hybrid's own step counter.
@@ -752,7 +759,8 @@ struct Predictions {
     pairs: Vec<PairRecord>,
     /// Start of each particle's pairs in `pairs` (n + 1 entries).
     firsts: Vec<u32>,
-    /// Per particle: the last step in which its stored line changed.
+    /// Per particle: the step from which its stored line is the current one (see the stamps
+    /// above).
     changed: Vec<u32>,
     /// Test hook: when set, every skipped pair is checked with the exact test; the counts of
     /// pairs skipped and of those the exact test would have accepted (must stay zero).
@@ -767,8 +775,8 @@ struct PairRecord {
     i: u32,
     j: u32,
     image: u8,
-    /// Step at which the prediction was made (`STALE`: none), and the first step at which the
-    /// pair must be tested again.
+    /// Step from which the prediction holds (`STALE`: none; see [`Predictions`]), and the
+    /// first step at which the pair must be tested again.
     made: u32,
     next: u32,
 }
@@ -1780,7 +1788,7 @@ impl HybridState {
                     // pair `contact_time` could accept, so that only the rare candidates
                     // take the exact path below; a rejected pair learns when to look again.
                     if !may_touch(r, w, sigma, dt) {
-                        rec.made = clock;
+                        rec.made = clock + 1;
                         rec.next = clock.saturating_add(steps_to_contact(r, w, sigma, dt));
                         continue;
                     }
@@ -1793,6 +1801,11 @@ impl HybridState {
                 // Open windows without SOFT: both tests below use at most the inflated
                 // distance over at most the step, so the same prefilter applies to it.
                 if !(ei.soft || ej.soft || may_touch(r, w, sigma + ei.lambda + ej.lambda, dt)) {
+                    // From the next step on the stored lines are the true paths (a window
+                    // still open then makes the particle special again, a commit this step
+                    // changes its line): the lines' prediction holds from then.
+                    rec.made = clock + 1;
+                    rec.next = clock.saturating_add(steps_to_contact(r, w, sigma, dt));
                     continue;
                 }
                 if ei.soft || ej.soft {
@@ -2161,7 +2174,8 @@ impl HybridState {
     ) {
         let tau_c = t_n + bin.t_c;
         let g = self.gravity;
-        let now = self.predictions.clock;
+        // The line changes after this step's predictions were made (see `Predictions`).
+        let now = self.predictions.clock + 1;
         self.predictions.changed[bin.a as usize] = now;
         if bin.b != NONE {
             self.predictions.changed[bin.b as usize] = now;
@@ -2677,7 +2691,7 @@ impl HybridState {
         self.counters.sub_steps += (o.members.len() * self.n_sub) as u64;
         for (k, &g) in o.members.iter().enumerate() {
             let gi = g as usize;
-            self.predictions.changed[gi] = self.predictions.clock;
+            self.predictions.changed[gi] = self.predictions.clock + 1;
             p.positions[gi] = o.x[k];
             p.velocities[gi] = o.v[k];
             p.angular_velocities[gi] = o.w[k];
