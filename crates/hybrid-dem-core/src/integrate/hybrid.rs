@@ -781,6 +781,17 @@ struct PairRecord {
     next: u32,
 }
 
+impl PairRecord {
+    /// A placeholder, overwritten before use.
+    const UNSET: PairRecord = PairRecord {
+        i: NONE,
+        j: NONE,
+        image: 0,
+        made: STALE,
+        next: 0,
+    };
+}
+
 /// Relative inflation of sigma for the line predictions (see [`Predictions`]).
 const PREDICT_INFLATE: f64 = 1e-7;
 
@@ -1592,28 +1603,43 @@ impl HybridState {
             };
             pr.firsts.clear();
             crate::neighbor::fit(&mut pr.firsts, n + 1);
-            // Every pair once: half the list's entries.
-            crate::neighbor::fit(&mut pr.pairs, nl.entries.len() / 2);
+            pr.firsts.push(0);
             for i in 0..n {
-                pr.firsts.push(pr.pairs.len() as u32);
-                pr.pairs.extend(nl.upper(i).iter().map(|e| {
-                    let (made, next) = if carry {
-                        lookup(i, e.j, e.image)
-                            .or_else(|| lookup(e.j as usize, i as u32, 26 - e.image))
-                            .unwrap_or((STALE, 0))
-                    } else {
-                        (STALE, 0)
-                    };
-                    PairRecord {
-                        i: i as u32,
-                        j: e.j,
-                        image: e.image,
-                        made,
-                        next,
-                    }
-                }));
+                let own = nl.upper_end[i] - nl.start[i];
+                pr.firsts.push(pr.firsts[i] + own);
             }
-            pr.firsts.push(pr.pairs.len() as u32);
+            // Every pair once: half the list's entries; each particle chunk fills its own
+            // stretch (the lookups only read).
+            let total = pr.firsts[n] as usize;
+            crate::neighbor::fit(&mut pr.pairs, total);
+            pr.pairs.clear();
+            pr.pairs.resize(total, PairRecord::UNSET);
+            let pair_cuts: Vec<usize> = cuts.iter().map(|&i| pr.firsts[i] as usize).collect();
+            let parts: Vec<_> = par::split_at_cuts(&mut pr.pairs, &pair_cuts)
+                .into_iter()
+                .zip(cuts.windows(2))
+                .collect();
+            par::for_each(parts, |(recs, c)| {
+                let mut out = recs.iter_mut();
+                for i in c[0]..c[1] {
+                    for e in nl.upper(i) {
+                        let (made, next) = if carry {
+                            lookup(i, e.j, e.image)
+                                .or_else(|| lookup(e.j as usize, i as u32, 26 - e.image))
+                                .unwrap_or((STALE, 0))
+                        } else {
+                            (STALE, 0)
+                        };
+                        *out.next().expect("sized from the list") = PairRecord {
+                            i: i as u32,
+                            j: e.j,
+                            image: e.image,
+                            made,
+                            next,
+                        };
+                    }
+                }
+            });
             pr.builds = Some(nl.builds);
         }
         pr.changed.resize(n, 0);
