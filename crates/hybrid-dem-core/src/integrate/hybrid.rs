@@ -26,6 +26,7 @@
 //!   clusters: start from the exact state (E27 for open windows), velocity Verlet with
 //!           h = dt / n_sub (KDK), closure against the paths of the other particles at
 //!           every sub-step; on a hit absorb that body and restart from t_n          section 6
+//!           (in rounds: all clusters from the same state, then the merges in cluster order)
 //!           end: particles still overlapping become SOFT (contacts persist), the rest FREE
 //!   commit binaries: v+, w+, x(t_n+1) from E25, window record (section 4.4)
 //!   free flight x += v dt for everyone else
@@ -697,8 +698,6 @@ pub struct HybridState {
     binary_of: Vec<u32>,
     /// Per particle: cluster index + 1, or 0.
     cluster_of: Vec<u32>,
-    /// Per particle: local index inside the cluster being integrated.
-    local: Vec<u32>,
     /// Per union-find root: component index during classification (`NONE` otherwise).
     slot: Vec<u32>,
     /// Scratch: which particles are special this step (open window or SOFT), as each one's
@@ -728,8 +727,6 @@ pub struct HybridState {
     /// Line predictions of plain pairs (see [`Predictions`]; not saved, rebuilt as needed).
     #[serde(skip)]
     predictions: Predictions,
-    #[serde(skip)]
-    cluster_scratch: ClusterScratch,
     #[serde(skip)]
     buffers: StepBuffers,
 }
@@ -892,7 +889,6 @@ impl HybridState {
             uf: UnionFind::default(),
             binary_of: vec![0; n],
             cluster_of: vec![0; n],
-            local: vec![NONE; n],
             slot: vec![NONE; n],
             special: Vec::with_capacity(n),
             hot_extra: Vec::new(),
@@ -903,7 +899,6 @@ impl HybridState {
             binary_marked: Vec::new(),
             timings: Timings::default(),
             predictions: Predictions::default(),
-            cluster_scratch: ClusterScratch::default(),
             buffers: StepBuffers::default(),
         }
     }
@@ -946,7 +941,6 @@ impl HybridState {
         // Scratch that is in its reset state between steps: uniform, so moving it is enough.
         permute_in_place(&mut self.binary_of, perm, &mut done);
         permute_in_place(&mut self.cluster_of, perm, &mut done);
-        permute_in_place(&mut self.local, perm, &mut done);
         permute_in_place(&mut self.slot, perm, &mut done);
         permute_in_place(&mut self.forced, perm, &mut done);
         permute_in_place(&mut self.in_cluster, perm, &mut done);
@@ -1423,63 +1417,96 @@ impl HybridState {
                 self.cluster_of[i as usize] = k as u32 + 1;
             }
         }
-        let mut k = 0;
-        while k < clusters.len() {
-            if outcomes[k].is_some() || clusters[k].is_empty() {
-                k += 1;
-                continue;
+        // Rounds: every cluster without an outcome is integrated from the same state (pure
+        // functions of it, in parallel over fixed groups of clusters); then, in cluster
+        // order, a closure hit merges what it touched into the cluster (discarding the
+        // outcomes of clusters it absorbs), and the next round integrates the merged ones. The
+        // rounds depend on the state only, so any thread count gives the same clusters.
+        let mut scratches = std::mem::take(&mut self.buffers.cluster_scratches);
+        loop {
+            let pending: Vec<usize> = (0..clusters.len())
+                .filter(|&k| outcomes[k].is_none() && !clusters[k].is_empty())
+                .collect();
+            if pending.is_empty() {
+                break;
             }
-            match self.integrate_cluster(p, nl, ctx, &clusters[k], &binaries) {
-                Ok(outcome) => {
-                    outcomes[k] = Some(outcome);
-                    k += 1;
+            let groups: Vec<&[usize]> = pending.chunks(CLUSTER_GROUP).collect();
+            scratches.resize_with(groups.len().max(scratches.len()), ClusterScratch::default);
+            let results = {
+                let (this, clusters, binaries) = (&*self, &clusters, &binaries);
+                let items: Vec<_> = groups.into_iter().zip(scratches.iter_mut()).collect();
+                par::map(items, |(ks, scratch)| {
+                    ks.iter()
+                        .map(|&k| {
+                            (
+                                k,
+                                this.integrate_cluster_in(
+                                    p,
+                                    nl,
+                                    ctx,
+                                    &clusters[k],
+                                    binaries,
+                                    scratch,
+                                ),
+                            )
+                        })
+                        .collect::<Vec<_>>()
+                })
+            };
+            for (k, result) in results.into_iter().flatten() {
+                if clusters[k].is_empty() {
+                    continue; // absorbed by an earlier cluster of this round
                 }
-                Err(hits) => {
-                    self.counters.closure_restarts += 1;
-                    let mut add: Vec<u32> = hits;
-                    let mut i = 0;
-                    while i < add.len() {
-                        let q = add[i] as usize;
-                        i += 1;
-                        let w = self.windows[q];
-                        if w.open_at(t_n) && w.partner != NONE && !add.contains(&w.partner) {
-                            add.push(w.partner);
-                        }
-                        if let kb @ 1.. = self.binary_of[q] {
-                            let bin = &mut binaries[kb as usize - 1];
-                            for r in [bin.a, bin.b] {
-                                if r != NONE && !add.contains(&r) {
-                                    add.push(r);
-                                }
+                match result {
+                    Ok(outcome) => outcomes[k] = Some(outcome),
+                    Err(hits) => {
+                        self.counters.closure_restarts += 1;
+                        let mut add: Vec<u32> = hits;
+                        let mut i = 0;
+                        while i < add.len() {
+                            let q = add[i] as usize;
+                            i += 1;
+                            let w = self.windows[q];
+                            if w.open_at(t_n) && w.partner != NONE && !add.contains(&w.partner) {
+                                add.push(w.partner);
                             }
-                            self.binary_of[bin.a as usize] = 0;
-                            if bin.b != NONE {
-                                self.binary_of[bin.b as usize] = 0;
-                            }
-                            bin.a = NONE;
-                        }
-                        if let kc @ 1.. = self.cluster_of[q] {
-                            let kc = kc as usize - 1;
-                            if kc != k {
-                                for r in std::mem::take(&mut clusters[kc]) {
-                                    if !add.contains(&r) {
+                            if let kb @ 1.. = self.binary_of[q] {
+                                let bin = &mut binaries[kb as usize - 1];
+                                for r in [bin.a, bin.b] {
+                                    if r != NONE && !add.contains(&r) {
                                         add.push(r);
                                     }
                                 }
-                                outcomes[kc] = None;
+                                self.binary_of[bin.a as usize] = 0;
+                                if bin.b != NONE {
+                                    self.binary_of[bin.b as usize] = 0;
+                                }
+                                bin.a = NONE;
+                            }
+                            if let kc @ 1.. = self.cluster_of[q] {
+                                let kc = kc as usize - 1;
+                                if kc != k {
+                                    for r in std::mem::take(&mut clusters[kc]) {
+                                        if !add.contains(&r) {
+                                            add.push(r);
+                                        }
+                                    }
+                                    outcomes[kc] = None;
+                                }
                             }
                         }
-                    }
-                    let c = &mut clusters[k];
-                    c.extend(add);
-                    c.sort_unstable();
-                    c.dedup();
-                    for &q in c.iter() {
-                        self.cluster_of[q as usize] = k as u32 + 1;
+                        let c = &mut clusters[k];
+                        c.extend(add);
+                        c.sort_unstable();
+                        c.dedup();
+                        for &q in c.iter() {
+                            self.cluster_of[q as usize] = k as u32 + 1;
+                        }
                     }
                 }
             }
         }
+        self.buffers.cluster_scratches = scratches;
         self.timings.clusters += lap(&mut clock);
         for outcome in outcomes.drain(..).flatten() {
             self.commit_cluster(p, outcome, events);
@@ -2296,25 +2323,11 @@ impl HybridState {
     }
 
     /// Integrates one cluster over the step (spec section 6) from the stored state (the exact
-    /// one, reconstructed with E27 for open windows). On a closure hit returns the bodies hit
-    /// (the caller absorbs them and restarts); otherwise the outcome, to be committed.
-    fn integrate_cluster(
-        &mut self,
-        p: &Particles,
-        nl: &NeighborList,
-        ctx: &StepContext,
-        members: &[u32],
-        binaries: &[Binary],
-    ) -> std::result::Result<ClusterOutcome, Vec<u32>> {
-        let mut scratch = std::mem::take(&mut self.cluster_scratch);
-        let out = self.integrate_cluster_in(p, nl, ctx, members, binaries, &mut scratch);
-        self.cluster_scratch = scratch;
-        out
-    }
-
-    /// [`HybridState::integrate_cluster`] with the working arrays of an earlier cluster.
+    /// one, reconstructed with E27 for open windows), in the working arrays of an earlier
+    /// cluster. On a closure hit returns the bodies hit (the caller absorbs them and restarts);
+    /// otherwise the outcome, to be committed. Reads the state only.
     fn integrate_cluster_in(
-        &mut self,
+        &self,
         p: &Particles,
         nl: &NeighborList,
         ctx: &StepContext,
@@ -2361,9 +2374,8 @@ impl HybridState {
         if !missing.is_empty() {
             return Err(missing);
         }
-        for (k, &g) in members.iter().enumerate() {
-            self.local[g as usize] = k as u32;
-        }
+        // Members are in ascending order: a member's local index is its place there.
+        let local = |g: u32| members.binary_search(&g).expect("a member") as u32;
         let mut x: Vec<Vec3> = members.iter().map(|&g| p.positions[g as usize]).collect();
         let mut v: Vec<Vec3> = members.iter().map(|&g| p.velocities[g as usize]).collect();
         let mut w: Vec<Vec3> = members
@@ -2391,7 +2403,7 @@ impl HybridState {
                     continue;
                 }
                 let pb = win.partner as usize;
-                let kb = self.local[pb] as usize;
+                let kb = local(win.partner) as usize;
                 let stored = stored_a + kinetic(masses[kb], inv_i[kb], v[kb], w[kb]);
                 let sigma = radii[k] + radii[kb];
                 let (xa, va, xb, vb, delta, wa, wb) = reconstruct_pair(
@@ -2439,9 +2451,9 @@ impl HybridState {
         for (k, &g) in members.iter().enumerate() {
             for e in nl.of(g as usize) {
                 let shift = ctx.shifts[e.image as usize];
-                if members.binary_search(&e.j).is_ok() {
+                if let Ok(kj) = members.binary_search(&e.j) {
                     if e.j > g {
-                        pairs.push((k as u32, self.local[e.j as usize], shift));
+                        pairs.push((k as u32, kj as u32, shift));
                     }
                 } else {
                     outside.push((k as u32, e.j, shift));
@@ -2457,9 +2469,6 @@ impl HybridState {
                 )
             }),
         );
-        for &g in members {
-            self.local[g as usize] = NONE;
-        }
         let mut events: Vec<(f64, ContactChange)> = Vec::new();
         let mut dissipated = 0.0;
         let mut dissipated_t = 0.0;
@@ -2767,6 +2776,8 @@ struct StepBuffers {
     binary_roots: Vec<u32>,
     members: Vec<u32>,
     outcomes: Vec<Option<ClusterOutcome>>,
+    /// Working arrays of each group of clusters integrated together.
+    cluster_scratches: Vec<ClusterScratch>,
 }
 
 impl Clone for StepBuffers {
@@ -2775,6 +2786,10 @@ impl Clone for StepBuffers {
         StepBuffers::default()
     }
 }
+
+/// Clusters per work item of a round of cluster integrations (a fixed grouping, so that the
+/// work and its results do not depend on the thread count).
+const CLUSTER_GROUP: usize = 4;
 
 /// Working arrays of a cluster integration, kept from one cluster to the next so that a
 /// cluster allocates only what its outcome carries away.
