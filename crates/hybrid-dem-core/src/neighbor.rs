@@ -60,17 +60,38 @@ impl CellGrid {
         let n = positions.len();
         let mut origin = [0.0; 3];
         let mut extent = [0.0; 3];
+        // The bounds of the positions, per fixed chunk in parallel (min and max do not depend
+        // on the order).
+        let cuts = par::chunk_cuts(n);
+        let ranges: Vec<(usize, usize)> = cuts.windows(2).map(|w| (w[0], w[1])).collect();
+        let bounds = par::map(ranges.clone(), |(a, b)| {
+            positions[a..b].iter().fold(
+                ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]),
+                |(mut lo, mut hi), x| {
+                    for k in 0..3 {
+                        lo[k] = lo[k].min(x[k]);
+                        hi[k] = hi[k].max(x[k]);
+                    }
+                    (lo, hi)
+                },
+            )
+        });
+        let (lo, hi) = bounds.into_iter().fold(
+            ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]),
+            |(mut lo, mut hi), (l, h)| {
+                for k in 0..3 {
+                    lo[k] = lo[k].min(l[k]);
+                    hi[k] = hi[k].max(h[k]);
+                }
+                (lo, hi)
+            },
+        );
         for k in 0..3 {
             if domain.periodic[k] {
                 extent[k] = domain.lengths.expect("periodic axis has a length")[k];
             } else {
-                let (lo, hi) = positions
-                    .iter()
-                    .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), x| {
-                        (lo.min(x[k]), hi.max(x[k]))
-                    });
-                origin[k] = lo;
-                extent[k] = (hi - lo).max(0.0);
+                origin[k] = lo[k];
+                extent[k] = (hi[k] - lo[k]).max(0.0);
             }
         }
         // Cap the number of cells near 2N (a dilute gas in a huge domain must not allocate a
@@ -102,12 +123,23 @@ impl CellGrid {
             periodic: domain.periodic,
             cell_start: vec![0; dims[0] * dims[1] * dims[2] + 1],
             particles: vec![0; n],
-            cell_of: vec![0; n],
+            cell_of: Vec::with_capacity(n),
         };
+        {
+            let g = &grid;
+            let cells: Vec<Vec<u32>> = par::map(ranges, |(a, b)| {
+                positions[a..b]
+                    .iter()
+                    .map(|&x| g.cell_index(g.coords(x)) as u32)
+                    .collect()
+            });
+            grid.cell_of.clear();
+            for c in cells {
+                grid.cell_of.extend(c);
+            }
+        }
         for i in 0..n {
-            let c = grid.cell_index(grid.coords(positions[i]));
-            grid.cell_of[i] = c as u32;
-            grid.cell_start[c + 1] += 1;
+            grid.cell_start[grid.cell_of[i] as usize + 1] += 1;
         }
         for c in 0..grid.cell_start.len() - 1 {
             grid.cell_start[c + 1] += grid.cell_start[c];

@@ -1188,13 +1188,24 @@ impl Simulation {
             // Stored velocities are post-collision for open binaries (kinetic energy of an
             // elastic gas stays flat); their loss is booked at once; elastic energy is that of the
             // persistent soft contacts of clusters.
+            // Sums per fixed chunk, added in chunk order: the same for any thread count.
             let p = &self.particles;
             let g = self.gravity;
+            let ranges: Vec<(usize, usize)> = self.cuts.windows(2).map(|w| (w[0], w[1])).collect();
+            let parts = par::map(ranges, |(a, b)| {
+                let mut s = [0.0f64; 3];
+                for i in a..b {
+                    s[0] += 0.5 * p.masses[i] * vec3::norm2(p.velocities[i]);
+                    s[1] += 0.5 * p.inertia(i) * vec3::norm2(p.angular_velocities[i]);
+                    s[2] -= p.masses[i] * vec3::dot(g, p.positions[i]);
+                }
+                s
+            });
             let (mut kin, mut rot, mut pot) = (0.0, 0.0, 0.0);
-            for i in 0..p.len() {
-                kin += 0.5 * p.masses[i] * vec3::norm2(p.velocities[i]);
-                rot += 0.5 * p.inertia(i) * vec3::norm2(p.angular_velocities[i]);
-                pot -= p.masses[i] * vec3::dot(g, p.positions[i]);
+            for s in parts {
+                kin += s[0];
+                rot += s[1];
+                pot += s[2];
             }
             let (pp, pw) = self.tracker.open_contacts();
             return Sample {
