@@ -60,6 +60,21 @@ where
     items.into_iter().map(f).collect()
 }
 
+/// Sorts `v` by `cmp`, in parallel when the feature is on and the current pool has more than
+/// one thread. `cmp` must order every field of the items (items that compare equal are equal),
+/// so that the unstable sorts of one and of several threads give the same slice.
+pub fn sort_unstable_by<T, F>(v: &mut [T], cmp: F)
+where
+    T: Send,
+    F: Fn(&T, &T) -> std::cmp::Ordering + Sync,
+{
+    #[cfg(feature = "parallel")]
+    if rayon::current_num_threads() > 1 {
+        return v.par_sort_unstable_by(cmp);
+    }
+    v.sort_unstable_by(cmp);
+}
+
 /// Runs `f` inside `pool` if one is given (fixed thread count), else on the global pool.
 pub struct Threads {
     #[cfg(feature = "parallel")]

@@ -808,8 +808,9 @@ impl Simulation {
         let state = self.hybrid.as_mut().expect("hybrid state");
         let scan = state.step(&mut self.particles, &self.neighbors, &ctx, &mut events);
         // Feed the contact events in time order; at equal times ends first (they never coexisted).
+        // The key orders every field of an event.
         let mut t = Instant::now();
-        events.sort_unstable_by(|a, b| {
+        par::sort_unstable_by(&mut events, |a, b| {
             a.0.total_cmp(&b.0)
                 .then(a.1.started.cmp(&b.1.started))
                 .then(a.1.particle.cmp(&b.1.particle))
