@@ -16,7 +16,7 @@ import sys
 from hybrid_dem.errors import ConfigError
 
 #: Blocks of at least this many bytes are mapped from and returned to the operating system
-#: directly [bytes]. At N = 1e6 (hybrid, 0.1 s, 2 threads) the resident peak was 461 - 478 bytes
+#: directly [bytes]. At N = 1e6 (hybrid, 0.1 s, 2 threads) the resident peak was 461 - 487 bytes
 #: per particle with it against 564 without; at N = 1e5 the wall time did not change measurably.
 DEFAULT_MMAP_THRESHOLD = 1 << 20
 
