@@ -111,7 +111,7 @@ pub const FALLBACK_MAX_STRETCH: u64 = 1024;
 /// `max` as one instruction: a select, without `f64::max`'s NaN handling (the scans that use
 /// it report non-finite values by their own test).
 #[inline(always)]
-pub(crate) fn larger(a: f64, b: f64) -> f64 {
+fn larger(a: f64, b: f64) -> f64 {
     if b > a {
         b
     } else {

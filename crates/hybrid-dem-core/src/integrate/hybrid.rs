@@ -1671,10 +1671,10 @@ impl HybridState {
         }
         pr.changed.resize(n, 0);
         // Within reach of a wall of `axis` during the step (walls only).
-        let near_wall = |hi: &Hot, ei: &HotExtra, axis: usize| {
-            let reach = hi.v[axis].abs() * dt + 0.5 * g[axis].abs() * dt * dt + ei.lambda.max(0.0);
-            walled[axis]
-                & ((hi.x[axis] - hi.r <= reach) | (lengths[axis] - hi.x[axis] - hi.r <= reach))
+        // (`lambda` [m]: the particle's window margin, 0 without one.)
+        let near_wall = |x: Vec3, v: Vec3, r: f64, lambda: f64, axis: usize| {
+            let reach = v[axis].abs() * dt + 0.5 * g[axis].abs() * dt * dt + lambda;
+            walled[axis] & ((x[axis] - r <= reach) | (lengths[axis] - x[axis] - r <= reach))
         };
         let wall_due: Vec<Vec<u32>>;
         let mut special = std::mem::take(&mut self.special);
@@ -1731,13 +1731,7 @@ impl HybridState {
                     }
                     // Far from every wall for the whole step (most particles): no wall test.
                     let (x, v, r) = (p.positions[i], p.velocities[i], p.radii[i]);
-                    let mut near = false;
-                    for axis in 0..3 {
-                        let reach = v[axis].abs() * dt + 0.5 * g[axis].abs() * dt * dt + lambda;
-                        near |= walled[axis]
-                            & ((x[axis] - r <= reach) | (lengths[axis] - x[axis] - r <= reach));
-                    }
-                    if near {
+                    if (0..3).fold(false, |near, axis| near | near_wall(x, v, r, lambda, axis)) {
                         due.push(i as u32);
                     }
                 }
@@ -1902,7 +1896,7 @@ impl HybridState {
                     if !walled[axis] {
                         continue;
                     }
-                    if !ei.soft && !near_wall(&hi, &ei, axis) {
+                    if !ei.soft && !near_wall(hi.x, hi.v, hi.r, ei.lambda.max(0.0), axis) {
                         continue;
                     }
                     for upper in [false, true] {
