@@ -64,28 +64,21 @@ impl CellGrid {
         // on the order).
         let cuts = par::chunk_cuts(n);
         let ranges: Vec<(usize, usize)> = cuts.windows(2).map(|w| (w[0], w[1])).collect();
+        type Bounds = ([f64; 3], [f64; 3]);
+        let widen = |(mut lo, mut hi): Bounds, (l, h): Bounds| {
+            for k in 0..3 {
+                lo[k] = lo[k].min(l[k]);
+                hi[k] = hi[k].max(h[k]);
+            }
+            (lo, hi)
+        };
+        let none: Bounds = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
         let bounds = par::map(ranges.clone(), |(a, b)| {
-            positions[a..b].iter().fold(
-                ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]),
-                |(mut lo, mut hi), x| {
-                    for k in 0..3 {
-                        lo[k] = lo[k].min(x[k]);
-                        hi[k] = hi[k].max(x[k]);
-                    }
-                    (lo, hi)
-                },
-            )
+            positions[a..b]
+                .iter()
+                .fold(none, |acc, &x| widen(acc, (x, x)))
         });
-        let (lo, hi) = bounds.into_iter().fold(
-            ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]),
-            |(mut lo, mut hi), (l, h)| {
-                for k in 0..3 {
-                    lo[k] = lo[k].min(l[k]);
-                    hi[k] = hi[k].max(h[k]);
-                }
-                (lo, hi)
-            },
-        );
+        let (lo, hi) = bounds.into_iter().fold(none, widen);
         for k in 0..3 {
             if domain.periodic[k] {
                 extent[k] = domain.lengths.expect("periodic axis has a length")[k];
