@@ -1,14 +1,15 @@
 //! Same seed and inputs give bit-identical results whatever the thread count: the packing (its
 //! Monte-Carlo cells draw from per-cell streams), a frictional, dissipative soft-sphere run with
 //! gravity, walls on two axes and one periodic axis, and a dissipative hybrid run (its parallel
-//! contact-graph pass replays its findings in particle order), which also re-sorts its particle
-//! storage every other neighbour-list build.
+//! contact-graph pass replays its findings in particle order, its clusters are integrated in
+//! parallel rounds), which also re-sorts its particle storage every other neighbour-list build.
 
 use hybrid_dem_core::vec3::Vec3;
 use hybrid_dem_core::*;
 
-/// Positions, velocities and angular velocities as bits, and the statistics and the last sample.
-type Outcome = (Vec<u64>, String);
+/// Positions, velocities and angular velocities as bits, the statistics and the last sample, and
+/// the number of cluster closure restarts.
+type Outcome = (Vec<u64>, String, u64);
 
 fn run(
     threads: usize,
@@ -45,9 +46,11 @@ fn run(
             .flatten()
             .map(|x| x.to_bits())
             .collect();
+        let stats = sim.collision_statistics();
         (
             bits,
-            format!("{:?} {:?}", sim.collision_statistics(), sim.sample()),
+            format!("{:?} {:?}", stats, sim.sample()),
+            stats.closure_restarts,
         )
     })
 }
@@ -58,7 +61,7 @@ fn assert_thread_independent(
     gravity: Vec3,
     steps: u64,
     sort_every: Option<u64>,
-) {
+) -> Outcome {
     let a = run(1, scheme, box_.clone(), gravity, steps, sort_every);
     let b = run(2, scheme, box_, gravity, steps, sort_every);
     assert!(
@@ -69,6 +72,7 @@ fn assert_thread_independent(
         a.1, b.1,
         "{scheme:?}: statistics differ between 1 and 2 threads"
     );
+    a
 }
 
 #[test]
@@ -95,5 +99,8 @@ fn hybrid_one_and_two_threads_are_bit_identical() {
         equilibration_sweeps: 100,
         ..Default::default()
     };
-    assert_thread_independent(Scheme::Hybrid, b, [0.0; 3], 150, Some(2));
+    let a = assert_thread_independent(Scheme::Hybrid, b, [0.0; 3], 150, Some(2));
+    // The clusters are integrated in parallel rounds and merged on closure hits: the run must
+    // have some, or the comparison says nothing about them.
+    assert!(a.2 > 0, "no closure restart in the dense run");
 }
