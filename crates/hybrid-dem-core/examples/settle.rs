@@ -32,7 +32,7 @@ fn main() {
         sim.run_until((next + 0.05f64).min(end), None).unwrap();
         next += 0.05;
         let s = sim.sample();
-        let z = &sim.particles.positions;
+        let z = &sim.particles().positions;
         let mean = z.iter().map(|x| x[2]).sum::<f64>() / n as f64;
         println!(
             "t {:.3} KE {:.3e} mean z {:.5e} contacts pp {} pw {} wall {:.2}s",
@@ -56,7 +56,7 @@ fn main() {
         .map(|s| (s.particle_contacts + s.wall_contacts) as f64)
         .sum::<f64>()
         / tail.len() as f64;
-    let z = &sim.particles.positions;
+    let z = &sim.particles().positions;
     let mean = z.iter().map(|x| x[2]).sum::<f64>() / n as f64;
     println!(
         "end: mean z {mean:.5e} m, contacts averaged over {} samples {avg:.1}, wall {:.2}s",

@@ -242,7 +242,10 @@ pub struct Fallback {
 
 #[derive(Debug, serde::Serialize, serde::Deserialize)]
 pub struct Simulation {
-    pub particles: Particles,
+    /// Read from outside through [`Simulation::particles`]: the step's records (the neighbour
+    /// list, the hybrid's line predictions, the soft scheme's forces) hold only while the
+    /// particles change by the steps alone.
+    particles: Particles,
     pub domain: Domain,
     pub law: ContactLaw,
     pub gravity: Vec3,
@@ -391,6 +394,11 @@ impl Simulation {
     pub fn time(&self) -> f64 {
         self.step as f64 * self.dt
     }
+    /// The particles (storage order; `ids` maps storage to input order) [SI units].
+    pub fn particles(&self) -> &Particles {
+        &self.particles
+    }
+
     /// Uses `threads` workers from now on (`None` = all cores); results do not depend on it.
     /// Rebuilds what a checkpoint does not store because it follows from the rest.
     pub(crate) fn restore_derived(&mut self) {
@@ -538,10 +546,6 @@ impl Simulation {
     /// (and at step 0 if nothing has been sampled yet).
     pub fn run_steps(&mut self, n: u64, sample_interval: u64) -> Result<()> {
         let interval = sample_interval.max(1);
-        // The caller may have changed particles since the last run.
-        if let Some(h) = self.hybrid.as_mut() {
-            h.forget_predictions();
-        }
         let threads = self.threads.clone();
         threads.install(|| {
             if self.samples.is_empty() {

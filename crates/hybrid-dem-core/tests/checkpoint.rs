@@ -39,7 +39,7 @@ fn sim(scheme: Scheme, friction: f64, threads: usize) -> Simulation {
 /// Everything a user can observe of a state, bit for bit.
 fn fingerprint(s: &Simulation) -> (Vec<u64>, String, u64) {
     let sample = s.sample();
-    let p = &s.particles;
+    let p = s.particles();
     let bits = p
         .positions
         .iter()

@@ -37,7 +37,7 @@ fn run(
         };
         let mut sim = Simulation::new(p, c.domain, &params).unwrap();
         sim.run_steps(steps, 100).unwrap();
-        let q = &sim.particles;
+        let q = sim.particles();
         let bits = q
             .positions
             .iter()

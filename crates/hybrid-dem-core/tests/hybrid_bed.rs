@@ -45,7 +45,7 @@ fn bed(scheme: Scheme, seed: u64, friction: f64) -> Simulation {
 }
 
 fn mean_height(sim: &Simulation) -> f64 {
-    let z = &sim.particles.positions;
+    let z = &sim.particles().positions;
     z.iter().map(|x| x[2]).sum::<f64>() / z.len() as f64
 }
 
@@ -65,7 +65,7 @@ fn settle_both(friction: f64) -> [(f64, f64); 2] {
     for scheme in [Scheme::Soft, Scheme::Hybrid] {
         let mut sim = bed(scheme, 1, friction);
         let l = sim.domain.lengths.unwrap()[2];
-        let scale = sim.particles.masses.iter().sum::<f64>() * G * l;
+        let scale = sim.particles().masses.iter().sum::<f64>() * G * l;
         let e0 = sim.sample().total();
         sim.run_until(settle, Some(0.01)).unwrap();
         sim.run_until(settle + hold, Some(0.005)).unwrap();

@@ -39,7 +39,7 @@ fn sim(
 }
 
 fn gn(s: &Simulation, n: [f64; 3]) -> f64 {
-    let v = &s.particles.velocities;
+    let v = &s.particles().velocities;
     vec3::dot(vec3::sub(v[0], v[1]), n)
 }
 
@@ -95,10 +95,10 @@ fn head_on_binaries_are_exact_at_any_phase() {
                 (ratio + e).abs() <= 1e-12 * e,
                 "e={e} phase={phase}: g+/g- = {ratio}"
             );
-            let p = h.particles.momentum();
+            let p = h.particles().momentum();
             assert!(vec3::norm(p) <= 1e-18, "momentum {p:?}");
             if e == 1.0 {
-                let k0 = 2.0 * 0.5 * h.particles.masses[0] * u * u;
+                let k0 = 2.0 * 0.5 * h.particles().masses[0] * u * u;
                 let k1 = h.sample().kinetic();
                 assert!(
                     (k1 / k0 - 1.0).abs() <= 1e-14,
@@ -107,8 +107,8 @@ fn head_on_binaries_are_exact_at_any_phase() {
             }
             for i in 0..2 {
                 let dx = vec3::norm(vec3::sub(
-                    h.particles.positions[i],
-                    s.particles.positions[i],
+                    h.particles().positions[i],
+                    s.particles().positions[i],
                 ));
                 assert!(
                     dx <= 1e-9,
@@ -132,8 +132,8 @@ fn oblique_and_unequal_binaries() {
         let (h, s) = pair_runs(x.clone(), v.clone(), r, e, t_end);
         // Deflection: the velocity change of each particle, hybrid vs fine soft.
         for i in 0..2 {
-            let dv_h = vec3::sub(h.particles.velocities[i], v[i]);
-            let dv_s = vec3::sub(s.particles.velocities[i], v[i]);
+            let dv_h = vec3::sub(h.particles().velocities[i], v[i]);
+            let dv_s = vec3::sub(s.particles().velocities[i], v[i]);
             let rel = vec3::norm(vec3::sub(dv_h, dv_s)) / vec3::norm(dv_s);
             assert!(
                 rel <= 1e-3,
@@ -159,10 +159,10 @@ fn oblique_and_unequal_binaries() {
             gn(&h, n) / g0
         );
         let p0 = vec3::add(
-            vec3::scale(v[0], h.particles.masses[0]),
-            vec3::scale(v[1], h.particles.masses[1]),
+            vec3::scale(v[0], h.particles().masses[0]),
+            vec3::scale(v[1], h.particles().masses[1]),
         );
-        let dp = vec3::norm(vec3::sub(h.particles.momentum(), p0));
+        let dp = vec3::norm(vec3::sub(h.particles().momentum(), p0));
         assert!(dp <= 1e-15 * vec3::norm(p0), "momentum changed by {dp:e}");
     }
 }
@@ -194,7 +194,7 @@ fn wall_binaries_are_exact_and_span_steps() {
             let t_end = 4.0 * dt;
             h.run_until(t_end, None).unwrap();
             s.run_until(t_end, None).unwrap();
-            let v = h.particles.velocities[0];
+            let v = h.particles().velocities[0];
             assert!(
                 (v[0] / u - e).abs() <= 1e-12,
                 "e={e}: wall restitution {}",
@@ -202,8 +202,8 @@ fn wall_binaries_are_exact_and_span_steps() {
             );
             assert_eq!(v[1], 0.02, "tangential velocity unchanged");
             let dx = vec3::norm(vec3::sub(
-                h.particles.positions[0],
-                s.particles.positions[0],
+                h.particles().positions[0],
+                s.particles().positions[0],
             ));
             assert!(
                 dx <= 1e-9,
@@ -235,8 +235,8 @@ fn three_body(
     h.run_until(t_end, None).unwrap();
     s.run_until(t_end, None).unwrap();
     (
-        h.particles.velocities.clone(),
-        s.particles.velocities.clone(),
+        h.particles().velocities.clone(),
+        s.particles().velocities.clone(),
         h,
     )
 }
@@ -327,7 +327,7 @@ fn momentum_is_conserved_in_a_periodic_box() {
         stats.analytic_binaries > 100 && stats.clusters > 10,
         "{stats:?}"
     );
-    let p1 = sim.particles.momentum();
+    let p1 = sim.particles().momentum();
     for k in 0..3 {
         assert!(
             (p1[k] - p0[k]).abs() <= 1e-13 * scale,

@@ -62,8 +62,11 @@ fn wall(scheme: Scheme, mu: f64, e: f64, u: f64, ut: f64, spin: f64) -> Simulati
 
 /// (rebound angle of particle 0's velocity from the x axis [rad], its spin about z [rad/s]).
 fn outcome(s: &Simulation) -> (f64, f64) {
-    let v = s.particles.velocities[0];
-    (v[1].atan2(v[0].abs()), s.particles.angular_velocities[0][2])
+    let v = s.particles().velocities[0];
+    (
+        v[1].atan2(v[0].abs()),
+        s.particles().angular_velocities[0][2],
+    )
 }
 
 #[test]

@@ -43,13 +43,13 @@ fn apexes(sim: &mut Simulation, bounces: usize) -> Vec<f64> {
     for _ in 0..2_000_000 {
         sim.run_steps(1, u64::MAX).unwrap();
         let s = sim.sample();
-        let rising = sim.particles.velocities[0][2] > 0.0 && s.contacts() == 0;
+        let rising = sim.particles().velocities[0][2] > 0.0 && s.contacts() == 0;
         if rising && !was_rising {
             // Let any dashpot band or window finish: read the apex from a later free state.
             sim.run_steps(3, u64::MAX).unwrap();
             let (z, vz) = (
-                sim.particles.positions[0][2],
-                sim.particles.velocities[0][2],
+                sim.particles().positions[0][2],
+                sim.particles().velocities[0][2],
             );
             out.push(z - D / 2.0 + vz * vz / (2.0 * G));
             if out.len() == bounces {
@@ -106,7 +106,7 @@ fn bouncing_ball_conserves_energy_with_dissipation() {
         h.run_steps(10, u64::MAX).unwrap();
         worst = worst.max((energy(&h) - e0).abs());
     }
-    let scale = h.particles.masses[0] * G * 5e-3;
+    let scale = h.particles().masses[0] * G * 5e-3;
     println!("max |E + D - E0| / (m g h0) = {:.2e}", worst / scale);
     assert!(h.collision_statistics().wall_contacts >= 3);
     // Between windows the stored state is exact; while one is open the stored (asymptotic)
@@ -134,8 +134,8 @@ fn falling_pair_collides_as_without_gravity() {
         let s = sim.collision_statistics();
         assert_eq!(s.binary, 1, "one binary collision");
         (
-            sim.particles.positions.clone(),
-            sim.particles.velocities.clone(),
+            sim.particles().positions.clone(),
+            sim.particles().velocities.clone(),
             t,
         )
     };

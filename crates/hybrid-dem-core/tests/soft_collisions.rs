@@ -81,7 +81,7 @@ fn head_on(e: f64, dt_factor: f64, phase: f64) -> (f64, u64, f64) {
     .unwrap();
     let mut sim = Simulation::new(p, Domain::unbounded(), &params(e, 0.0, dt_factor)).unwrap();
     let steps = collide(&mut sim);
-    let v = &sim.particles.velocities;
+    let v = &sim.particles().velocities;
     let rebound = (v[1][0] - v[0][0]) / (2.0 * u);
     (rebound, steps, sim.collision_time() / dt)
 }
@@ -108,7 +108,7 @@ fn wall(e: f64, dt_factor: f64, phase: f64) -> (f64, u64, f64) {
     let dt = mk(D).dt();
     let mut sim = mk((3.0 + phase) * dt * u);
     let steps = collide(&mut sim);
-    let rebound = sim.particles.velocities[0][0] / u;
+    let rebound = sim.particles().velocities[0][0] / u;
     (rebound, steps, sim.collision_time() / dt)
 }
 
@@ -171,7 +171,7 @@ fn oblique_frictionless_leaves_tangential_velocity_unchanged() {
     let n = vec3::sub(vec3::axpy(x0[1], t_c, v0[1]), vec3::axpy(x0[0], t_c, v0[0]));
     let n = vec3::scale(n, 1.0 / vec3::norm(n));
     collide(&mut sim);
-    let s = &sim.particles;
+    let s = sim.particles();
     for i in 0..2 {
         assert_eq!(
             s.angular_velocities[i], [0.0; 3],
@@ -220,7 +220,7 @@ fn frictional_collision_respects_coulomb_and_angular_momentum() {
     let v0 = p.velocities[0];
     let mut sim = Simulation::new(p, Domain::unbounded(), &params(0.9, mu, 100.0)).unwrap();
     collide(&mut sim);
-    let s = &sim.particles;
+    let s = sim.particles();
     // Impulse on particle 0, split along the (mean) contact normal.
     let j = vec3::scale(vec3::sub(s.velocities[0], v0), s.masses[0]);
     let n = [1.0, 0.0, 0.0];
@@ -278,7 +278,7 @@ fn momentum_is_conserved_in_a_periodic_box() {
         sim.collision_statistics().particle_contacts > 50,
         "the test needs collisions"
     );
-    let p1 = sim.particles.momentum();
+    let p1 = sim.particles().momentum();
     for k in 0..3 {
         // Pair forces are exact opposites; only the summation order rounds.
         assert!(

@@ -34,7 +34,7 @@ fn run(scheme: Scheme, b: &setup::BoundingBox, gravity: Vec3, steps: u64, sort: 
     };
     let mut sim = Simulation::new(p, c.domain, &params).unwrap();
     sim.run_steps(steps, 10).unwrap();
-    let q = &sim.particles;
+    let q = sim.particles();
     let s = sim.sample();
     Run {
         x: q.by_id(&q.positions),

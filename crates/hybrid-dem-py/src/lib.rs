@@ -325,17 +325,17 @@ impl Simulation {
     }
     #[getter]
     fn n(&self) -> usize {
-        self.inner.particles.len()
+        self.inner.particles().len()
     }
     #[getter]
     fn positions<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
-        let p = &self.inner.particles;
+        let p = self.inner.particles();
         to_numpy(py, &p.by_id(&p.positions))
     }
     /// Positions with periodic images undone [m].
     #[getter]
     fn unwrapped_positions<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
-        let p = &self.inner.particles;
+        let p = self.inner.particles();
         let l = self.inner.domain.lengths.unwrap_or([0.0; 3]);
         let u: Vec<[f64; 3]> = p
             .positions
@@ -347,27 +347,27 @@ impl Simulation {
     }
     #[getter]
     fn velocities<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
-        let p = &self.inner.particles;
+        let p = self.inner.particles();
         to_numpy(py, &p.by_id(&p.velocities))
     }
     #[getter]
     fn angular_velocities<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
-        let p = &self.inner.particles;
+        let p = self.inner.particles();
         to_numpy(py, &p.by_id(&p.angular_velocities))
     }
     #[getter]
     fn radii<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
-        let p = &self.inner.particles;
+        let p = self.inner.particles();
         PyArray1::from_vec(py, p.by_id(&p.radii))
     }
     #[getter]
     fn masses<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
-        let p = &self.inner.particles;
+        let p = self.inner.particles();
         PyArray1::from_vec(py, p.by_id(&p.masses))
     }
     #[getter]
     fn ids<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<u64>> {
-        let p = &self.inner.particles;
+        let p = self.inner.particles();
         PyArray1::from_vec(py, p.by_id(&p.ids))
     }
     #[getter]
@@ -394,7 +394,7 @@ impl Simulation {
         Ok(d)
     }
     fn momentum(&self) -> (f64, f64, f64) {
-        let p = self.inner.particles.momentum();
+        let p = self.inner.particles().momentum();
         (p[0], p[1], p[2])
     }
 }
