@@ -937,13 +937,17 @@ impl Simulation {
             let mut first_bad = usize::MAX;
             for k in 0..x.len() {
                 let i = c[0] + k;
+                // On copies: the scans below would otherwise reload the vectors just stored in
+                // pieces, a store-forwarding stall per particle.
+                let (mut vk, mut wk) = (v[k], w[k]);
                 if pending {
-                    soft::half_kick(&mut v[k], &mut w[k], &loads[i], im[i], ii[i], g, h, rotate);
+                    soft::half_kick(&mut vk, &mut wk, &loads[i], im[i], ii[i], g, h, rotate);
                 }
-                soft::half_kick(&mut v[k], &mut w[k], &loads[i], im[i], ii[i], g, h, rotate);
-                x[k] = vec3::axpy(x[k], h, v[k]);
-                speed2 = larger(speed2, vec3::norm2(v[k]));
-                let (p, r) = (x[k], radii[i]);
+                soft::half_kick(&mut vk, &mut wk, &loads[i], im[i], ii[i], g, h, rotate);
+                let p = vec3::axpy(x[k], h, vk);
+                (v[k], w[k], x[k]) = (vk, wk, p);
+                speed2 = larger(speed2, vec3::norm2(vk));
+                let r = radii[i];
                 let ok = (p[0] > lo[0] - r)
                     & (p[0] < hi[0] + r)
                     & (p[1] > lo[1] - r)
@@ -951,7 +955,7 @@ impl Simulation {
                     & (p[2] > lo[2] - r)
                     & (p[2] < hi[2] + r);
                 first_bad = first_bad.min(if ok { usize::MAX } else { i });
-                max2.push(vec3::norm2(vec3::sub(x[k], refs[i])));
+                max2.push(vec3::norm2(vec3::sub(p, refs[i])));
             }
             (max2, speed2, (first_bad != usize::MAX).then_some(first_bad))
         });
