@@ -156,6 +156,74 @@ impl Top2 {
     }
 }
 
+/// One chunk of the soft scheme's kick-drift pass (see `Simulation::kick_drift`).
+struct KickDriftChunk<'a> {
+    x: &'a mut [Vec3],
+    v: &'a mut [Vec3],
+    w: &'a mut [Vec3],
+    loads: &'a [Load],
+    inv_m: &'a [f64],
+    inv_i: &'a [f64],
+    radii: &'a [f64],
+    refs: &'a [Vec3],
+}
+
+impl KickDriftChunk<'_> {
+    /// The kicks and the drift of every particle of the chunk, with gravity `g` [m/s^2], the
+    /// step `h` [s] and the wall planes `lo`, `hi` [m]; returns the two largest squared
+    /// displacements since the build, the largest squared speed and the first particle (index
+    /// in the chunk) that left the box or is not finite.
+    #[inline(always)]
+    fn run<const PENDING: bool, const ROTATE: bool>(
+        self,
+        g: Vec3,
+        h: f64,
+        lo: Vec3,
+        hi: Vec3,
+    ) -> (Top2, f64, Option<usize>) {
+        let mut max2 = Top2::default();
+        let mut speed2 = 0.0f64;
+        let mut first_bad = usize::MAX;
+        let n = self.x.len();
+        let (v, w, loads) = (&mut self.v[..n], &mut self.w[..n], &self.loads[..n]);
+        let (im, ii, radii, refs) = (
+            &self.inv_m[..n],
+            &self.inv_i[..n],
+            &self.radii[..n],
+            &self.refs[..n],
+        );
+        for k in 0..n {
+            // On copies: the scans below would otherwise reload the vectors just stored in
+            // pieces, a store-forwarding stall per particle.
+            let (mut vk, mut wk) = (v[k], w[k]);
+            if PENDING {
+                soft::half_kick(&mut vk, &mut wk, &loads[k], im[k], ii[k], g, h, ROTATE);
+            }
+            soft::half_kick(&mut vk, &mut wk, &loads[k], im[k], ii[k], g, h, ROTATE);
+            let p = vec3::axpy(self.x[k], h, vk);
+            v[k] = vk;
+            if ROTATE {
+                w[k] = wk;
+            }
+            self.x[k] = p;
+            speed2 = larger(speed2, vec3::norm2(vk));
+            let r = radii[k];
+            // A centre beyond a wall by more than its radius has left the box; the open bounds
+            // of other axes are infinite, and NaN fails every comparison, so one test covers
+            // both.
+            let ok = (p[0] > lo[0] - r)
+                & (p[0] < hi[0] + r)
+                & (p[1] > lo[1] - r)
+                & (p[1] < hi[1] + r)
+                & (p[2] > lo[2] - r)
+                & (p[2] < hi[2] + r);
+            first_bad = first_bad.min(if ok { usize::MAX } else { k });
+            max2.push(vec3::norm2(vec3::sub(p, refs[k])));
+        }
+        (max2, speed2, (first_bad != usize::MAX).then_some(first_bad))
+    }
+}
+
 /// What a pass over the particles after a hybrid step gathers (see `scan_state`; the hybrid's
 /// free flight fills it on its way): the largest squared speed [m^2/s^2], the two largest
 /// squared displacements since the list build [m^2], and the first particle that is not
@@ -929,35 +997,26 @@ impl Simulation {
         let rotate = self.law.friction > 0.0;
         let (refs, radii) = (&self.neighbors.reference, &p.radii);
         let pending = self.pending_kick;
-        // A centre beyond a wall by more than its radius has left the box; the open bounds of
-        // other axes are infinite, and NaN fails every comparison, so one test covers both.
         let results = par::map(items, |(((x, v), w), c)| {
-            let mut max2 = Top2::default();
-            let mut speed2 = 0.0f64;
-            let mut first_bad = usize::MAX;
-            for k in 0..x.len() {
-                let i = c[0] + k;
-                // On copies: the scans below would otherwise reload the vectors just stored in
-                // pieces, a store-forwarding stall per particle.
-                let (mut vk, mut wk) = (v[k], w[k]);
-                if pending {
-                    soft::half_kick(&mut vk, &mut wk, &loads[i], im[i], ii[i], g, h, rotate);
-                }
-                soft::half_kick(&mut vk, &mut wk, &loads[i], im[i], ii[i], g, h, rotate);
-                let p = vec3::axpy(x[k], h, vk);
-                (v[k], w[k], x[k]) = (vk, wk, p);
-                speed2 = larger(speed2, vec3::norm2(vk));
-                let r = radii[i];
-                let ok = (p[0] > lo[0] - r)
-                    & (p[0] < hi[0] + r)
-                    & (p[1] > lo[1] - r)
-                    & (p[1] < hi[1] + r)
-                    & (p[2] > lo[2] - r)
-                    & (p[2] < hi[2] + r);
-                first_bad = first_bad.min(if ok { usize::MAX } else { i });
-                max2.push(vec3::norm2(vec3::sub(p, refs[i])));
-            }
-            (max2, speed2, (first_bad != usize::MAX).then_some(first_bad))
+            let (i0, i1) = (c[0], c[1]);
+            let chunk = KickDriftChunk {
+                x,
+                v,
+                w,
+                loads: &loads[i0..i1],
+                inv_m: &im[i0..i1],
+                inv_i: &ii[i0..i1],
+                radii: &radii[i0..i1],
+                refs: &refs[i0..i1],
+            };
+            // The per-step choices as constants, so that the loop tests none of them.
+            let scan = match (pending, rotate) {
+                (true, true) => chunk.run::<true, true>(g, h, lo, hi),
+                (true, false) => chunk.run::<true, false>(g, h, lo, hi),
+                (false, true) => chunk.run::<false, true>(g, h, lo, hi),
+                (false, false) => chunk.run::<false, false>(g, h, lo, hi),
+            };
+            (scan.0, scan.1, scan.2.map(|k| i0 + k))
         });
         self.pending_kick = false;
         if let Some(i) = results.iter().find_map(|r| r.2) {

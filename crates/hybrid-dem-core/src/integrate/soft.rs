@@ -102,17 +102,24 @@ pub fn particle_forces(i: usize, inp: &ForceInputs, out: ForceOutputs) {
     }
 }
 
+/// The running sums of one particle's force evaluation.
+#[derive(Default)]
+struct Sums {
+    load: Load,
+    /// Dissipated energy, (normal, tangential) [J].
+    diss: [f64; 2],
+}
+
 #[inline(always)]
 fn forces_of<const BAND: bool>(i: usize, inp: &ForceInputs, mut out: ForceOutputs) {
     let xi_pos = inp.positions[i];
-    let v_i = inp.velocities[i];
-    let w_i = inp.angular_velocities[i];
     let r_i = inp.radii[i];
-    let m_i = inp.masses[i];
-    let friction = inp.law.friction > 0.0;
-    let mut load = Load::default();
-    let mut diss = [0.0; 2];
-    for (k, e) in out.entries.iter_mut().enumerate() {
+    let mut sums = Sums::default();
+    // Most entries neither touch nor come within the gap band: the loop only measures them, and
+    // the rare others take `pair_entry` (out of line, so that this loop keeps its few values in
+    // registers). The sums are taken in entry order either way.
+    for k in 0..out.entries.len() {
+        let e = out.entries[k];
         let j = e.j as usize;
         let d = vec3::sub(
             vec3::add(inp.positions[j], inp.shifts[e.image as usize]),
@@ -120,70 +127,9 @@ fn forces_of<const BAND: bool>(i: usize, inp: &ForceInputs, mut out: ForceOutput
         );
         let sigma = r_i + inp.radii[j];
         let dist2 = vec3::norm2(d);
-        // One test on the common path (neither touching nor within the gap band).
         let reach = if BAND { sigma + inp.band } else { sigma };
-        let near = dist2 < reach * reach;
-        if near && (!BAND || dist2 < sigma * sigma) {
-            let dist = dist2.sqrt();
-            let n = vec3::scale(d, 1.0 / dist);
-            let delta = sigma - dist;
-            let spin = vec3::add(
-                vec3::scale(w_i, r_i),
-                vec3::scale(inp.angular_velocities[j], inp.radii[j]),
-            );
-            let g = vec3::add(vec3::sub(v_i, inp.velocities[j]), vec3::cross(spin, n));
-            let m_eff = effective_mass(m_i, inp.masses[j]);
-            let mut scratch = vec3::ZERO;
-            let spring = if friction {
-                &mut out.xi[k]
-            } else {
-                &mut scratch
-            };
-            let scale = inp.eta_scale(delta, vec3::dot(g, n), m_eff);
-            let cf = soft_contact(inp.law, n, delta, g, m_eff, spring, inp.h, scale);
-            load.force = vec3::add(load.force, cf.force);
-            if friction {
-                load.torque =
-                    vec3::add(load.torque, vec3::scale(vec3::cross(n, cf.tangential), r_i));
-            }
-            diss[0] += 0.5 * cf.dissipated_normal;
-            diss[1] += 0.5 * cf.dissipated_tangential;
-            if !e.touching {
-                e.touching = true;
-                if i < j {
-                    out.changes.push(ContactChange {
-                        particle: i as u32,
-                        other: Body::Particle(e.j),
-                        started: true,
-                    });
-                }
-            }
-        } else {
-            if e.touching {
-                e.touching = false;
-                if friction {
-                    out.xi[k] = vec3::ZERO;
-                }
-                if i < j {
-                    out.changes.push(ContactChange {
-                        particle: i as u32,
-                        other: Body::Particle(e.j),
-                        started: false,
-                    });
-                }
-            }
-            if BAND && near {
-                let dist = dist2.sqrt();
-                let n = vec3::scale(d, 1.0 / dist);
-                let g_n = vec3::dot(vec3::sub(v_i, inp.velocities[j]), n);
-                let m_eff = effective_mass(m_i, inp.masses[j]);
-                let scale = inp.eta_scale(sigma - dist, g_n, m_eff);
-                if scale > 0.0 {
-                    let cf = gap_dashpot(inp.law, n, g_n, m_eff, inp.h, scale);
-                    load.force = vec3::add(load.force, cf.force);
-                    diss[0] += 0.5 * cf.dissipated_normal;
-                }
-            }
+        if (dist2 < reach * reach) | e.touching {
+            pair_entry::<BAND>(i, k, d, dist2, sigma, inp, &mut out, &mut sums);
         }
     }
     // Most particles touch no wall: one branch-free test against the wall planes (infinitely far
@@ -196,8 +142,122 @@ fn forces_of<const BAND: bool>(i: usize, inp: &ForceInputs, mut out: ForceOutput
         | (xi_pos[1] + r_b > hi[1])
         | (xi_pos[2] - r_b < lo[2])
         | (xi_pos[2] + r_b > hi[2]);
+    if near | (*out.wall_touching != 0) {
+        wall_contacts::<BAND>(i, inp, &mut out, &mut sums);
+    }
+    *out.load = sums.load;
+    // Adding zero changes no sum (none is -0): most particles dissipate nothing.
+    if sums.diss != [0.0; 2] {
+        out.dissipated[0] += sums.diss[0];
+        out.dissipated[1] += sums.diss[1];
+    }
+}
+
+/// Entry `k` of particle `i` (at `d` [m] from it, `dist2` = |d|^2 [m^2], contact distance
+/// `sigma` [m]) that touches, has just stopped touching, or is within the gap band.
+#[inline(never)]
+#[allow(clippy::too_many_arguments)]
+fn pair_entry<const BAND: bool>(
+    i: usize,
+    k: usize,
+    d: Vec3,
+    dist2: f64,
+    sigma: f64,
+    inp: &ForceInputs,
+    out: &mut ForceOutputs,
+    sums: &mut Sums,
+) {
+    let e = &mut out.entries[k];
+    let j = e.j as usize;
+    let v_i = inp.velocities[i];
+    let r_i = inp.radii[i];
+    let m_i = inp.masses[i];
+    let friction = inp.law.friction > 0.0;
+    let reach = if BAND { sigma + inp.band } else { sigma };
+    let near = dist2 < reach * reach;
+    if near && (!BAND || dist2 < sigma * sigma) {
+        let w_i = inp.angular_velocities[i];
+        let dist = dist2.sqrt();
+        let n = vec3::scale(d, 1.0 / dist);
+        let delta = sigma - dist;
+        let spin = vec3::add(
+            vec3::scale(w_i, r_i),
+            vec3::scale(inp.angular_velocities[j], inp.radii[j]),
+        );
+        let g = vec3::add(vec3::sub(v_i, inp.velocities[j]), vec3::cross(spin, n));
+        let m_eff = effective_mass(m_i, inp.masses[j]);
+        let mut scratch = vec3::ZERO;
+        let spring = if friction {
+            &mut out.xi[k]
+        } else {
+            &mut scratch
+        };
+        let scale = inp.eta_scale(delta, vec3::dot(g, n), m_eff);
+        let cf = soft_contact(inp.law, n, delta, g, m_eff, spring, inp.h, scale);
+        let load = &mut sums.load;
+        load.force = vec3::add(load.force, cf.force);
+        if friction {
+            load.torque = vec3::add(load.torque, vec3::scale(vec3::cross(n, cf.tangential), r_i));
+        }
+        sums.diss[0] += 0.5 * cf.dissipated_normal;
+        sums.diss[1] += 0.5 * cf.dissipated_tangential;
+        if !e.touching {
+            e.touching = true;
+            if i < j {
+                out.changes.push(ContactChange {
+                    particle: i as u32,
+                    other: Body::Particle(e.j),
+                    started: true,
+                });
+            }
+        }
+    } else {
+        if e.touching {
+            e.touching = false;
+            if friction {
+                out.xi[k] = vec3::ZERO;
+            }
+            if i < j {
+                out.changes.push(ContactChange {
+                    particle: i as u32,
+                    other: Body::Particle(e.j),
+                    started: false,
+                });
+            }
+        }
+        if BAND && near {
+            let dist = dist2.sqrt();
+            let n = vec3::scale(d, 1.0 / dist);
+            let g_n = vec3::dot(vec3::sub(v_i, inp.velocities[j]), n);
+            let m_eff = effective_mass(m_i, inp.masses[j]);
+            let scale = inp.eta_scale(sigma - dist, g_n, m_eff);
+            if scale > 0.0 {
+                let cf = gap_dashpot(inp.law, n, g_n, m_eff, inp.h, scale);
+                sums.load.force = vec3::add(sums.load.force, cf.force);
+                sums.diss[0] += 0.5 * cf.dissipated_normal;
+            }
+        }
+    }
+}
+
+/// The wall contacts of particle `i`, near a wall or touching one.
+#[inline(never)]
+fn wall_contacts<const BAND: bool>(
+    i: usize,
+    inp: &ForceInputs,
+    out: &mut ForceOutputs,
+    sums: &mut Sums,
+) {
+    let xi_pos = inp.positions[i];
+    let v_i = inp.velocities[i];
+    let w_i = inp.angular_velocities[i];
+    let r_i = inp.radii[i];
+    let m_i = inp.masses[i];
+    let friction = inp.law.friction > 0.0;
+    let load = &mut sums.load;
+    let diss = &mut sums.diss;
     for axis in 0..3 {
-        if !(near || *out.wall_touching != 0) || !inp.walled[axis] {
+        if !inp.walled[axis] {
             continue;
         }
         for upper in [false, true] {
@@ -262,9 +322,6 @@ fn forces_of<const BAND: bool>(i: usize, inp: &ForceInputs, mut out: ForceOutput
             }
         }
     }
-    *out.load = load;
-    out.dissipated[0] += diss[0];
-    out.dissipated[1] += diss[1];
 }
 
 /// Half kick: `v += (F/m + g) h/2`, and `w += T/I h/2` when `rotate` (without friction every
