@@ -1163,6 +1163,7 @@ impl Simulation {
             shifts: &self.shifts,
             lengths: self.domain.lengths.unwrap_or([0.0; 3]),
             walled: [0, 1, 2].map(|k| self.domain.walled(k)),
+            periodic: self.domain.periodic.iter().any(|&p| p),
             wall_lo,
             wall_hi,
             h,

@@ -46,6 +46,8 @@ pub struct ForceInputs<'a> {
     /// Box lengths [m] and which axes are walled.
     pub lengths: Vec3,
     pub walled: [bool; 3],
+    /// Whether any axis is periodic (else every entry's image is the identity).
+    pub periodic: bool,
     /// Wall planes per axis [m]: 0 and L on walled axes, -inf and +inf on the others.
     pub wall_lo: Vec3,
     pub wall_hi: Vec3,
@@ -118,18 +120,22 @@ fn forces_of<const BAND: bool>(i: usize, inp: &ForceInputs, mut out: ForceOutput
     // Most entries neither touch nor come within the gap band: the loop only measures them, and
     // the rare others take `pair_entry` (out of line, so that this loop keeps its few values in
     // registers). The sums are taken in entry order either way.
+    let (positions, radii, shifts) = (inp.positions, inp.radii, inp.shifts);
+    let band = if BAND { inp.band } else { 0.0 };
+    let periodic = inp.periodic;
     for k in 0..out.entries.len() {
         let e = out.entries[k];
-        let j = e.j as usize;
-        let d = vec3::sub(
-            vec3::add(inp.positions[j], inp.shifts[e.image as usize]),
-            xi_pos,
-        );
-        let sigma = r_i + inp.radii[j];
-        let dist2 = vec3::norm2(d);
-        let reach = if BAND { sigma + inp.band } else { sigma };
-        if (dist2 < reach * reach) | e.touching {
-            pair_entry::<BAND>(i, k, d, dist2, sigma, inp, &mut out, &mut sums);
+        let x_j = positions[e.j as usize];
+        // Without periodic axes every image is the identity, whose shift is zero.
+        let x_j = if periodic {
+            vec3::add(x_j, shifts[e.image as usize])
+        } else {
+            x_j
+        };
+        let d = vec3::sub(x_j, xi_pos);
+        let reach = r_i + radii[e.j as usize] + band;
+        if (vec3::norm2(d) < reach * reach) | e.touching {
+            pair_entry::<BAND>(i, k, inp, &mut out, &mut sums);
         }
     }
     // Most particles touch no wall: one branch-free test against the wall planes (infinitely far
@@ -153,22 +159,24 @@ fn forces_of<const BAND: bool>(i: usize, inp: &ForceInputs, mut out: ForceOutput
     }
 }
 
-/// Entry `k` of particle `i` (at `d` [m] from it, `dist2` = |d|^2 [m^2], contact distance
-/// `sigma` [m]) that touches, has just stopped touching, or is within the gap band.
+/// Entry `k` of particle `i` that touches, has just stopped touching, or is within the gap
+/// band.
 #[inline(never)]
-#[allow(clippy::too_many_arguments)]
 fn pair_entry<const BAND: bool>(
     i: usize,
     k: usize,
-    d: Vec3,
-    dist2: f64,
-    sigma: f64,
     inp: &ForceInputs,
     out: &mut ForceOutputs,
     sums: &mut Sums,
 ) {
     let e = &mut out.entries[k];
     let j = e.j as usize;
+    let d = vec3::sub(
+        vec3::add(inp.positions[j], inp.shifts[e.image as usize]),
+        inp.positions[i],
+    );
+    let sigma = inp.radii[i] + inp.radii[j];
+    let dist2 = vec3::norm2(d);
     let v_i = inp.velocities[i];
     let r_i = inp.radii[i];
     let m_i = inp.masses[i];
