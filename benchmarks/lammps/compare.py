@@ -2,13 +2,17 @@
 
     bash benchmarks/lammps/setup.sh                      # once: LAMMPS from PyPI, own venv
     .venv/bin/python benchmarks/lammps/compare.py [--n 4000] [--end-time 0.1]
-        [--solids-fraction 0.4] [--restitution 1.0] [--seed 1] [--out benchmarks/lammps/out]
+        [--solids-fraction 0.4] [--restitution 1.0] [--seed 1] [--repeat 3]
+        [--out benchmarks/lammps/out]
 
 Exports the state as a LAMMPS data file, runs it in LAMMPS (gran/hooke with the same k_n,
 wall/gran on the six walls, nve/sphere, dt = t_coll/10, skin 0.1 d, one rank, one thread) and in
 hybrid-dem (soft sphere at dt = t_coll/10 and the hybrid, one thread each), and prints wall
-times, particle-steps/s and the ratios, measured in the same run. The kinetic-energy curves of
-all three go to OUT/kinetic_energy.png, the numbers to OUT/results.json. Not part of CI.
+times, particle-steps/s and the ratios, measured in the same run. With --repeat R the three
+runs are repeated R times in turn (LAMMPS, soft, hybrid, LAMMPS, ...), so that a change in the
+load of a shared machine affects every code alike; the table gives each code's fastest run and
+the ratios of every round are printed too. The kinetic-energy curves of all three go to
+OUT/kinetic_energy.png, the numbers to OUT/results.json. Not part of CI.
 
 Damping for e < 1: LAMMPS's gran/hooke force is -m_eff gamma_n v_n, so gamma_n = 2 zeta omega_0
 with omega_0 = sqrt(k_n / m_eff): particle pairs (m_eff = m/2) and walls (m_eff = m) need their
@@ -40,8 +44,11 @@ def main() -> None:
     ap.add_argument("--solids-fraction", type=float, default=0.4)
     ap.add_argument("--restitution", type=float, default=1.0)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--repeat", type=int, default=3, help="rounds of the three runs (>= 1)")
     ap.add_argument("--out", type=Path, default=HERE / "out")
     a = ap.parse_args()
+    if a.repeat < 1:
+        ap.error(f"--repeat = {a.repeat}: must be at least 1")
     py = HERE / ".venv" / "bin" / "python"
     if not py.exists():
         sys.exit("benchmarks/lammps/.venv is missing: run `bash benchmarks/lammps/setup.sh` first")
@@ -65,40 +72,52 @@ def main() -> None:
     gamma_w = 2 * zeta * math.sqrt(k / m)
     env = {**os.environ, "LD_LIBRARY_PATH": str(HERE / ".venv" / "lib"), "OMP_NUM_THREADS": "1"}
     lmp_json = a.out / "lammps.json"
-    print(f"LAMMPS: N = {a.n}, {steps} steps of dt = {dt:.4e} s ...", flush=True)
-    subprocess.run(
-        [
-            str(py),
-            str(HERE / "lammps_box.py"),
-            str(data),
-            repr(k),
-            repr(gamma_pp),
-            repr(gamma_w),
-            repr(dt),
-            str(steps),
-            str(every),
-            repr(case.box[0]),
-            repr(0.1 * d),
-            str(lmp_json),
-        ],
-        check=True,
-        env=env,
-    )
-    lmp = json.loads(lmp_json.read_text())
-
-    rows = {
-        "lammps": {"wall_time": lmp["wall_time"], "steps": lmp["steps"], "version": lmp["version"]}
-    }
-    curves = {"lammps": np.array(lmp["series"])}
-    for scheme in ("soft", "hybrid"):
-        print(f"hybrid-dem {scheme} ...", flush=True)
-        sim = (
-            soft if scheme == "soft" else hd.Simulation.from_case(case, scheme="hybrid", threads=1)
+    rows: dict[str, dict] = {}
+    curves: dict[str, np.ndarray] = {}
+    rounds: list[dict[str, float]] = []
+    for rnd in range(a.repeat):
+        walls: dict[str, float] = {}
+        tag = f" (round {rnd + 1} of {a.repeat})" if a.repeat > 1 else ""
+        print(f"LAMMPS: N = {a.n}, {steps} steps of dt = {dt:.4e} s{tag} ...", flush=True)
+        subprocess.run(
+            [
+                str(py),
+                str(HERE / "lammps_box.py"),
+                str(data),
+                repr(k),
+                repr(gamma_pp),
+                repr(gamma_w),
+                repr(dt),
+                str(steps),
+                str(every),
+                repr(case.box[0]),
+                repr(0.1 * d),
+                str(lmp_json),
+            ],
+            check=True,
+            env=env,
         )
-        sim.run(a.end_time, sample_every=every * dt)
-        tr = sim.trace
-        rows[scheme] = {"wall_time": sim.wall_time, "steps": sim.steps}
-        curves[scheme] = np.column_stack([tr.time, tr.kinetic_energy])
+        lmp = json.loads(lmp_json.read_text())
+        walls["lammps"] = lmp["wall_time"]
+        rows.setdefault(
+            "lammps", {"wall_time": math.inf, "steps": lmp["steps"], "version": lmp["version"]}
+        )
+        curves["lammps"] = np.array(lmp["series"])
+        for scheme in ("soft", "hybrid"):
+            print(f"hybrid-dem {scheme}{tag} ...", flush=True)
+            sim = (
+                soft
+                if scheme == "soft" and rnd == 0
+                else hd.Simulation.from_case(case, scheme=scheme, threads=1)
+            )
+            sim.run(a.end_time, sample_every=every * dt)
+            tr = sim.trace
+            walls[scheme] = sim.wall_time
+            rows.setdefault(scheme, {"wall_time": math.inf, "steps": sim.steps})
+            curves[scheme] = np.column_stack([tr.time, tr.kinetic_energy])
+        for name, w in walls.items():
+            rows[name]["wall_time"] = min(rows[name]["wall_time"], w)
+        rounds.append(walls)
     for r in rows.values():
         r["particle_steps_per_second"] = a.n * r["steps"] / r["wall_time"]
         r["speedup_over_lammps"] = rows["lammps"]["wall_time"] / r["wall_time"]
@@ -120,6 +139,14 @@ def main() -> None:
             f"{r['particle_steps_per_second']:>18.3e}{r['speedup_over_lammps']:>10.2f}x"
         )
     print(f"hybrid / soft (hybrid-dem): {rows['hybrid']['speedup_over_soft']:.2f}x")
+    if a.repeat > 1:
+        print(f"(fastest of {a.repeat} rounds; each round's ratios below)")
+        print(f"{'round':<7}{'soft/LAMMPS':>13}{'hybrid/LAMMPS':>15}{'hybrid/soft':>13}")
+        for rnd, rw in enumerate(rounds):
+            print(
+                f"{rnd + 1:<7}{rw['lammps'] / rw['soft']:>12.2f}x"
+                f"{rw['lammps'] / rw['hybrid']:>14.2f}x{rw['soft'] / rw['hybrid']:>12.2f}x"
+            )
 
     import matplotlib
 
@@ -145,6 +172,7 @@ def main() -> None:
             "restitution": e,
             "dt": dt,
             "rows": rows,
+            "rounds": rounds,
             "curves": {k_: v.tolist() for k_, v in curves.items()},
         },
     )
