@@ -1531,15 +1531,23 @@ impl HybridState {
             let parts: Vec<_> = xs.into_iter().zip(vs).zip(cuts.windows(2)).collect();
             par::map(parts, |((x, v), c)| {
                 let mut scan = StepScan::default();
-                for k in 0..x.len() {
-                    let i = c[0] + k;
-                    if cluster_of[i] == 0 && binary_of[i] == 0 {
-                        x[k] = fall(x[k], v[k], g, dt);
+                let (i0, m) = (c[0], x.len());
+                let v = &mut v[..m];
+                let (cluster_of, binary_of) = (&cluster_of[i0..i0 + m], &binary_of[i0..i0 + m]);
+                let (radii, refs) = (&radii[i0..i0 + m], &refs[i0..i0 + m]);
+                for k in 0..m {
+                    // On copies: the scan would otherwise reload the vectors just stored in
+                    // pieces, a store-forwarding stall per particle.
+                    let (mut xk, mut vk) = (x[k], v[k]);
+                    if (cluster_of[k] | binary_of[k]) == 0 {
+                        xk = fall(xk, vk, g, dt);
+                        x[k] = xk;
                         if falling {
-                            v[k] = vec3::axpy(v[k], dt, g);
+                            vk = vec3::axpy(vk, dt, g);
+                            v[k] = vk;
                         }
                     }
-                    scan.push(i, x[k], v[k], radii[i], refs[i], lo, hi);
+                    scan.push(i0 + k, xk, vk, radii[k], refs[k], lo, hi);
                 }
                 scan
             })
