@@ -708,6 +708,10 @@ pub struct HybridState {
     special: Vec<u32>,
     #[serde(skip)]
     hot_extra: Vec<HotExtra>,
+    /// Scratch: the special particles of the step, ascending (their `special` entries are
+    /// reset from it at the end of the contact graph).
+    #[serde(skip)]
+    special_list: Vec<u32>,
     /// Particles whose window was opened and may still be open (a superset, possibly with
     /// repeats): the end-of-step close scans these instead of every particle.
     opened: Vec<u32>,
@@ -759,6 +763,12 @@ struct Predictions {
     /// Per particle: the step from which its stored line is the current one (see the stamps
     /// above).
     changed: Vec<u32>,
+    /// The particles that may reach a wall before the list is rebuilt, ascending: those whose
+    /// gap to a wall was below the skin at the build. (The list is rebuilt before any particle
+    /// has moved by `skin - 4 v_max dt` since; within a step a particle comes closer to a
+    /// wall by at most `v_max dt + lambda`, lambda <= 0.57 v_max dt (E28), so a particle
+    /// farther at the build cannot touch a wall before the next build.)
+    wall_candidates: Vec<u32>,
     /// Test hook: when set, every skipped pair is checked with the exact test; the counts of
     /// pairs skipped and of those the exact test would have accepted (must stay zero).
     audit: Option<(u64, u64)>,
@@ -892,6 +902,7 @@ impl HybridState {
             slot: vec![NONE; n],
             special: Vec::with_capacity(n),
             hot_extra: Vec::new(),
+            special_list: Vec::new(),
             opened: Vec::new(),
             forced: vec![false; n],
             in_cluster: vec![false; n],
@@ -1675,6 +1686,21 @@ impl HybridState {
                     }
                 }
             });
+            // The wall candidates of this list, from the positions at its build.
+            let (refs, skin) = (&nl.reference, nl.skin);
+            let found = par::map(cuts.windows(2).collect(), |c| {
+                (c[0]..c[1])
+                    .filter(|&i| {
+                        let (x, r) = (refs[i], p.radii[i]);
+                        (0..3).any(|k| {
+                            walled[k] & ((x[k] - r < skin) | (lengths[k] - x[k] - r < skin))
+                        })
+                    })
+                    .map(|i| i as u32)
+                    .collect::<Vec<u32>>()
+            });
+            pr.wall_candidates.clear();
+            pr.wall_candidates.extend(found.into_iter().flatten());
             pr.builds = Some(nl.builds);
         }
         pr.changed.resize(n, 0);
@@ -1684,84 +1710,123 @@ impl HybridState {
             let reach = v[axis].abs() * dt + 0.5 * g[axis].abs() * dt * dt + lambda;
             walled[axis] & ((x[axis] - r <= reach) | (lengths[axis] - x[axis] - r <= reach))
         };
-        let wall_due: Vec<Vec<u32>>;
+        // The same test on all three axes at once, without a branch: the planes of open axes
+        // are infinitely far (the arithmetic on walled axes is that of `near_wall`).
+        let (plane_lo, plane_hi) = ctx.planes;
+        let fall_reach = [0, 1, 2].map(|k| 0.5 * g[k].abs() * dt * dt);
+        let near_any_wall = |x: Vec3, v: Vec3, r: f64, lambda: f64| {
+            let mut near = false;
+            for k in 0..3 {
+                let reach = v[k].abs() * dt + fall_reach[k] + lambda;
+                near |= ((x[k] - plane_lo[k]) - r <= reach) | ((plane_hi[k] - x[k]) - r <= reach);
+            }
+            near
+        };
         let mut special = std::mem::take(&mut self.special);
         let mut extra = std::mem::take(&mut self.hot_extra);
+        let mut special_list = std::mem::take(&mut self.special_list);
         special.resize(n, NONE);
         extra.clear();
+        // Special particles (an open window or SOFT) from the lists that hold them, not from a
+        // pass over every particle: open windows are all in `opened`, SOFT particles in the
+        // soft contacts. In particle order, so that `hot_extra` is numbered as a scan would.
+        special_list.clear();
+        special_list.extend(
+            self.opened
+                .iter()
+                .copied()
+                .filter(|&i| self.windows[i as usize].open_at(t_n)),
+        );
+        special_list.extend(self.soft_pairs.keys().flat_map(|&(a, b)| [a, b]));
+        special_list.extend(self.soft_walls.keys().map(|&(a, _)| a));
+        special_list.sort_unstable();
+        special_list.dedup();
         {
-            let (windows, status) = (&self.windows, &self.status);
             let clock = self.predictions.clock;
-            let parts: Vec<_> = par::split_at_cuts(&mut special, &cuts)
-                .into_iter()
-                .zip(par::split_at_cuts(&mut self.predictions.changed, &cuts))
-                .zip(cuts.windows(2))
-                .collect();
-            let found = par::map(parts, |((sp, changed), c)| {
+            let changed = &mut self.predictions.changed;
+            for &i in &special_list {
+                let i = i as usize;
+                let w = &self.windows[i];
+                let mut e = HotExtra {
+                    soft: self.status[i] == Status::Soft,
+                    ..HotExtra::PLAIN
+                };
+                if w.open_at(t_n) {
+                    e.lambda = w.lambda;
+                    e.tau_e = w.tau_e;
+                    e.partner = w.partner;
+                    e.wall = w.wall;
+                }
+                special[i] = extra.len() as u32;
+                extra.push(e);
+                // A special particle takes the full path: its predictions lapse, and the
+                // pair pass sees that without reading its record.
+                changed[i] = clock;
+            }
+        }
+        // The wall tests of each chunk: its wall candidates and its special particles, in
+        // particle order; SOFT ones always, the others when within reach of a wall.
+        let wall_due: Vec<Vec<u32>> = {
+            let (cand, specials) = (&self.predictions.wall_candidates, &special_list);
+            let (special, extra) = (&special, &extra);
+            par::map(cuts.windows(2).collect(), |c| {
+                let (lo, hi) = (c[0] as u32, c[1] as u32);
+                let range = |v: &[u32]| {
+                    let a = v.partition_point(|&i| i < lo);
+                    let b = v.partition_point(|&i| i < hi);
+                    (a, b)
+                };
+                let (a0, a1) = range(cand);
+                let (b0, b1) = range(specials);
                 let mut due = Vec::new();
-                let mut ex = Vec::new();
-                for (k, flag) in sp.iter_mut().enumerate() {
-                    let i = c[0] + k;
-                    let soft = status[i] == Status::Soft;
-                    let slot = windows.slot[i];
-                    *flag = NONE;
+                let mut visit = |i: usize| {
                     let mut lambda = 0.0;
-                    if soft | (slot != NONE) {
-                        // Most particles have neither a window record nor SOFT.
-                        let mut e = HotExtra {
-                            soft,
-                            ..HotExtra::PLAIN
-                        };
-                        let mut special = soft;
-                        if slot != NONE {
-                            let w = &windows.pool[slot as usize];
-                            if w.open_at(t_n) {
-                                e.lambda = w.lambda;
-                                e.tau_e = w.tau_e;
-                                e.partner = w.partner;
-                                e.wall = w.wall;
-                                special = true;
-                            }
-                        }
-                        if special {
-                            // Numbered within the chunk here, globally below.
-                            *flag = ex.len() as u32;
-                            ex.push(e);
-                            // A special particle takes the full path: its predictions lapse,
-                            // and the pair pass sees that without reading its record.
-                            changed[k] = clock;
-                        }
-                        if soft {
+                    if special[i] != NONE {
+                        let e = &extra[special[i] as usize];
+                        if e.soft {
                             due.push(i as u32);
-                            continue;
+                            return;
                         }
                         lambda = e.lambda.max(0.0);
                     }
-                    // Far from every wall for the whole step (most particles): no wall test.
-                    let (x, v, r) = (p.positions[i], p.velocities[i], p.radii[i]);
-                    if (0..3).fold(false, |near, axis| near | near_wall(x, v, r, lambda, axis)) {
+                    if near_any_wall(p.positions[i], p.velocities[i], p.radii[i], lambda) {
                         due.push(i as u32);
                     }
+                };
+                // Both lists ascending: merged, each particle once.
+                let mut sp = specials[b0..b1].iter().copied().peekable();
+                for &i in &cand[a0..a1] {
+                    while let Some(s) = sp.next_if(|&s| s < i) {
+                        visit(s as usize);
+                    }
+                    sp.next_if_eq(&i);
+                    visit(i as usize);
                 }
-                (due, ex)
-            });
-            let mut offsets = Vec::with_capacity(found.len());
-            let mut due_lists = Vec::with_capacity(found.len());
-            for (due, ex) in found {
-                offsets.push(extra.len() as u32);
-                extra.extend(ex);
-                due_lists.push(due);
+                sp.for_each(|s| visit(s as usize));
+                due
+            })
+        };
+        if let Some(audit) = self.predictions.audit.as_mut() {
+            // Test hook: the scan over every particle that the lists replace must find no
+            // special particle and no wall contact that they miss.
+            let due: std::collections::BTreeSet<u32> = wall_due.iter().flatten().copied().collect();
+            for i in 0..n {
+                let w = &self.windows[i];
+                let open = w.open_at(t_n);
+                let soft = self.status[i] == Status::Soft;
+                if (soft || open) != (special[i] != NONE) {
+                    audit.1 += 1;
+                }
+                let lambda = if open { w.lambda.max(0.0) } else { 0.0 };
+                let (x, v, r) = (p.positions[i], p.velocities[i], p.radii[i]);
+                let near = (0..3).fold(false, |near, axis| near | near_wall(x, v, r, lambda, axis));
+                if !due.contains(&(i as u32)) {
+                    audit.0 += 1;
+                    if near || soft {
+                        audit.1 += 1;
+                    }
+                }
             }
-            wall_due = due_lists;
-            let parts: Vec<_> = par::split_at_cuts(&mut special, &cuts)
-                .into_iter()
-                .zip(offsets)
-                .collect();
-            par::for_each(parts, |(sp, offset)| {
-                for s in sp.iter_mut().filter(|s| **s != NONE) {
-                    *s += offset;
-                }
-            });
         }
         // The pair and wall tests only read; they run in parallel over fixed chunks of
         // particles, and their outcomes (unions, forced particles, edges) are replayed below in
@@ -1978,8 +2043,13 @@ impl HybridState {
             pp_edges.extend(c.pp);
             wall_edges.extend(c.walls);
         }
+        // All plain again between steps (so that a re-sort need not move them).
+        for &i in &special_list {
+            special[i as usize] = NONE;
+        }
         self.special = special;
         self.hot_extra = extra;
+        self.special_list = special_list;
         (forced, pp_edges, wall_edges)
     }
 
