@@ -270,7 +270,8 @@ pub fn discrete_dashpot_factor(zeta: f64, x: f64) -> f64 {
 ///   [`dashpot_weight`] times [`DashpotCorrection::factor`].
 ///
 /// Written so that swapping a and b (n -> -n, g -> -g, xi -> -xi) negates every vector output
-/// exactly: each pair is evaluated from both sides and must give opposite forces to round-off.
+/// exactly, so the result does not depend on which particle of a pair evaluates it (both
+/// schemes evaluate each pair once and give the partner the negated force).
 #[allow(clippy::too_many_arguments)]
 #[inline]
 pub fn soft_contact(

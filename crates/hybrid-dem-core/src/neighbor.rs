@@ -3,14 +3,16 @@
 //!
 //! The Verlet list of particle i holds every j != i (and the periodic image of j) whose surface
 //! gap is below `skin`: `|x_j + s - x_i| < R_i + R_j + skin`. Each pair is found once (a half
-//! stencil over cell-sorted positions) and stored from both sides, so each particle gathers its
-//! own forces in a fixed order: no scatter, no atomics, and bit-identical results for any thread
-//! count. The list stays valid while the two largest displacements since the build sum to less
-//! than `skin` (then no pair can have closed the gap unseen).
+//! stencil over cell-sorted positions) and stored from both sides: first in the list of the
+//! particle that found it (`upper`, each pair once: the soft scheme's force pass and the hybrid
+//! walk these), then transposed into the partner's (for the hybrid's per-particle tests). The
+//! list stays valid while the two largest displacements since the build sum to less than `skin`
+//! (then no pair can have closed the gap unseen).
 //!
-//! Per-entry contact state (`touching`, the tangential spring `xi`) lives beside the entry and is
-//! carried over to the new list at every rebuild, keyed by the partner j (only one image of j can
-//! be within reach, since the box is validated to be longer than twice the list cut-off).
+//! Per-entry contact state (`touching`, the tangential spring `xi`) lives beside the entry of the
+//! particle that found the pair (its `upper` entries; the transposes carry none) and is carried
+//! over to the new list at every rebuild, keyed by the partner j (only one image of j can be
+//! within reach, since the box is validated to be longer than twice the list cut-off).
 
 use crate::domain::{image_code, Domain, IDENTITY_IMAGE};
 use crate::par;
@@ -542,8 +544,12 @@ impl NeighborList {
         }
 
         if carry_history && self.start.len() == n + 1 {
-            // Carry the contact history over, matching partners by j.
+            // Carry the contact history over, matching partners by j. A pair's state is in the
+            // entry of the particle that found it (the users of the history evaluate each pair
+            // once, from that side), which may be the other particle in the old list: its
+            // spring is then seen from that side, the negative of this one's.
             let old = &*self;
+            let upper_ref = &upper_end;
             let cuts_e: Vec<usize> = cuts.iter().map(|&i| start[i] as usize).collect();
             let e_parts = par::split_at_cuts(&mut entries, &cuts_e);
             let xi_parts: Vec<Option<&mut [Vec3]>> = if with_springs {
@@ -568,16 +574,27 @@ impl NeighborList {
                     while start_ref[i + 1] as usize <= global {
                         i += 1;
                     }
-                    let lo = old.start[i] as usize;
-                    let hi = old.start[i + 1] as usize;
-                    for o in lo..hi {
-                        let oe = old.entries[o];
-                        if oe.j == e_part[k].j {
-                            e_part[k].touching = oe.touching;
-                            if let (Some(x), false) = (xi_part.as_deref_mut(), old.xi.is_empty()) {
-                                x[k] = old.xi[o];
-                            }
-                            break;
+                    if global >= upper_ref[i] as usize {
+                        continue; // a transpose: its pair's state is in the finder's entry
+                    }
+                    let j = e_part[k].j as usize;
+                    let own = |a: usize| old.start[a] as usize..old.upper_end[a] as usize;
+                    let found = own(i)
+                        .find(|&o| old.entries[o].j as usize == j)
+                        .map(|o| (o, false))
+                        .or_else(|| {
+                            own(j)
+                                .find(|&o| old.entries[o].j as usize == i)
+                                .map(|o| (o, true))
+                        });
+                    if let Some((o, flip)) = found {
+                        e_part[k].touching = old.entries[o].touching;
+                        if let (Some(x), false) = (xi_part.as_deref_mut(), old.xi.is_empty()) {
+                            x[k] = if flip {
+                                vec3::neg(old.xi[o])
+                            } else {
+                                old.xi[o]
+                            };
                         }
                     }
                 }

@@ -7,7 +7,7 @@ use crate::diagnostics::Sample;
 use crate::domain::{Domain, Wall};
 use crate::error::{check, Error, Result};
 use crate::integrate::hybrid::{self, HybridState, StepContext};
-use crate::integrate::soft::{self, ForceInputs, ForceOutputs, Load};
+use crate::integrate::soft::{self, ForceInputs, ForceOutputs, Load, Reaction};
 use crate::integrate::Scheme;
 use crate::neighbor::NeighborList;
 use crate::par::{self, split_at_cuts};
@@ -335,6 +335,10 @@ pub struct Simulation {
     wall_touching: Vec<u8>,
     wall_xi: Vec<[Vec3; 3]>,
     change_buffers: Vec<Vec<ContactChange>>,
+    /// Per particle chunk: the partners' shares of its pair contacts (see [`soft::Reaction`];
+    /// scratch, empty between steps, sized by `restore_derived`).
+    #[serde(skip)]
+    reaction_buffers: Vec<Vec<Reaction>>,
     tracker: CollisionTracker,
     /// State of the hybrid scheme (`None` for the soft scheme).
     hybrid: Option<HybridState>,
@@ -402,6 +406,7 @@ impl Simulation {
                 Vec::new()
             },
             change_buffers: Vec::new(),
+            reaction_buffers: Vec::new(),
             tracker: CollisionTracker::new(n),
             hybrid: (params.scheme == Scheme::Hybrid).then(|| HybridState::new(n, params.n_sub)),
             events: Vec::new(),
@@ -470,6 +475,7 @@ impl Simulation {
     /// Uses `threads` workers from now on (`None` = all cores); results do not depend on it.
     /// Rebuilds what a checkpoint does not store because it follows from the rest.
     pub(crate) fn restore_derived(&mut self) {
+        self.reaction_buffers = vec![Vec::new(); self.cuts.len() - 1];
         // The largest omega0 h is that of the lightest pair (m_eff = m_min / 2).
         let m_min = self
             .particles
@@ -553,7 +559,8 @@ impl Simulation {
     pub fn neighbor_builds(&self) -> u64 {
         self.neighbors.builds
     }
-    /// Entries in the (full) Verlet list, each pair counted twice.
+    /// Entries in the (full) Verlet list, each pair counted twice (the soft force pass visits
+    /// half of them, each pair once).
     pub fn neighbor_entries(&self) -> usize {
         self.neighbors.entries.len()
     }
@@ -754,26 +761,27 @@ impl Simulation {
         let p = &self.particles;
         let nl = &mut self.neighbors;
         for &((a, b), xi) in &pairs {
-            // The spring is stored from the lower index's side; the other side holds -xi.
-            for (i, j, xi) in [(a as usize, b, xi), (b as usize, a, vec3::neg(xi))] {
-                let range = nl.start[i] as usize..nl.start[i + 1] as usize;
-                let nearest = nl.entries[range.clone()]
-                    .iter()
-                    .enumerate()
-                    .filter(|(_, e)| e.j == j)
-                    .map(|(k, e)| {
+            // The pair's state lives in the entry of the particle that found it (the nearest
+            // image); the spring comes from the lower index's side, the other side holds -xi.
+            let nearest = [(a as usize, b, xi), (b as usize, a, vec3::neg(xi))]
+                .into_iter()
+                .flat_map(|(i, j, xi)| {
+                    let own = nl.start[i] as usize..nl.upper_end[i] as usize;
+                    let (p, shifts, entries) = (p, &self.shifts, &nl.entries);
+                    own.filter(move |&k| entries[k].j == j).map(move |k| {
+                        let e = entries[k];
                         let d = vec3::sub(
-                            vec3::add(p.positions[e.j as usize], self.shifts[e.image as usize]),
+                            vec3::add(p.positions[e.j as usize], shifts[e.image as usize]),
                             p.positions[i],
                         );
-                        (vec3::norm2(d), k)
+                        (vec3::norm2(d), k, xi)
                     })
-                    .min_by(|x, y| x.0.total_cmp(&y.0));
-                if let Some((_, k)) = nearest {
-                    nl.entries[range.start + k].touching = true;
-                    if friction {
-                        nl.xi[range.start + k] = xi;
-                    }
+                })
+                .min_by(|x, y| x.0.total_cmp(&y.0));
+            if let Some((_, k, xi)) = nearest {
+                nl.entries[k].touching = true;
+                if friction {
+                    nl.xi[k] = xi;
                 }
             }
         }
@@ -797,12 +805,15 @@ impl Simulation {
         let nl = &mut self.neighbors;
         let mut pairs = Vec::new();
         for i in 0..self.particles.len() {
-            let range = nl.start[i] as usize..nl.start[i + 1] as usize;
-            for k in range {
+            // Each pair's state is in the entry of the particle that found it; the hybrid
+            // keeps the spring from the lower index's side.
+            let own = nl.start[i] as usize..nl.upper_end[i] as usize;
+            for k in own {
                 let e = &mut nl.entries[k];
-                if e.touching && (i as u32) < e.j {
+                if e.touching {
                     let xi = if friction { nl.xi[k] } else { vec3::ZERO };
-                    pairs.push(((i as u32, e.j), xi));
+                    let (a, b) = ((i as u32).min(e.j), (i as u32).max(e.j));
+                    pairs.push(((a, b), if a == i as u32 { xi } else { vec3::neg(xi) }));
                 }
                 e.touching = false;
             }
@@ -1189,13 +1200,17 @@ impl Simulation {
             Vec::new()
         };
         let touching = split_at_cuts(&mut self.wall_touching, cuts);
-        let starts = &nl.start;
+        let (starts, upper_end) = (&nl.start, &nl.upper_end);
         let items: Vec<_> = loads
             .into_iter()
             .zip(diss)
             .zip(entries)
             .zip(touching)
-            .zip(self.change_buffers.iter_mut())
+            .zip(
+                self.change_buffers
+                    .iter_mut()
+                    .zip(self.reaction_buffers.iter_mut()),
+            )
             .enumerate()
             .map(|(c, ((((l, d), e), t), ch))| {
                 let x = if friction {
@@ -1211,13 +1226,15 @@ impl Simulation {
                 (c, l, d, e, t, ch, x, wx)
             })
             .collect();
-        par::for_each(items, |(c, l, d, e, t, ch, mut x, mut wx)| {
+        par::for_each(items, |(c, l, d, e, t, (ch, re), mut x, mut wx)| {
             ch.clear();
+            re.clear();
             let first = cuts[c];
             let base = starts[first] as usize;
             for k in 0..l.len() {
                 let i = first + k;
-                let (lo, hi) = (starts[i] as usize - base, starts[i + 1] as usize - base);
+                // The pairs that i found itself: each pair once (see `soft`).
+                let (lo, hi) = (starts[i] as usize - base, upper_end[i] as usize - base);
                 let xi_i: &mut [Vec3] = match x.as_deref_mut() {
                     Some(s) => &mut s[lo..hi],
                     None => &mut [],
@@ -1233,13 +1250,30 @@ impl Simulation {
                         wall_touching: &mut t[k],
                         wall_xi: wx.as_deref_mut().map(|s| &mut s[k]),
                         changes: ch,
+                        reactions: re,
                     },
                 );
             }
         });
+        self.apply_reactions();
         // All ends of this evaluation before any start, whatever chunk reported them: a
         // contact that ended and one that started here never coexisted.
         self.tracker.apply_batches(&self.change_buffers);
+    }
+
+    /// Adds the partners' shares of the pair contacts queued by the force pass (see
+    /// [`apply_reactions`]).
+    fn apply_reactions(&mut self) {
+        let total: usize = self.reaction_buffers.iter().map(Vec::len).sum();
+        // Few reactions (a gas): one serial pass is cheaper than grouping them.
+        let grouped = total > self.loads.len() / 8;
+        apply_reactions(
+            &self.reaction_buffers,
+            &self.cuts,
+            &mut self.loads,
+            &mut self.dissipated,
+            grouped,
+        );
     }
 
     /// Energies and contact counts of the current state.
@@ -1307,8 +1341,9 @@ impl Simulation {
                 s[4] += self.dissipated[i][0];
                 s[5] += self.dissipated[i][1];
                 let lo = nl.start[i] as usize;
-                for (k, e) in nl.of(i).iter().enumerate() {
-                    if e.touching && (i as u32) < e.j {
+                // Each pair once: its state is in the entry of the particle that found it.
+                for (k, e) in nl.upper(i).iter().enumerate() {
+                    if e.touching {
                         let j = e.j as usize;
                         let d = vec3::sub(
                             vec3::add(p.positions[j], self.shifts[e.image as usize]),
@@ -1361,6 +1396,62 @@ impl Simulation {
 }
 
 /// t_coll [s] of the lightest particle pair (E6), or of the wall contact for a single particle.
+/// Adds the partners' shares of the pair contacts (`bufs`, one list per particle chunk of
+/// `cuts`) to their `loads` and dissipation `diss`, in the order of the chunks and, within a
+/// chunk, of the force pass, so that every particle's sum has the same order for any thread
+/// count. `grouped`: grouped by partner with a sort that keeps that order, and added in
+/// parallel over the particle chunks (for many reactions: dense packings); else one serial
+/// pass. Both give the same sums, bit for bit.
+fn apply_reactions(
+    bufs: &[Vec<Reaction>],
+    cuts: &[usize],
+    loads: &mut [Load],
+    diss: &mut [[f64; 2]],
+    grouped: bool,
+) {
+    let add = |load: &mut Load, d: &mut [f64; 2], r: &Reaction| {
+        load.force = vec3::add(load.force, r.load.force);
+        load.torque = vec3::add(load.torque, r.load.torque);
+        d[0] += r.dissipated[0];
+        d[1] += r.dissipated[1];
+    };
+    if !grouped {
+        for r in bufs.iter().flatten() {
+            let j = r.j as usize;
+            add(&mut loads[j], &mut diss[j], r);
+        }
+        return;
+    }
+    let total = bufs.iter().map(Vec::len).sum();
+    let mut order: Vec<(u32, u32, u32)> = Vec::with_capacity(total);
+    for (c, buf) in bufs.iter().enumerate() {
+        order.extend(
+            buf.iter()
+                .enumerate()
+                .map(|(k, r)| (r.j, c as u32, k as u32)),
+        );
+    }
+    // The key orders every field (chunk, then place in it, break the ties of j in the pass
+    // order), so the unstable sort gives the one order of a stable sort by j.
+    par::sort_unstable_by(&mut order, |a, b| a.cmp(b));
+    let items: Vec<_> = split_at_cuts(loads, cuts)
+        .into_iter()
+        .zip(split_at_cuts(diss, cuts))
+        .zip(cuts.windows(2))
+        .collect();
+    let order = &order;
+    par::for_each(items, |((l, d), c)| {
+        let (i0, i1) = (c[0] as u32, c[1] as u32);
+        let from = order.partition_point(|o| o.0 < i0);
+        let to = order.partition_point(|o| o.0 < i1);
+        for &(j, chunk, k) in &order[from..to] {
+            let r = &bufs[chunk as usize][k as usize];
+            let jj = (j - i0) as usize;
+            add(&mut l[jj], &mut d[jj], r);
+        }
+    });
+}
+
 /// The skin to use and the cautions for the speeds present; refuses a stiffness so low that a
 /// head-on contact at the largest speeds would overlap by more than the smallest radius.
 fn speed_checks(
@@ -1512,7 +1603,51 @@ fn validate_geometry(p: &mut Particles, domain: &Domain, skin: f64) -> Result<()
 
 #[cfg(test)]
 mod tests {
-    use super::Top2;
+    use super::{apply_reactions, par, Load, Reaction, Top2};
+
+    #[test]
+    fn grouped_reactions_sum_as_the_serial_pass_on_any_thread_count() {
+        // Pseudo-random reactions (an LCG) onto 1000 particles, several per partner.
+        let n = 1000;
+        let cuts = par::chunk_cuts(n);
+        let mut state = 12345u64;
+        let mut next = move || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (state >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let bufs: Vec<Vec<Reaction>> = (0..cuts.len() - 1)
+            .map(|_| {
+                (0..700)
+                    .map(|_| Reaction {
+                        j: (next() * n as f64) as u32,
+                        load: Load {
+                            force: [next() - 0.5, next() * 1e-3, -next()],
+                            torque: [next(), 0.0, next() - 0.3],
+                        },
+                        dissipated: [next() * 1e-9, next()],
+                    })
+                    .collect()
+            })
+            .collect();
+        let start = |k: usize| (vec![Load::default(); k], vec![[0.0; 2]; k]);
+        let (mut l0, mut d0) = start(n);
+        apply_reactions(&bufs, &cuts, &mut l0, &mut d0, false);
+        for threads in [1, 2] {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            let (mut l1, mut d1) = start(n);
+            pool.install(|| apply_reactions(&bufs, &cuts, &mut l1, &mut d1, true));
+            assert_eq!(l0, l1, "{threads} threads");
+            assert_eq!(d0, d1, "{threads} threads");
+        }
+        // About 2.8 reactions per particle: most particles sum several.
+        let hit = l0.iter().filter(|l| l.force != [0.0; 3]).count();
+        assert!(hit > 9 * n / 10, "only {hit} particles got a reaction");
+    }
 
     #[test]
     fn top2_keeps_the_two_largest_whatever_the_split() {

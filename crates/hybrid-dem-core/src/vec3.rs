@@ -2,8 +2,8 @@
 //!
 //! Positions and velocities are stored as `[f64; 3]` so that an `(N, 3)` array is one C-contiguous
 //! float64 block for NumPy. Every operation here is written so that negating an input negates the
-//! output *exactly* in IEEE arithmetic; the pair kernels rely on that to make the forces of a pair,
-//! computed once from each side, exact opposites (momentum conservation to round-off).
+//! output *exactly* in IEEE arithmetic, so a pair kernel gives the same (negated) result whichever
+//! particle of the pair evaluates it.
 
 pub type Vec3 = [f64; 3];
 

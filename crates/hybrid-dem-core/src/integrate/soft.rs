@@ -15,9 +15,15 @@
 //! ```
 //!
 //! Contacts start when the overlap becomes positive at a force evaluation and end when it
-//! returns to zero or below; these instants feed the collision statistics. Each particle sums its
-//! own contacts from its full neighbour list in a fixed order, so the step is parallel over
-//! particles and bit-identical for any thread count.
+//! returns to zero or below; these instants feed the collision statistics.
+//!
+//! Each pair is evaluated once, by the particle that found it at the list build (its `upper`
+//! entries, which also hold the pair's contact state): the force on the finder is summed at
+//! once, the opposite force (and the partner's torque and share of the dissipation) is queued
+//! as a [`Reaction`] and added to the partner after the pass, in the order of the finders. The
+//! pass is parallel over fixed chunks of particles and the reactions are applied in that fixed
+//! order, so the step is bit-identical for any thread count; the two forces of a pair are exact
+//! opposites (momentum is conserved to round-off).
 
 use crate::collisions::{Body, ContactChange};
 use crate::contact::{
@@ -76,21 +82,38 @@ impl ForceInputs<'_> {
     }
 }
 
+/// The share of a pair's contact that goes to the partner of the particle that evaluated it:
+/// added to the partner's load and dissipation after the force pass.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Reaction {
+    /// The partner (storage index).
+    pub j: u32,
+    /// Force [N] and torque [N m] on the partner.
+    pub load: Load,
+    /// The partner's half of the pair's dissipation (normal, tangential) [J].
+    pub dissipated: [f64; 2],
+}
+
 /// Mutable per-particle outputs of the force kernel.
 pub struct ForceOutputs<'a> {
     pub load: &'a mut Load,
     /// Energy dissipated so far by this particle's contacts, (normal, tangential) [J]; a pair's
     /// loss is split half and half between its two particles.
     pub dissipated: &'a mut [f64; 2],
+    /// The pairs this particle evaluates: the entries it found itself (`NeighborList::upper`).
     pub entries: &'a mut [Entry],
-    /// Tangential springs of `entries` (empty slice when friction is off).
+    /// Tangential springs of `entries`, as seen from this particle (empty slice when friction
+    /// is off).
     pub xi: &'a mut [Vec3],
     /// Bit `2 axis + upper` set while touching that wall.
     pub wall_touching: &'a mut u8,
     /// Tangential spring of the wall contact on each axis (`None` when friction is off).
     pub wall_xi: Option<&'a mut [Vec3; 3]>,
-    /// Contacts of this particle that started or ended (pairs reported by the lower index).
+    /// Contacts of this particle that started or ended (pairs with the lower index as
+    /// `particle`).
     pub changes: &'a mut Vec<ContactChange>,
+    /// The partners' shares of this particle's pair contacts.
+    pub reactions: &'a mut Vec<Reaction>,
 }
 
 /// Sums the contact forces on particle `i` and updates its contact state (E29-E31).
@@ -204,20 +227,30 @@ fn pair_entry<const BAND: bool>(
         let cf = soft_contact(inp.law, n, delta, g, m_eff, spring, inp.h, scale);
         let load = &mut sums.load;
         load.force = vec3::add(load.force, cf.force);
+        // E31: both torques are r (n x F_t) with the finder's n and F_t (the partner's n and
+        // F_t are both negated).
+        let t_n = vec3::cross(n, cf.tangential);
         if friction {
-            load.torque = vec3::add(load.torque, vec3::scale(vec3::cross(n, cf.tangential), r_i));
+            load.torque = vec3::add(load.torque, vec3::scale(t_n, r_i));
         }
-        sums.diss[0] += 0.5 * cf.dissipated_normal;
-        sums.diss[1] += 0.5 * cf.dissipated_tangential;
+        let half = [0.5 * cf.dissipated_normal, 0.5 * cf.dissipated_tangential];
+        sums.diss[0] += half[0];
+        sums.diss[1] += half[1];
+        out.reactions.push(Reaction {
+            j: e.j,
+            load: Load {
+                force: vec3::neg(cf.force),
+                torque: if friction {
+                    vec3::scale(t_n, inp.radii[j])
+                } else {
+                    vec3::ZERO
+                },
+            },
+            dissipated: half,
+        });
         if !e.touching {
             e.touching = true;
-            if i < j {
-                out.changes.push(ContactChange {
-                    particle: i as u32,
-                    other: Body::Particle(e.j),
-                    started: true,
-                });
-            }
+            out.changes.push(pair_change(i, j, true));
         }
     } else {
         if e.touching {
@@ -225,13 +258,7 @@ fn pair_entry<const BAND: bool>(
             if friction {
                 out.xi[k] = vec3::ZERO;
             }
-            if i < j {
-                out.changes.push(ContactChange {
-                    particle: i as u32,
-                    other: Body::Particle(e.j),
-                    started: false,
-                });
-            }
+            out.changes.push(pair_change(i, j, false));
         }
         if BAND && near {
             let dist = dist2.sqrt();
@@ -242,9 +269,28 @@ fn pair_entry<const BAND: bool>(
             if scale > 0.0 {
                 let cf = gap_dashpot(inp.law, n, g_n, m_eff, inp.h, scale);
                 sums.load.force = vec3::add(sums.load.force, cf.force);
-                sums.diss[0] += 0.5 * cf.dissipated_normal;
+                let half = 0.5 * cf.dissipated_normal;
+                sums.diss[0] += half;
+                out.reactions.push(Reaction {
+                    j: e.j,
+                    load: Load {
+                        force: vec3::neg(cf.force),
+                        torque: vec3::ZERO,
+                    },
+                    dissipated: [half, 0.0],
+                });
             }
         }
+    }
+}
+
+/// A pair contact of `i` and `j` that started or ended, reported with the lower index first.
+#[inline]
+fn pair_change(i: usize, j: usize, started: bool) -> ContactChange {
+    ContactChange {
+        particle: i.min(j) as u32,
+        other: Body::Particle(i.max(j) as u32),
+        started,
     }
 }
 
