@@ -1731,38 +1731,61 @@ impl HybridState {
         // pass over every particle: open windows are all in `opened`, SOFT particles in the
         // soft contacts. In particle order, so that `hot_extra` is numbered as a scan would.
         special_list.clear();
-        special_list.extend(
-            self.opened
-                .iter()
-                .copied()
-                .filter(|&i| self.windows[i as usize].open_at(t_n)),
-        );
+        {
+            // The reads of the window records are the cost: in parallel over fixed pieces of
+            // the list, gathered in order.
+            let windows = &self.windows;
+            let pieces: Vec<&[u32]> = self.opened.chunks(par::CHUNK).collect();
+            let open = par::map(pieces, |piece| {
+                piece
+                    .iter()
+                    .copied()
+                    .filter(|&i| windows[i as usize].open_at(t_n))
+                    .collect::<Vec<u32>>()
+            });
+            special_list.extend(open.into_iter().flatten());
+        }
         special_list.extend(self.soft_pairs.keys().flat_map(|&(a, b)| [a, b]));
         special_list.extend(self.soft_walls.keys().map(|&(a, _)| a));
-        special_list.sort_unstable();
+        par::sort_unstable_by(&mut special_list, |a, b| a.cmp(b));
         special_list.dedup();
         {
+            // Each particle chunk writes the records of its special particles; the k-th special
+            // particle (ascending) gets entry k of `hot_extra`.
+            extra.resize(special_list.len(), HotExtra::PLAIN);
+            let list_cuts: Vec<usize> = cuts
+                .iter()
+                .map(|&c| special_list.partition_point(|&i| (i as usize) < c))
+                .collect();
             let clock = self.predictions.clock;
-            let changed = &mut self.predictions.changed;
-            for &i in &special_list {
-                let i = i as usize;
-                let w = &self.windows[i];
-                let mut e = HotExtra {
-                    soft: self.status[i] == Status::Soft,
-                    ..HotExtra::PLAIN
-                };
-                if w.open_at(t_n) {
-                    e.lambda = w.lambda;
-                    e.tau_e = w.tau_e;
-                    e.partner = w.partner;
-                    e.wall = w.wall;
+            let (windows, status, list) = (&self.windows, &self.status, &special_list);
+            let items: Vec<_> = par::split_at_cuts(&mut special, &cuts)
+                .into_iter()
+                .zip(par::split_at_cuts(&mut self.predictions.changed, &cuts))
+                .zip(par::split_at_cuts(&mut extra, &list_cuts))
+                .zip(cuts.windows(2).zip(list_cuts.windows(2)))
+                .collect();
+            par::for_each(items, |(((sp, changed), ex), (c, l))| {
+                for (q, &i) in list[l[0]..l[1]].iter().enumerate() {
+                    let (i, k) = (i as usize, i as usize - c[0]);
+                    let w = &windows[i];
+                    let mut e = HotExtra {
+                        soft: status[i] == Status::Soft,
+                        ..HotExtra::PLAIN
+                    };
+                    if w.open_at(t_n) {
+                        e.lambda = w.lambda;
+                        e.tau_e = w.tau_e;
+                        e.partner = w.partner;
+                        e.wall = w.wall;
+                    }
+                    ex[q] = e;
+                    sp[k] = (l[0] + q) as u32;
+                    // A special particle takes the full path: its predictions lapse, and the
+                    // pair pass sees that without reading its record.
+                    changed[k] = clock;
                 }
-                special[i] = extra.len() as u32;
-                extra.push(e);
-                // A special particle takes the full path: its predictions lapse, and the
-                // pair pass sees that without reading its record.
-                changed[i] = clock;
-            }
+            });
         }
         // The wall tests of each chunk: its wall candidates and its special particles, in
         // particle order; SOFT ones always, the others when within reach of a wall.
