@@ -182,3 +182,20 @@ def test_warnings_reach_stderr_and_the_summary(
     assert "hybrid-dem: warning: stiffness = 20" in capsys.readouterr().err
     summary = json.loads((out / "summary.json").read_text())
     assert any("overlaps up to" in w for w in summary["warnings"])
+
+
+def test_bench_repeats_and_keeps_the_fastest_round(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "bench.json"
+    args = ["bench", "--n", "200", "--threads", "1", "--end-time", "0.002", "--repeat", "2"]
+    assert main([*args, "--json", str(out)]) == 0
+    rows = json.loads(out.read_text())["rows"]
+    assert {(r["scheme"], r["threads"]) for r in rows} == {("soft", 1), ("hybrid", 1)}
+    for r in rows:
+        assert len(r["wall_times"]) == 2
+        assert r["wall_time"] == min(r["wall_times"])
+        assert r["particle_steps_per_second"] == pytest.approx(200 * r["steps"] / r["wall_time"])
+    assert "hybrid/soft speed-up" in capsys.readouterr().out
+    assert main(["bench", "--n", "200", "--repeat", "0"]) == 2
+    assert "--repeat = 0" in capsys.readouterr().err

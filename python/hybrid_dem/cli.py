@@ -147,6 +147,13 @@ def _parser() -> argparse.ArgumentParser:
     bench.add_argument("--threads", default="1", help="comma-separated thread counts")
     bench.add_argument("--end-time", type=float, default=0.1, help="simulated time [s]")
     bench.add_argument("--solids-fraction", type=float, default=0.4)
+    bench.add_argument(
+        "--repeat",
+        type=int,
+        default=1,
+        help="rounds of all the runs of each N, in turn (each row reports its fastest round; "
+        "on a shared machine a change of load then affects every run alike)",
+    )
     bench.add_argument("--json", type=Path, help="also write the table as JSON here")
 
     paper = sub.add_parser(
@@ -530,6 +537,41 @@ def _reset_peak() -> bool:
         return False
 
 
+def _bench_run(box: Any, n: int, scheme: str, threads: int, end_time: float) -> dict[str, Any]:
+    """One benchmark run: wall time, speed and the run's own peak memory."""
+    measured = _reset_peak()
+    before = _proc_status("VmRSS")
+    sim = hd.Simulation.from_case(box, scheme=scheme, threads=threads)
+    sim.run(end_time, sample_every=end_time)
+    peak = _proc_status("VmHWM") if measured else None
+    # The run's own memory: peak resident set during it minus what was resident before the
+    # simulation was built (the case and the interpreter).
+    own = None if peak is None or before is None else (peak - before) * 2**20 / n
+    row = {
+        "n": n,
+        "scheme": scheme,
+        "threads": threads,
+        "steps": sim.steps,
+        "wall_time": sim.wall_time,
+        "particle_steps_per_second": n * sim.steps / sim.wall_time,
+        "simulated_seconds_per_wall_second": sim.time / sim.wall_time,
+        "peak_rss_mb": peak,
+        "bytes_per_particle": own,
+    }
+    del sim
+    return row
+
+
+def _bench_line(r: dict[str, Any]) -> str:
+    peak, own = r["peak_rss_mb"], r["bytes_per_particle"]
+    return (
+        f"{r['n']:>8} {r['scheme']:<7}{r['threads']:>7}{r['steps']:>8}{r['wall_time']:>10.3f}"
+        f"{r['particle_steps_per_second']:>18.3e}{r['simulated_seconds_per_wall_second']:>13.4f}"
+        f"{peak if peak is not None else float('nan'):>9.1f}"
+        f"{own if own is not None else float('nan'):>11.0f}"
+    )
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     ns = _list(args.n, int)
     schemes = _list(args.scheme, str)
@@ -539,7 +581,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
             raise ConfigError(f"invalid --scheme = {scheme!r}: expected soft and/or hybrid")
     if not args.end_time > 0:
         raise ConfigError(f"invalid --end-time = {args.end_time}: must be > 0 [s]")
-    rows = []
+    if args.repeat < 1:
+        raise ConfigError(f"invalid --repeat = {args.repeat}: must be at least 1")
+    rows: list[dict[str, Any]] = []
     print(
         f"{'N':>8} {'scheme':<7}{'threads':>7}{'steps':>8}{'wall [s]':>10}"
         f"{'particle-steps/s':>18}{'sim s/wall s':>13}{'peak MB':>9}{'B/particle':>11}",
@@ -547,38 +591,33 @@ def cmd_bench(args: argparse.Namespace) -> int:
     )
     for n in ns:
         box = hd.BoundingBox(n=n, solids_fraction=args.solids_fraction)
-        for scheme in schemes:
-            for threads in thread_counts:
-                measured = _reset_peak()
-                before = _proc_status("VmRSS")
-                sim = hd.Simulation.from_case(box, scheme=scheme, threads=threads)
-                sim.run(args.end_time, sample_every=args.end_time)
-                peak = _proc_status("VmHWM") if measured else None
-                ps = n * sim.steps / sim.wall_time
-                # The run's own memory: peak resident set during it minus what was resident
-                # before the simulation was built (the case and the interpreter).
-                own = None if peak is None or before is None else (peak - before) * 2**20 / n
-                rows.append(
-                    {
-                        "n": n,
-                        "scheme": scheme,
-                        "threads": threads,
-                        "steps": sim.steps,
-                        "wall_time": sim.wall_time,
-                        "particle_steps_per_second": ps,
-                        "simulated_seconds_per_wall_second": sim.time / sim.wall_time,
-                        "peak_rss_mb": peak,
-                        "bytes_per_particle": own,
-                    }
-                )
-                print(
-                    f"{n:>8} {scheme:<7}{threads:>7}{sim.steps:>8}{sim.wall_time:>10.3f}"
-                    f"{ps:>18.3e}{sim.time / sim.wall_time:>13.4f}"
-                    f"{peak if peak is not None else float('nan'):>9.1f}"
-                    f"{own if own is not None else float('nan'):>11.0f}",
-                    flush=True,
-                )
-                del sim
+        best: dict[tuple[str, int], dict[str, Any]] = {}
+        for rnd in range(args.repeat):
+            for scheme in schemes:
+                for threads in thread_counts:
+                    row = _bench_run(box, n, scheme, threads, args.end_time)
+                    tag = f"  (round {rnd + 1})" if args.repeat > 1 else ""
+                    print(_bench_line(row) + tag, flush=True)
+                    key = (scheme, threads)
+                    if key not in best:
+                        row["wall_times"] = [row["wall_time"]]
+                        best[key] = row
+                        continue
+                    b = best[key]
+                    walls = b["wall_times"] + [row["wall_time"]]
+                    peaks = [x for x in (b["peak_rss_mb"], row["peak_rss_mb"]) if x is not None]
+                    owns = [x for x in (b["bytes_per_particle"], row["bytes_per_particle"]) if x]
+                    if row["wall_time"] < b["wall_time"]:
+                        b = best[key] = row
+                    # The fastest round's speed, the largest memory of any round.
+                    b["wall_times"] = walls
+                    b["peak_rss_mb"] = max(peaks) if peaks else None
+                    b["bytes_per_particle"] = max(owns) if owns else None
+        if args.repeat > 1:
+            print(f"fastest of {args.repeat} rounds (memory: the largest of any round):")
+            for row in best.values():
+                print(_bench_line(row), flush=True)
+        rows.extend(best.values())
     for r in rows:
         soft = [
             q
