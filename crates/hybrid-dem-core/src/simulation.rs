@@ -472,7 +472,6 @@ impl Simulation {
         &self.particles
     }
 
-    /// Uses `threads` workers from now on (`None` = all cores); results do not depend on it.
     /// Rebuilds what a checkpoint does not store because it follows from the rest.
     pub(crate) fn restore_derived(&mut self) {
         self.reaction_buffers = vec![Vec::new(); self.cuts.len() - 1];
@@ -533,6 +532,7 @@ impl Simulation {
         }
     }
 
+    /// Uses `threads` workers from now on (`None` = all cores); results do not depend on it.
     pub fn set_threads(&mut self, threads: Option<usize>) -> Result<()> {
         if threads == Some(0) {
             return Err(Error::config(
