@@ -75,6 +75,23 @@ where
     v.sort_unstable_by(cmp);
 }
 
+/// Runs `a` and `b`, potentially in parallel (rayon's `join`), and returns both results; on
+/// one thread or without the feature, `a` then `b`.
+pub fn join<A, B, RA, RB>(a: A, b: B) -> (RA, RB)
+where
+    A: FnOnce() -> RA + Send,
+    B: FnOnce() -> RB + Send,
+    RA: Send,
+    RB: Send,
+{
+    #[cfg(feature = "parallel")]
+    if rayon::current_num_threads() > 1 {
+        return rayon::join(a, b);
+    }
+    let ra = a();
+    (ra, b())
+}
+
 /// Runs `f` inside `pool` if one is given (fixed thread count), else on the global pool.
 pub struct Threads {
     #[cfg(feature = "parallel")]

@@ -342,8 +342,15 @@ pub struct Simulation {
     tracker: CollisionTracker,
     /// State of the hybrid scheme (`None` for the soft scheme).
     hybrid: Option<HybridState>,
-    /// Contact events of the last hybrid step, with their times.
+    /// Scratch for the contact events of a hybrid step, with their times (its saved contents
+    /// are not read).
     events: Vec<(f64, ContactChange)>,
+    /// The last hybrid step's contact events, in time order, not yet fed to the collision
+    /// statistics: the next step feeds them while it runs (on a second thread when there is
+    /// one), and anything that reads the statistics or relabels particles feeds them first
+    /// (`flush_events`); empty between calls of `run_steps`.
+    #[serde(skip)]
+    pending_events: Vec<(f64, ContactChange)>,
     /// Hybrid: (largest speed [m/s], sum of the two largest displacements since the list build
     /// [m]) after the
     /// last step; `None` before the first.
@@ -410,6 +417,7 @@ impl Simulation {
             tracker: CollisionTracker::new(n),
             hybrid: (params.scheme == Scheme::Hybrid).then(|| HybridState::new(n, params.n_sub)),
             events: Vec::new(),
+            pending_events: Vec::new(),
             scan: None,
             timings: Timings::default(),
             fallback: Fallback::default(),
@@ -633,6 +641,7 @@ impl Simulation {
                     if self.step % interval == 0 {
                         let mut t = Instant::now();
                         self.synchronize();
+                        self.flush_events();
                         let s = self.sample();
                         self.samples.push(s);
                         self.timings.sampling += lap(&mut t);
@@ -641,6 +650,7 @@ impl Simulation {
                 Ok(())
             })();
             self.synchronize();
+            self.flush_events();
             result
         })
     }
@@ -661,8 +671,19 @@ impl Simulation {
         Ok(((every / self.dt).round() as u64).max(1))
     }
 
+    /// Feeds the last hybrid step's contact events to the collision statistics (see
+    /// `pending_events`).
+    fn flush_events(&mut self) {
+        if !self.pending_events.is_empty() {
+            self.tracker
+                .apply_ordered(self.pending_events.iter().map(|e| e.1));
+            self.pending_events.clear();
+        }
+    }
+
     /// Appends a sample of the current state unless the last one is already of this step.
     pub fn sample_now(&mut self) {
+        self.flush_events();
         if self.samples.last().map(|s| s.step) != Some(self.step) {
             let threads = self.threads.clone();
             let s = threads.install(|| self.sample());
@@ -735,6 +756,8 @@ impl Simulation {
     /// Hands every particle from the hybrid to the soft-sphere integrator (see
     /// [`FALLBACK_ENTER_SHARE`]), with the contacts open now carried over.
     fn enter_fallback(&mut self) {
+        // The soft steps feed the statistics directly, after the last hybrid step's events.
+        self.flush_events();
         let t = self.time();
         let h = self.hybrid.as_mut().expect("hybrid state");
         let (pairs, walls) = h.release_to_soft(&mut self.particles, &self.law, t, self.gravity);
@@ -888,9 +911,18 @@ impl Simulation {
         };
         let mut events = std::mem::take(&mut self.events);
         events.clear();
+        let pending = std::mem::take(&mut self.pending_events);
         let state = self.hybrid.as_mut().expect("hybrid state");
-        let scan = state.step(&mut self.particles, &self.neighbors, &ctx, &mut events);
-        // Feed the contact events in time order; at equal times ends first (they never coexisted).
+        let tracker = &mut self.tracker;
+        let particles = &mut self.particles;
+        let neighbors = &self.neighbors;
+        // The last step's events go to the statistics alongside this step (which does not read
+        // them): the statistics do not depend on when, only on the order of the events.
+        let (scan, ()) = par::join(
+            || state.step(particles, neighbors, &ctx, &mut events),
+            || tracker.apply_ordered(pending.iter().map(|e| e.1)),
+        );
+        // The contact events in time order; at equal times ends first (they never coexisted).
         // The key orders every field of an event.
         let mut t = Instant::now();
         par::sort_unstable_by(&mut events, |a, b| {
@@ -899,8 +931,8 @@ impl Simulation {
                 .then(a.1.particle.cmp(&b.1.particle))
                 .then(a.1.other.cmp(&b.1.other))
         });
-        self.tracker.apply_ordered(events.iter().map(|e| e.1));
-        self.events = events;
+        self.pending_events = events;
+        self.events = pending;
         self.step += 1;
         self.scan = Some(self.judge_scan(scan)?);
         self.timings.bookkeeping += lap(&mut t);
@@ -1084,6 +1116,8 @@ impl Simulation {
     /// order, so the result is deterministic), and relabels every record that holds a storage
     /// index. Nothing is done if the order is already right.
     pub fn sort_particles(&mut self) {
+        // The pending events name particles by their present storage index.
+        self.flush_events();
         let r_max = self.particles.max_radius();
         let perm = crate::setup::spatial_order(
             &self.particles.positions,
