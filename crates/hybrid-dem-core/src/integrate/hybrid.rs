@@ -1710,18 +1710,6 @@ impl HybridState {
             let reach = v[axis].abs() * dt + 0.5 * g[axis].abs() * dt * dt + lambda;
             walled[axis] & ((x[axis] - r <= reach) | (lengths[axis] - x[axis] - r <= reach))
         };
-        // The same test on all three axes at once, without a branch: the planes of open axes
-        // are infinitely far (the arithmetic on walled axes is that of `near_wall`).
-        let (plane_lo, plane_hi) = ctx.planes;
-        let fall_reach = [0, 1, 2].map(|k| 0.5 * g[k].abs() * dt * dt);
-        let near_any_wall = |x: Vec3, v: Vec3, r: f64, lambda: f64| {
-            let mut near = false;
-            for k in 0..3 {
-                let reach = v[k].abs() * dt + fall_reach[k] + lambda;
-                near |= ((x[k] - plane_lo[k]) - r <= reach) | ((plane_hi[k] - x[k]) - r <= reach);
-            }
-            near
-        };
         let mut special = std::mem::take(&mut self.special);
         let mut extra = std::mem::take(&mut self.hot_extra);
         let mut special_list = std::mem::take(&mut self.special_list);
@@ -1812,7 +1800,8 @@ impl HybridState {
                         }
                         lambda = e.lambda.max(0.0);
                     }
-                    if near_any_wall(p.positions[i], p.velocities[i], p.radii[i], lambda) {
+                    let (x, v, r) = (p.positions[i], p.velocities[i], p.radii[i]);
+                    if (0..3).fold(false, |near, axis| near | near_wall(x, v, r, lambda, axis)) {
                         due.push(i as u32);
                     }
                 };
