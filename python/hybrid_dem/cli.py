@@ -606,7 +606,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
                     b = best[key]
                     walls = b["wall_times"] + [row["wall_time"]]
                     peaks = [x for x in (b["peak_rss_mb"], row["peak_rss_mb"]) if x is not None]
-                    owns = [x for x in (b["bytes_per_particle"], row["bytes_per_particle"]) if x]
+                    owns = [
+                        x
+                        for x in (b["bytes_per_particle"], row["bytes_per_particle"])
+                        if x is not None
+                    ]
                     if row["wall_time"] < b["wall_time"]:
                         b = best[key] = row
                     # The fastest round's speed, the largest memory of any round.
