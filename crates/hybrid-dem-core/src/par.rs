@@ -92,6 +92,56 @@ where
     (ra, b())
 }
 
+/// A mutable slice shared by the tasks of one parallel pass that access disjoint entries
+/// (for scatters whose targets the chunking of the pass cannot express as sub-slices: the
+/// particles of disjoint binaries, the cells of one checkerboard colour).
+///
+/// Safety contract, for every use: while the pass runs, an entry written by one task is neither
+/// read nor written by any other. Indices are bounds-checked.
+pub struct Shared<'a, T> {
+    ptr: *mut T,
+    len: usize,
+    _borrow: std::marker::PhantomData<&'a mut [T]>,
+}
+
+// SAFETY: access is to disjoint entries only (the type's contract), so sharing the pointer
+// across threads is sharing `&mut` to distinct `T: Send` values.
+unsafe impl<T: Send> Sync for Shared<'_, T> {}
+unsafe impl<T: Send> Send for Shared<'_, T> {}
+
+impl<'a, T: Copy> Shared<'a, T> {
+    /// Shares `slice` for the lifetime of the borrow.
+    pub fn new(slice: &'a mut [T]) -> Self {
+        Shared {
+            ptr: slice.as_mut_ptr(),
+            len: slice.len(),
+            _borrow: std::marker::PhantomData,
+        }
+    }
+
+    /// Entry `i`.
+    ///
+    /// # Safety
+    /// No other task writes entry `i` during the pass (type docs).
+    #[inline]
+    pub unsafe fn get(&self, i: usize) -> T {
+        assert!(i < self.len, "index {i} out of {}", self.len);
+        // SAFETY: in bounds (checked) and not written concurrently (caller's contract).
+        unsafe { *self.ptr.add(i) }
+    }
+
+    /// Writes entry `i`.
+    ///
+    /// # Safety
+    /// No other task reads or writes entry `i` during the pass (type docs).
+    #[inline]
+    pub unsafe fn set(&self, i: usize, v: T) {
+        assert!(i < self.len, "index {i} out of {}", self.len);
+        // SAFETY: in bounds (checked) and accessed by this task alone (caller's contract).
+        unsafe { *self.ptr.add(i) = v }
+    }
+}
+
 /// Runs `f` inside `pool` if one is given (fixed thread count), else on the global pool.
 pub struct Threads {
     #[cfg(feature = "parallel")]
@@ -159,5 +209,22 @@ mod tests {
         assert_eq!(parts.len(), 4);
         assert_eq!(parts.iter().map(|p| p.len()).sum::<usize>(), 1000);
         assert_eq!(parts[3][0], 768);
+    }
+
+    #[test]
+    fn shared_scatter_to_disjoint_entries_matches_the_serial_one() {
+        // Every chunk writes the entries of a disjoint, interleaved index set.
+        let n = 5 * CHUNK + 17;
+        let serial: Vec<u64> = (0..n as u64).map(|i| i * i + 1).collect();
+        let mut v = vec![0u64; n];
+        let shared = Shared::new(&mut v);
+        let sets: Vec<Vec<usize>> = (0..7).map(|r| (r..n).step_by(7).collect()).collect();
+        for_each(sets, |set| {
+            for i in set {
+                // SAFETY: the index sets are disjoint.
+                unsafe { shared.set(i, (i as u64) * (i as u64) + 1) };
+            }
+        });
+        assert_eq!(v, serial);
     }
 }

@@ -515,36 +515,6 @@ fn wrap(x: &mut [Vec3], domain: &Domain) {
     }
 }
 
-/// Shares a mutable slice between the tasks of one checkerboard colour.
-///
-/// Safety contract: during a colour pass every task writes only the entries of its own cell and
-/// reads only its own cell and the 26 neighbouring cells, which have other colours (an even
-/// number of cells per axis, or one) and are not written during that pass.
-struct SharedSlice<T> {
-    ptr: *mut T,
-    len: usize,
-}
-unsafe impl<T: Send> Sync for SharedSlice<T> {}
-unsafe impl<T: Send> Send for SharedSlice<T> {}
-impl<T: Copy> SharedSlice<T> {
-    /// # Safety
-    /// `i < len`, and no other task writes entry `i` concurrently (type docs).
-    #[inline]
-    unsafe fn get(&self, i: usize) -> T {
-        debug_assert!(i < self.len);
-        // SAFETY: bounds and exclusivity as documented on the type.
-        unsafe { *self.ptr.add(i) }
-    }
-    /// # Safety
-    /// `i < len`, and entry `i` belongs to the calling task's cell (type docs).
-    #[inline]
-    unsafe fn set(&self, i: usize, v: T) {
-        debug_assert!(i < self.len);
-        // SAFETY: bounds and exclusivity as documented on the type.
-        unsafe { *self.ptr.add(i) = v }
-    }
-}
-
 /// Hard-sphere Monte Carlo with checkerboard-parallel cells (module docs, step 3).
 fn monte_carlo(
     x: &mut [Vec3],
@@ -644,10 +614,10 @@ fn monte_carlo(
             sorted_r[slot] = radii[i];
             fill[c as usize] += 1;
         }
-        let shared = SharedSlice {
-            ptr: sorted.as_mut_ptr(),
-            len: n,
-        };
+        // During a colour pass every task writes only the entries of its own cell and reads
+        // only its own cell and the 26 neighbouring ones, which have other colours (an even
+        // number of cells per axis, or one) and are not written during that pass.
+        let shared = par::Shared::new(&mut sorted);
         let (starts, rs) = (&cell_start, &sorted_r);
         let mut accepted = 0u64;
         let mut trials = 0u64;
@@ -664,7 +634,7 @@ fn monte_carlo(
                 let m = (hi - lo) as u64;
                 for _ in 0..m {
                     let s = lo + rng.random_range(0..hi - lo);
-                    // SAFETY: s is in this task's cell (SharedSlice contract).
+                    // SAFETY: s is in this task's cell (see `shared`).
                     let old = unsafe { shared.get(s) };
                     let r = rs[s];
                     let mut new = old;

@@ -120,6 +120,24 @@ impl Window {
     fn open_at(&self, t: f64) -> bool {
         self.tau_e > t
     }
+    /// The end of this record's contact as particle `i`'s event, or `None` when it has no
+    /// contact or the partner reports it (a pair's lower index does).
+    fn end_event(&self, i: usize) -> Option<(f64, ContactChange)> {
+        let other = match (self.partner, self.wall) {
+            (NONE, NO_WALL) => return None,
+            (NONE, wall) => Body::Wall(wall),
+            (q, _) if (i as u32) < q => Body::Particle(q),
+            _ => return None,
+        };
+        Some((
+            self.tau_e,
+            ContactChange {
+                particle: i as u32,
+                other,
+                started: false,
+            },
+        ))
+    }
 }
 
 /// Particle status entering a step (spec 5.1).
@@ -610,19 +628,14 @@ impl WindowStore {
             free: Vec::new(),
         }
     }
-    fn set(&mut self, i: usize, w: Window) {
-        let k = match self.slot[i] {
-            NONE => {
-                let k = self.free.pop().unwrap_or_else(|| {
-                    self.pool.push(Window::CLOSED);
-                    (self.pool.len() - 1) as u32
-                });
-                self.slot[i] = k;
-                k
-            }
-            k => k,
-        };
-        self.pool[k as usize] = w;
+    /// Gives particle `i` a record (closed) unless it has one.
+    fn reserve(&mut self, i: usize) {
+        if self.slot[i] == NONE {
+            self.slot[i] = self.free.pop().unwrap_or_else(|| {
+                self.pool.push(Window::CLOSED);
+                (self.pool.len() - 1) as u32
+            });
+        }
     }
     fn close(&mut self, i: usize) {
         let k = self.slot[i];
@@ -1524,11 +1537,7 @@ impl HybridState {
         }
 
         // 6. Commit binaries, free flight for everyone else.
-        for bin in &binaries {
-            if bin.a != NONE {
-                self.commit_binary(p, bin, t_n, dt, events);
-            }
-        }
+        self.commit_binaries(p, &binaries, t_n, dt, events);
         // Free flight, and on the way the scan of every particle's final state for the next
         // step's list check and the health check (every other position is final by now).
         let falling = g != [0.0; 3];
@@ -1575,20 +1584,49 @@ impl HybridState {
             self.forced[i as usize] = false;
         }
         // 7. Windows that end within this step close their contact, in particle order (as a scan
-        // over every particle would), from the list of the ones opened.
+        // over every particle would), from the list of the ones opened. Each piece of the list
+        // reads and closes the records of its own particles (in parallel); the freed records
+        // return to the pool in particle order.
         let t_end = t_n + dt;
         let mut opened = std::mem::take(&mut self.opened);
-        opened.sort_unstable();
+        par::sort_unstable_by(&mut opened, |a, b| a.cmp(b));
         opened.dedup();
-        opened.retain(|&i| {
-            let w = self.windows[i as usize];
-            let open = w.partner != NONE || w.wall != NO_WALL;
-            if open && w.tau_e <= t_end {
-                self.close_window(i as usize, events);
-                return false;
-            }
-            open
-        });
+        let closed = {
+            let slot = par::Shared::new(&mut self.windows.slot);
+            let pool = par::Shared::new(&mut self.windows.pool);
+            par::map(opened.chunks(par::CHUNK).collect(), |piece| {
+                let (mut keep, mut ends, mut freed) = (Vec::new(), Vec::new(), Vec::new());
+                for &i in piece {
+                    // SAFETY (every access here): the list holds each particle once after the
+                    // dedup, and each particle has its own record.
+                    let k = unsafe { slot.get(i as usize) };
+                    if k == NONE {
+                        continue;
+                    }
+                    let w = unsafe { pool.get(k as usize) };
+                    if w.partner == NONE && w.wall == NO_WALL {
+                        continue;
+                    }
+                    if w.tau_e <= t_end {
+                        ends.extend(w.end_event(i as usize));
+                        unsafe {
+                            pool.set(k as usize, Window::CLOSED);
+                            slot.set(i as usize, NONE);
+                        }
+                        freed.push(k);
+                    } else {
+                        keep.push(i);
+                    }
+                }
+                (keep, ends, freed)
+            })
+        };
+        opened.clear();
+        for (keep, ends, freed) in closed {
+            opened.extend(keep);
+            events.extend(ends);
+            self.windows.free.extend(freed);
+        }
         self.opened = opened;
         self.predictions.clock = self.predictions.clock.saturating_add(1);
         let b = &mut self.buffers;
@@ -2065,31 +2103,6 @@ impl HybridState {
         (forced, pp_edges, wall_edges)
     }
 
-    /// Closes particle i's window record; the pair's end event is reported by the lower index
-    /// (or by the particle for a wall), at the window's end time.
-    fn close_window(&mut self, i: usize, events: &mut Vec<(f64, ContactChange)>) {
-        let w = self.windows[i];
-        if w.partner == NONE && w.wall == NO_WALL {
-            return;
-        }
-        let (report, other) = if w.partner != NONE {
-            ((i as u32) < w.partner, Body::Particle(w.partner))
-        } else {
-            (true, Body::Wall(w.wall))
-        };
-        if report {
-            events.push((
-                w.tau_e,
-                ContactChange {
-                    particle: i as u32,
-                    other,
-                    started: false,
-                },
-            ));
-        }
-        self.windows.close(i);
-    }
-
     /// Points `binary_of` at `binaries` (and nowhere else: the entries set by the last call are
     /// cleared, so no per-step pass over every particle is needed).
     fn index_binaries(&mut self, binaries: &[Binary]) {
@@ -2300,109 +2313,141 @@ impl HybridState {
         }
     }
 
-    /// Applies a binary: v+, x(t_n+1) on the virtual path (E25), the window records (4.4).
-    fn commit_binary(
+    /// Applies the step's binaries: v+, x(t_n+1) on the virtual path (E25), the window records
+    /// (4.4). Binaries are disjoint pairs of particles, each with its own window record, so
+    /// every binary writes entries no other one touches: in parallel over fixed chunks of
+    /// binaries, with the events and opened windows gathered in binary order and the losses
+    /// summed in it, which is the serial outcome for any thread count.
+    fn commit_binaries(
         &mut self,
         p: &mut Particles,
-        bin: &Binary,
+        binaries: &[Binary],
         t_n: f64,
         dt: f64,
         events: &mut Vec<(f64, ContactChange)>,
     ) {
-        let tau_c = t_n + bin.t_c;
+        // Records first, serially in binary order, so the pool hands them out in a fixed order
+        // (a particle that has one keeps it: closing and reopening it returns the same one).
+        for bin in binaries.iter().filter(|b| b.a != NONE) {
+            self.windows.reserve(bin.a as usize);
+            if bin.b != NONE {
+                self.windows.reserve(bin.b as usize);
+            }
+        }
         let g = self.gravity;
         // The line changes after this step's predictions were made (see `Predictions`).
         let now = self.predictions.clock + 1;
-        self.predictions.changed[bin.a as usize] = now;
-        if bin.b != NONE {
-            self.predictions.changed[bin.b as usize] = now;
-        }
-        for (who, x2, v2, normal, lambda, partner, dw, dv_t) in [
-            (
-                bin.a,
-                bin.x2_a,
-                bin.v_plus_a,
-                bin.n,
-                bin.lambda_a,
-                bin.b,
-                bin.dw_a,
-                bin.dv_t_a,
-            ),
-            (
-                bin.b,
-                bin.x2_b,
-                bin.v_plus_b,
-                vec3::neg(bin.n),
-                bin.lambda_b,
-                bin.a,
-                bin.dw_b,
-                bin.dv_t_b,
-            ),
-        ] {
-            if who == NONE {
-                continue;
-            }
-            let i = who as usize;
-            // A legitimate sequential binary: the previous window ended before this contact.
-            self.close_window(i, events);
-            let (x_n, v_n) = (p.positions[i], p.velocities[i]);
-            let v_minus = vec3::axpy(v_n, bin.t_c, g);
-            let x_c = fall(x_n, v_n, g, bin.t_c);
-            // The stored state is the post-collision flight at t_n+1 (spec 4.3).
-            let post = Path {
-                x0: x_n,
-                v1: v_n,
-                t_break: bin.t_break,
-                x2,
-                v2,
-                g,
-            };
-            (p.positions[i], p.velocities[i]) = post.post(dt);
-            let w_minus = p.angular_velocities[i];
-            p.angular_velocities[i] = vec3::add(w_minus, dw);
-            self.opened.push(i as u32);
-            self.windows.set(
-                i,
-                Window {
-                    partner,
-                    wall: if partner == NONE { bin.wall } else { NO_WALL },
+        let slot = &self.windows.slot;
+        let pool = par::Shared::new(&mut self.windows.pool);
+        let xs = par::Shared::new(&mut p.positions);
+        let vs = par::Shared::new(&mut p.velocities);
+        let ws = par::Shared::new(&mut p.angular_velocities);
+        let changed = par::Shared::new(&mut self.predictions.changed);
+        let chunks: Vec<&[Binary]> = binaries.chunks(par::CHUNK).collect();
+        let out = par::map(chunks, |bins| {
+            let mut ev = Vec::with_capacity(3 * bins.len());
+            let mut opened = Vec::with_capacity(2 * bins.len());
+            for bin in bins.iter().filter(|b| b.a != NONE) {
+                let tau_c = t_n + bin.t_c;
+                for (who, x2, v2, normal, lambda, partner, dw, dv_t) in [
+                    (
+                        bin.a,
+                        bin.x2_a,
+                        bin.v_plus_a,
+                        bin.n,
+                        bin.lambda_a,
+                        bin.b,
+                        bin.dw_a,
+                        bin.dv_t_a,
+                    ),
+                    (
+                        bin.b,
+                        bin.x2_b,
+                        bin.v_plus_b,
+                        vec3::neg(bin.n),
+                        bin.lambda_b,
+                        bin.a,
+                        bin.dw_b,
+                        bin.dv_t_b,
+                    ),
+                ] {
+                    if who == NONE {
+                        continue;
+                    }
+                    let (i, k) = (who as usize, slot[who as usize] as usize);
+                    // SAFETY (every access below): particle i and its record k belong to this
+                    // binary alone (binaries are disjoint; records are per particle).
+                    let old = unsafe { pool.get(k) };
+                    // A legitimate sequential binary: the previous window ended before this
+                    // contact; its end is reported as `close_window` does.
+                    if let Some(end) = old.end_event(i) {
+                        ev.push(end);
+                    }
+                    let (x_n, v_n) = unsafe { (xs.get(i), vs.get(i)) };
+                    let v_minus = vec3::axpy(v_n, bin.t_c, g);
+                    let x_c = fall(x_n, v_n, g, bin.t_c);
+                    // The stored state is the post-collision flight at t_n+1 (spec 4.3).
+                    let post = Path {
+                        x0: x_n,
+                        v1: v_n,
+                        t_break: bin.t_break,
+                        x2,
+                        v2,
+                        g,
+                    };
+                    let (x1, v1) = post.post(dt);
+                    let w_minus = unsafe { ws.get(i) };
+                    let window = Window {
+                        partner,
+                        wall: if partner == NONE { bin.wall } else { NO_WALL },
+                        tau_c,
+                        tau_e: tau_c + bin.t_coll,
+                        normal,
+                        x_c,
+                        v_minus,
+                        w_minus,
+                        dv_t,
+                        dw,
+                        u0: bin.u0,
+                        lambda,
+                    };
+                    unsafe {
+                        xs.set(i, x1);
+                        vs.set(i, v1);
+                        ws.set(i, vec3::add(w_minus, dw));
+                        changed.set(i, now);
+                        pool.set(k, window);
+                    }
+                    opened.push(who);
+                }
+                let (first, other) = if bin.b == NONE {
+                    (bin.a, Body::Wall(bin.wall))
+                } else {
+                    (bin.a.min(bin.b), Body::Particle(bin.b.max(bin.a)))
+                };
+                ev.push((
                     tau_c,
-                    tau_e: tau_c + bin.t_coll,
-                    normal,
-                    x_c,
-                    v_minus,
-                    w_minus,
-                    dv_t,
-                    dw,
-                    u0: bin.u0,
-                    lambda,
-                },
-            );
+                    ContactChange {
+                        particle: first,
+                        other,
+                        started: true,
+                    },
+                ));
+            }
+            (ev, opened)
+        });
+        for (ev, opened) in out {
+            events.extend(ev);
+            self.opened.extend(opened);
         }
-        self.dissipated += bin.loss[0];
-        self.dissipated_t += bin.loss[1];
-        let other = if bin.b == NONE {
-            Body::Wall(bin.wall)
-        } else {
-            Body::Particle(bin.b.max(bin.a))
-        };
-        let first = if bin.b == NONE {
-            bin.a
-        } else {
-            bin.a.min(bin.b)
-        };
-        events.push((
-            tau_c,
-            ContactChange {
-                particle: first,
-                other,
-                started: true,
-            },
-        ));
-        if bin.b == NONE {
-            self.counters.binaries_pw += 1;
-        } else {
-            self.counters.binaries_pp += 1;
+        for bin in binaries.iter().filter(|b| b.a != NONE) {
+            self.dissipated += bin.loss[0];
+            self.dissipated_t += bin.loss[1];
+            if bin.b == NONE {
+                self.counters.binaries_pw += 1;
+            } else {
+                self.counters.binaries_pp += 1;
+            }
         }
     }
 
@@ -2815,7 +2860,11 @@ impl HybridState {
             p.velocities[gi] = o.v[k];
             p.angular_velocities[gi] = o.w[k];
             self.windows.close(gi);
-            self.status[gi] = Status::Free;
+            // Only a SOFT particle has soft contacts (every insertion below marks both
+            // bodies, and only this loop and the hand-overs unmark them, with the contacts).
+            if std::mem::replace(&mut self.status[gi], Status::Free) != Status::Soft {
+                continue;
+            }
             let keys: Vec<(u32, u32)> = self
                 .soft_pairs
                 .range((g, 0)..=(g, u32::MAX))
