@@ -1532,9 +1532,7 @@ impl HybridState {
         }
         self.buffers.cluster_scratches = scratches;
         self.timings.clusters += lap(&mut clock);
-        for outcome in outcomes.drain(..).flatten() {
-            self.commit_cluster(p, outcome, events);
-        }
+        self.commit_clusters(p, &mut outcomes, events);
 
         // 6. Commit binaries, free flight for everyone else.
         self.commit_binaries(p, &binaries, t_n, dt, events);
@@ -2839,59 +2837,93 @@ impl HybridState {
         })
     }
 
-    /// Writes a converged cluster's end state: contacts still open persist (SOFT), the other
-    /// members are FREE with their exact state and no window (spec 6.5).
-    fn commit_cluster(
+    /// Writes the converged clusters' end states: contacts still open persist (SOFT), the other
+    /// members are FREE with their exact state and no window (spec 6.5). Clusters are disjoint:
+    /// the members' states and window records are written in parallel over fixed groups of
+    /// clusters (the freed records return to the pool in cluster order); the soft contacts,
+    /// statuses, events and sums follow on one thread in cluster order.
+    fn commit_clusters(
         &mut self,
         p: &mut Particles,
-        o: ClusterOutcome,
+        outcomes: &mut Vec<Option<ClusterOutcome>>,
         events: &mut Vec<(f64, ContactChange)>,
     ) {
-        self.dissipated += o.dissipated;
-        self.dissipated_t += o.dissipated_t;
-        self.counters.absorbed_windows += o.absorbed;
-        self.counters.clusters += 1;
-        self.counters.cluster_particle_steps += o.members.len() as u64;
-        self.counters.sub_steps += (o.members.len() * self.n_sub) as u64;
-        for (k, &g) in o.members.iter().enumerate() {
-            let gi = g as usize;
-            self.predictions.changed[gi] = self.predictions.clock + 1;
-            p.positions[gi] = o.x[k];
-            p.velocities[gi] = o.v[k];
-            p.angular_velocities[gi] = o.w[k];
-            self.windows.close(gi);
-            // Only a SOFT particle has soft contacts (every insertion below marks both
-            // bodies, and only this loop and the hand-overs unmark them, with the contacts).
-            if std::mem::replace(&mut self.status[gi], Status::Free) != Status::Soft {
-                continue;
-            }
-            let keys: Vec<(u32, u32)> = self
-                .soft_pairs
-                .range((g, 0)..=(g, u32::MAX))
-                .map(|(k, _)| *k)
-                .collect();
-            for key in keys {
-                self.soft_pairs.remove(&key);
-            }
-            let keys: Vec<(u32, u8)> = self
-                .soft_walls
-                .range((g, 0)..=(g, u8::MAX))
-                .map(|(k, _)| *k)
-                .collect();
-            for key in keys {
-                self.soft_walls.remove(&key);
-            }
+        let now = self.predictions.clock + 1;
+        let freed = {
+            let xs = par::Shared::new(&mut p.positions);
+            let vs = par::Shared::new(&mut p.velocities);
+            let ws = par::Shared::new(&mut p.angular_velocities);
+            let changed = par::Shared::new(&mut self.predictions.changed);
+            let slot = par::Shared::new(&mut self.windows.slot);
+            let pool = par::Shared::new(&mut self.windows.pool);
+            par::map(outcomes.chunks(CLUSTER_GROUP).collect(), |group| {
+                let mut freed = Vec::new();
+                for o in group.iter().flatten() {
+                    for (k, &g) in o.members.iter().enumerate() {
+                        let gi = g as usize;
+                        // SAFETY (every access here): a particle is a member of one cluster,
+                        // and its window record is its own.
+                        unsafe {
+                            changed.set(gi, now);
+                            xs.set(gi, o.x[k]);
+                            vs.set(gi, o.v[k]);
+                            ws.set(gi, o.w[k]);
+                            let r = slot.get(gi);
+                            if r != NONE {
+                                pool.set(r as usize, Window::CLOSED);
+                                slot.set(gi, NONE);
+                                freed.push(r);
+                            }
+                        }
+                    }
+                }
+                freed
+            })
+        };
+        for f in freed {
+            self.windows.free.extend(f);
         }
-        for (key, c) in o.touching_pairs {
-            self.status[key.0 as usize] = Status::Soft;
-            self.status[key.1 as usize] = Status::Soft;
-            self.soft_pairs.insert(key, c);
+        for o in outcomes.drain(..).flatten() {
+            self.dissipated += o.dissipated;
+            self.dissipated_t += o.dissipated_t;
+            self.counters.absorbed_windows += o.absorbed;
+            self.counters.clusters += 1;
+            self.counters.cluster_particle_steps += o.members.len() as u64;
+            self.counters.sub_steps += (o.members.len() * self.n_sub) as u64;
+            for &g in &o.members {
+                // Only a SOFT particle has soft contacts (every insertion below marks both
+                // bodies, and only this loop and the hand-overs unmark them, with the contacts).
+                if std::mem::replace(&mut self.status[g as usize], Status::Free) != Status::Soft {
+                    continue;
+                }
+                let keys: Vec<(u32, u32)> = self
+                    .soft_pairs
+                    .range((g, 0)..=(g, u32::MAX))
+                    .map(|(k, _)| *k)
+                    .collect();
+                for key in keys {
+                    self.soft_pairs.remove(&key);
+                }
+                let keys: Vec<(u32, u8)> = self
+                    .soft_walls
+                    .range((g, 0)..=(g, u8::MAX))
+                    .map(|(k, _)| *k)
+                    .collect();
+                for key in keys {
+                    self.soft_walls.remove(&key);
+                }
+            }
+            for (key, c) in o.touching_pairs {
+                self.status[key.0 as usize] = Status::Soft;
+                self.status[key.1 as usize] = Status::Soft;
+                self.soft_pairs.insert(key, c);
+            }
+            for (key, c) in o.touching_walls {
+                self.status[key.0 as usize] = Status::Soft;
+                self.soft_walls.insert(key, c);
+            }
+            events.extend(o.events);
         }
-        for (key, c) in o.touching_walls {
-            self.status[key.0 as usize] = Status::Soft;
-            self.soft_walls.insert(key, c);
-        }
-        events.extend(o.events);
     }
 }
 
