@@ -531,6 +531,11 @@ impl Simulation {
         self.hybrid.as_ref().and_then(|h| h.prediction_violations())
     }
 
+    #[doc(hidden)]
+    pub fn pass2_violations(&self) -> Option<(u64, u64)> {
+        self.hybrid.as_ref().and_then(|h| h.pass2_violations())
+    }
+
     /// Wall-clock time per phase of the steps run by this process [s] (see [`Timings`]; not
     /// restored from a checkpoint).
     pub fn timings(&self) -> Timings {
@@ -908,6 +913,7 @@ impl Simulation {
             dt,
             gravity: self.gravity,
             planes: self.wall_planes(),
+            v_max,
         };
         let mut events = std::mem::take(&mut self.events);
         events.clear();

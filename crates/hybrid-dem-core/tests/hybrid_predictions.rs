@@ -1,7 +1,9 @@
 //! The hybrid's line predictions (a plain pair is skipped until its two unchanged lines can
 //! meet) never skip a pair that the exact swept test would accept. With the audit on, every
 //! skipped pair is tested exactly as well; the count of such pairs must be zero, and a good
-//! share of all pairs must have been skipped (or the test would check nothing).
+//! share of all pairs must have been skipped (or the test would check nothing). Likewise the
+//! neighbours that pass 2 (the check of each tentative binary's virtual paths against its
+//! neighbours) skips on their start positions: none may be one that its exact test would hit.
 //!
 //! The cases cover what changes lines or images: binaries and clusters (the paper's box, and a
 //! dissipative dense box), periodic wraps at list rebuilds (a periodic frictional gas), and the
@@ -16,7 +18,7 @@ fn audited(
     gravity: Vec3,
     end: f64,
     sort_every: Option<u64>,
-) -> (u64, u64, u64, u64) {
+) -> (u64, u64, u64, u64, (u64, u64)) {
     let c = b.generate().unwrap();
     let p = Particles::new(c.positions, c.velocities, c.radii, c.densities).unwrap();
     let params = SimulationParams {
@@ -33,13 +35,29 @@ fn audited(
     sim.run_until(end, None).unwrap();
     let (skipped, violations) = sim.prediction_violations().expect("audit on");
     let stats = sim.collision_statistics();
-    (skipped, violations, sim.steps(), stats.fallback_entries)
+    let pass2 = sim.pass2_violations().expect("audit on");
+    (
+        skipped,
+        violations,
+        sim.steps(),
+        stats.fallback_entries,
+        pass2,
+    )
 }
 
-fn check(name: &str, r: (u64, u64, u64, u64), n: u64, min_skipped_per_step: f64) {
-    let (skipped, violations, steps, _) = r;
-    println!("{name}: skipped {skipped} pairs over {steps} steps, violations {violations}");
+fn check(name: &str, r: (u64, u64, u64, u64, (u64, u64)), n: u64, min_skipped_per_step: f64) {
+    let (skipped, violations, steps, _, (skipped2, violations2)) = r;
+    println!(
+        "{name}: skipped {skipped} pairs over {steps} steps, violations {violations}; pass 2 \
+         skipped {skipped2} neighbours, violations {violations2}"
+    );
     assert_eq!(violations, 0, "{name}: skipped pairs that touch");
+    assert_eq!(
+        violations2, 0,
+        "{name}: pass 2 skipped neighbours that touch"
+    );
+    // Pass 2 visits the neighbours of the tentative binaries only; most are skipped.
+    assert!(skipped2 > 0, "{name}: pass 2 skipped no neighbour");
     assert!(
         skipped as f64 > min_skipped_per_step * (n * steps) as f64,
         "{name}: only {skipped} pairs skipped"

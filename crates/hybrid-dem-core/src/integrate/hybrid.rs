@@ -651,6 +651,10 @@ impl WindowStore {
             k => Some(&mut self.pool[k as usize]),
         }
     }
+    /// Largest deviation margin of any record [m] (0 without records).
+    fn max_lambda(&self) -> f64 {
+        self.pool.iter().fold(0.0, |m, w| m.max(w.lambda))
+    }
     /// Records open at time `t` [s] (freed records are closed).
     fn open_count(&self, t: f64) -> usize {
         self.pool.iter().filter(|w| w.open_at(t)).count()
@@ -735,6 +739,9 @@ pub struct HybridState {
     /// Uniform gravity of the current step [m/s^2] (from the step context).
     #[serde(skip)]
     gravity: Vec3,
+    /// Largest particle radius [m] (radii do not change; 0 until the first step).
+    #[serde(skip)]
+    r_max: f64,
     /// Particles whose `binary_of` entry is set (scratch, empty between steps).
     #[serde(skip)]
     binary_marked: Vec<u32>,
@@ -785,6 +792,9 @@ struct Predictions {
     /// Test hook: when set, every skipped pair is checked with the exact test; the counts of
     /// pairs skipped and of those the exact test would have accepted (must stay zero).
     audit: Option<(u64, u64)>,
+    /// Test hook, on with `audit`: neighbours that pass 2 skipped on their start positions, and
+    /// of those the ones its exact test would have hit (must stay zero).
+    audit_pass2: (u64, u64),
 }
 
 const STALE: u32 = u32::MAX;
@@ -889,6 +899,8 @@ pub struct StepContext<'a> {
     pub gravity: Vec3,
     /// Wall planes per axis [m] (infinite on open and periodic axes), for the end-of-step scan.
     pub planes: (Vec3, Vec3),
+    /// Bound on the speed of every particle's stored velocity at t_n [m/s].
+    pub v_max: f64,
 }
 
 impl HybridState {
@@ -920,6 +932,7 @@ impl HybridState {
             forced: vec![false; n],
             in_cluster: vec![false; n],
             gravity: vec3::ZERO,
+            r_max: 0.0,
             binary_marked: Vec::new(),
             timings: Timings::default(),
             predictions: Predictions::default(),
@@ -998,6 +1011,13 @@ impl HybridState {
     /// from now on (`true`), or stops (`false`).
     pub fn audit_predictions(&mut self, on: bool) {
         self.predictions.audit = on.then_some((0, 0));
+        self.predictions.audit_pass2 = (0, 0);
+    }
+
+    /// Neighbours that pass 2 skipped on their start positions since the audit began, and those
+    /// of them that its exact test would have hit (must be zero; `None` without the audit).
+    pub fn pass2_violations(&self) -> Option<(u64, u64)> {
+        self.predictions.audit.map(|_| self.predictions.audit_pass2)
     }
 
     /// Pairs skipped by a prediction since the audit began, and those of them that the exact
@@ -1273,15 +1293,47 @@ impl HybridState {
         // 4. Pass 2 (5.2-3): the neighbours of each tentative binary against its virtual path
         // over [t_c, dt), with the deviation margins; walls too.
         // Read-only tests: in parallel over fixed chunks of binaries, outcomes kept in order.
-        let demote: Vec<(usize, Vec<u32>)> = {
+        // A neighbour whose start position is farther from the binary's particle than any
+        // path can close over the step is skipped on that position alone (most are: the list's
+        // skin spans many steps of motion), before its path and margin are read. In the frame
+        // falling with gravity (which moves both alike) every particle stays within
+        // `s_all dt + j_all` of its start: stored speeds are below v_max, a tentative binary's
+        // pieces below its own bound, and only binaries jump (at their impulse centroid).
+        // A margin (a window's lambda plus a binary's) is bounded by the largest lambda of any
+        // window record plus the largest of any binary.
+        if self.r_max == 0.0 {
+            self.r_max = p.max_radius();
+        }
+        let (s_all, j_all, binary_margin) =
+            binaries
+                .iter()
+                .fold((ctx.v_max, 0.0f64, 0.0f64), |(s, j, m), b| {
+                    let mut acc = (s, j, m.max(b.lambda_a).max(b.lambda_b));
+                    for q in [b.a, b.b] {
+                        if q != NONE {
+                            let (sq, jq) =
+                                self.path_of(p, &binaries, q as usize).reach_bounds(0.0, dt);
+                            acc = (acc.0.max(sq), acc.1.max(jq), acc.2);
+                        }
+                    }
+                    acc
+                });
+        let reach_all = s_all * dt + j_all;
+        let margin_all = self.windows.max_lambda() + binary_margin;
+        let (r_max, half_g) = (self.r_max, vec3::scale(g, 0.5));
+        let audit = self.predictions.audit.is_some();
+        // The demoted binaries (index, the neighbours they hit) and the audit's counts.
+        type Demotions = Vec<(usize, Vec<u32>)>;
+        let (demote, audit_pass2): (Demotions, (u64, u64)) = {
             let this = &*self;
             let binaries = &binaries;
             let ranges: Vec<(usize, usize)> = (0..binaries.len())
                 .step_by(par::CHUNK)
                 .map(|a| (a, (a + par::CHUNK).min(binaries.len())))
                 .collect();
-            par::map(ranges, |(lo, hi)| {
+            let chunks = par::map(ranges, |(lo, hi)| {
                 let mut out = Vec::new();
+                let mut audited = (0u64, 0u64);
                 for k in lo..hi {
                     let bin = &binaries[k];
                     let mut hit = false;
@@ -1295,9 +1347,34 @@ impl HybridState {
                         let x_w = path_w.at(bin.t_c);
                         let (s_w, j_w) = path_w.reach_bounds(bin.t_c, dt);
                         let span = dt - bin.t_c;
+                        // w's position at t_c in the falling frame that starts at t_n.
+                        let x_w0 = vec3::axpy(x_w, -bin.t_c * bin.t_c, half_g);
+                        let far = (p.radii[wi] + r_max + lam + margin_all) * (1.0 + 1e-9)
+                            + s_w * span
+                            + j_w
+                            + reach_all;
                         for e in nl.of(wi) {
                             let q = e.j;
                             if q == bin.a || q == bin.b {
+                                continue;
+                            }
+                            let x_q0 =
+                                vec3::add(p.positions[q as usize], ctx.shifts[e.image as usize]);
+                            if vec3::norm2(vec3::sub(x_w0, x_q0)) > far * far {
+                                if audit {
+                                    // Test hook: the exact test below must find no contact.
+                                    let path_q = this.path_of(p, binaries, q as usize);
+                                    let sigma = p.radii[wi]
+                                        + p.radii[q as usize]
+                                        + lam
+                                        + this.margin(q as usize, t_n, binaries);
+                                    let shift = ctx.shifts[e.image as usize];
+                                    audited.0 += 1;
+                                    audited.1 +=
+                                        path_contact(&path_w, &path_q, shift, sigma, bin.t_c, dt)
+                                            .is_some()
+                                            as u64;
+                                }
                                 continue;
                             }
                             let path_q = this.path_of(p, binaries, q as usize);
@@ -1368,12 +1445,18 @@ impl HybridState {
                         out.push((k, extra));
                     }
                 }
-                out
-            })
-            .into_iter()
-            .flatten()
-            .collect()
+                (out, audited)
+            });
+            let mut audited = (0, 0);
+            let mut demote = Vec::new();
+            for (out, a) in chunks {
+                demote.extend(out);
+                audited = (audited.0 + a.0, audited.1 + a.1);
+            }
+            (demote, audited)
         };
+        self.predictions.audit_pass2.0 += audit_pass2.0;
+        self.predictions.audit_pass2.1 += audit_pass2.1;
         self.timings.pass2 += lap(&mut clock);
         self.counters.demotions += demote.len() as u64;
         for (k, extra) in &demote {
