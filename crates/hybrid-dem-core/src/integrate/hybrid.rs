@@ -594,6 +594,38 @@ struct Binary {
     loss: [f64; 2],
 }
 
+impl Binary {
+    /// The virtual path of particle `i` (a or b) over the step, from its stored state.
+    fn path(&self, p: &Particles, i: usize, g: Vec3) -> Path {
+        let (x2, v2) = if self.a as usize == i {
+            (self.x2_a, self.v_plus_a)
+        } else {
+            (self.x2_b, self.v_plus_b)
+        };
+        Path {
+            x0: p.positions[i],
+            v1: p.velocities[i],
+            t_break: self.t_break,
+            x2,
+            v2,
+            g,
+        }
+    }
+
+    /// Bounds over the step `dt` [s] for pass 2: the largest speed of the pieces of both
+    /// virtual paths [m/s], their largest jump [m] and the larger deviation margin [m].
+    fn bounds(&self, p: &Particles, g: Vec3, dt: f64) -> (f64, f64, f64) {
+        let mut out = (0.0f64, 0.0f64, self.lambda_a.max(self.lambda_b));
+        for i in [self.a, self.b] {
+            if i != NONE {
+                let (s, j) = self.path(p, i as usize, g).reach_bounds(0.0, dt);
+                out = (out.0.max(s), out.1.max(j), out.2);
+            }
+        }
+        out
+    }
+}
+
 /// Per-step classification flags of a union-find component.
 #[derive(Debug, Clone, Copy, Default)]
 struct Component {
@@ -1249,24 +1281,37 @@ impl HybridState {
         );
         let mut binaries = std::mem::take(&mut self.buffers.binaries);
         binaries.clear();
+        // The binaries' largest speed, jump and margin (for pass 2, see there).
+        let mut binary_bounds = (0.0f64, 0.0f64, 0.0f64);
         {
             let this = &*self;
             let chunks: Vec<&[Component]> = binary_comps.chunks(par::CHUNK).collect();
             let chunks = par::map(chunks, |cs| {
-                cs.iter()
+                let mut bounds = (0.0f64, 0.0f64, 0.0f64);
+                let out = cs
+                    .iter()
                     .map(|c| {
-                        if c.predicted_pp == 1 {
+                        let bin = if c.predicted_pp == 1 {
                             let (a, b, t_c, image) = c.pair;
                             this.binary_pp(p, law, a, b, t_c, ctx.shifts[image as usize])
                         } else {
                             let (a, w, t_c) = c.wall;
                             this.binary_pw(p, law, a, w, t_c)
-                        }
+                        };
+                        let b = bin.bounds(p, g, dt);
+                        bounds = (bounds.0.max(b.0), bounds.1.max(b.1), bounds.2.max(b.2));
+                        bin
                     })
-                    .collect::<Vec<_>>()
+                    .collect::<Vec<_>>();
+                (out, bounds)
             });
-            for c in chunks {
+            for (c, b) in chunks {
                 binaries.extend(c);
+                binary_bounds = (
+                    binary_bounds.0.max(b.0),
+                    binary_bounds.1.max(b.1),
+                    binary_bounds.2.max(b.2),
+                );
             }
         }
         // An involved particle is in a cluster unless its component is one of the binaries.
@@ -1297,29 +1342,15 @@ impl HybridState {
         // path can close over the step is skipped on that position alone (most are: the list's
         // skin spans many steps of motion), before its path and margin are read. In the frame
         // falling with gravity (which moves both alike) every particle stays within
-        // `s_all dt + j_all` of its start: stored speeds are below v_max, a tentative binary's
+        // `reach_all` of its start: stored speeds are below v_max, a tentative binary's
         // pieces below its own bound, and only binaries jump (at their impulse centroid).
         // A margin (a window's lambda plus a binary's) is bounded by the largest lambda of any
         // window record plus the largest of any binary.
         if self.r_max == 0.0 {
             self.r_max = p.max_radius();
         }
-        let (s_all, j_all, binary_margin) =
-            binaries
-                .iter()
-                .fold((ctx.v_max, 0.0f64, 0.0f64), |(s, j, m), b| {
-                    let mut acc = (s, j, m.max(b.lambda_a).max(b.lambda_b));
-                    for q in [b.a, b.b] {
-                        if q != NONE {
-                            let (sq, jq) =
-                                self.path_of(p, &binaries, q as usize).reach_bounds(0.0, dt);
-                            acc = (acc.0.max(sq), acc.1.max(jq), acc.2);
-                        }
-                    }
-                    acc
-                });
-        let reach_all = s_all * dt + j_all;
-        let margin_all = self.windows.max_lambda() + binary_margin;
+        let reach_all = ctx.v_max.max(binary_bounds.0) * dt + binary_bounds.1;
+        let margin_all = self.windows.max_lambda() + binary_bounds.2;
         let (r_max, half_g) = (self.r_max, vec3::scale(g, 0.5));
         let audit = self.predictions.audit.is_some();
         // The demoted binaries (index, the neighbours they hit) and the audit's counts.
@@ -2223,22 +2254,7 @@ impl HybridState {
     fn path_of(&self, p: &Particles, binaries: &[Binary], i: usize) -> Path {
         match self.binary_of[i] {
             0 => Path::line(p.positions[i], p.velocities[i], self.gravity),
-            k => {
-                let b = &binaries[k as usize - 1];
-                let (x2, v2) = if b.a as usize == i {
-                    (b.x2_a, b.v_plus_a)
-                } else {
-                    (b.x2_b, b.v_plus_b)
-                };
-                Path {
-                    x0: p.positions[i],
-                    v1: p.velocities[i],
-                    t_break: b.t_break,
-                    x2,
-                    v2,
-                    g: self.gravity,
-                }
-            }
+            k => binaries[k as usize - 1].path(p, i, self.gravity),
         }
     }
 
