@@ -2995,22 +2995,8 @@ impl HybridState {
                 if std::mem::replace(&mut self.status[g as usize], Status::Free) != Status::Soft {
                     continue;
                 }
-                let keys: Vec<(u32, u32)> = self
-                    .soft_pairs
-                    .range((g, 0)..=(g, u32::MAX))
-                    .map(|(k, _)| *k)
-                    .collect();
-                for key in keys {
-                    self.soft_pairs.remove(&key);
-                }
-                let keys: Vec<(u32, u8)> = self
-                    .soft_walls
-                    .range((g, 0)..=(g, u8::MAX))
-                    .map(|(k, _)| *k)
-                    .collect();
-                for key in keys {
-                    self.soft_walls.remove(&key);
-                }
+                remove_keyed_by(&mut self.soft_pairs, g, 0, u32::MAX);
+                remove_keyed_by(&mut self.soft_walls, g, 0, u8::MAX);
             }
             for (key, c) in o.touching_pairs {
                 self.status[key.0 as usize] = Status::Soft;
@@ -3098,6 +3084,14 @@ struct ClusterOutcome {
     dissipated_t: f64,
     absorbed: u64,
     events: Vec<(f64, ContactChange)>,
+}
+
+/// Removes the soft contacts keyed by particle `g` first (`lo..=hi`: every second key).
+fn remove_keyed_by<K: Ord + Copy, V>(map: &mut BTreeMap<(u32, K), V>, g: u32, lo: K, hi: K) {
+    let keys: Vec<(u32, K)> = map.range((g, lo)..=(g, hi)).map(|(k, _)| *k).collect();
+    for key in keys {
+        map.remove(&key);
+    }
 }
 
 fn is_binary(c: &Component) -> bool {
