@@ -92,6 +92,23 @@ where
     (ra, b())
 }
 
+/// Asks the cache for the line holding `r` ahead of its use (a hint: no effect on results).
+/// For loops over a list of random indices, where the hardware prefetcher cannot guess the
+/// next address but the loop can read it some iterations ahead.
+#[inline(always)]
+pub fn prefetch<T>(r: &T) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: SSE is part of the x86_64 baseline, and a prefetch of any address (here a valid
+    // reference's) never faults.
+    unsafe {
+        std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(
+            (r as *const T).cast::<i8>(),
+        )
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = r;
+}
+
 /// A mutable slice shared by the tasks of one parallel pass that access disjoint entries
 /// (for scatters whose targets the chunking of the pass cannot express as sub-slices: the
 /// particles of disjoint binaries, the cells of one checkerboard colour).

@@ -854,6 +854,9 @@ impl PairRecord {
     };
 }
 
+/// Particles from which the stamp scan of the pair pass prefetches (see there).
+const PREFETCH_MIN_PARTICLES: usize = 16_384;
+
 /// Relative inflation of sigma for the line predictions (see [`Predictions`]).
 const PREDICT_INFLATE: f64 = 1e-7;
 
@@ -2026,14 +2029,30 @@ impl HybridState {
             // particles have `changed` = now.
             let mut due: Vec<u32> = vec![0; recs.len()];
             let mut count = 0;
-            for (q, rec) in recs.iter().enumerate() {
+            let mut lapsed = |q: usize| {
+                let rec = &recs[q];
                 let known = (rec.made != STALE)
                     & (rec.made > changed[rec.i as usize])
                     & (rec.made > changed[rec.j as usize])
                     & (clock < rec.next);
                 due[count] = q as u32;
                 count += !known as usize;
+            };
+            // The partners' stamps are scattered over an array larger than the cache from
+            // about PREFETCH_MIN_PARTICLES on: fetched some records ahead (below that, the
+            // hint only costs: measured about 10 % slower at 4000 particles, 7 - 15 % faster
+            // at 1e5).
+            const SCAN_AHEAD: usize = 64;
+            let lead = if n >= PREFETCH_MIN_PARTICLES {
+                recs.len().saturating_sub(SCAN_AHEAD)
+            } else {
+                0
+            };
+            for q in 0..lead {
+                par::prefetch(&changed[recs[q + SCAN_AHEAD].j as usize]);
+                lapsed(q);
             }
+            (lead..recs.len()).for_each(&mut lapsed);
             due.truncate(count);
             if audit {
                 let mut next_due = due.iter().peekable();
@@ -2052,7 +2071,21 @@ impl HybridState {
                     }
                 }
             }
-            for &q in &due {
+            // The due pairs are scattered: their partners' data are fetched some pairs ahead,
+            // their records twice as far, so that the partner's index is at hand (measured 20 %
+            // faster at 1e5 particles, the same at 4000).
+            const AHEAD: usize = 32;
+            for (k, &q) in due.iter().enumerate() {
+                if let Some(&qa) = due.get(k + 2 * AHEAD) {
+                    par::prefetch(&recs[qa as usize]);
+                }
+                if let Some(&qa) = due.get(k + AHEAD) {
+                    let ja = recs[qa as usize].j as usize;
+                    par::prefetch(&p.positions[ja]);
+                    par::prefetch(&p.velocities[ja]);
+                    par::prefetch(&p.radii[ja]);
+                    par::prefetch(&special_ref[ja]);
+                }
                 let rec = &mut recs[q as usize];
                 let (i, j) = (rec.i as usize, rec.j as usize);
                 let image = rec.image;
