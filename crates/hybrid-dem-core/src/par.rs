@@ -97,16 +97,19 @@ where
 /// next address but the loop can read it some iterations ahead.
 #[inline(always)]
 pub fn prefetch<T>(r: &T) {
+    prefetch_ptr(r as *const T);
+}
+
+/// [`prefetch`] of an address (never dereferenced).
+#[inline(always)]
+fn prefetch_ptr<T>(p: *const T) {
     #[cfg(target_arch = "x86_64")]
-    // SAFETY: SSE is part of the x86_64 baseline, and a prefetch of any address (here a valid
-    // reference's) never faults.
+    // SAFETY: SSE is part of the x86_64 baseline, and a prefetch of any address never faults.
     unsafe {
-        std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(
-            (r as *const T).cast::<i8>(),
-        )
+        std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(p.cast::<i8>())
     };
     #[cfg(not(target_arch = "x86_64"))]
-    let _ = r;
+    let _ = p;
 }
 
 /// A mutable slice shared by the tasks of one parallel pass that access disjoint entries
@@ -127,6 +130,13 @@ unsafe impl<T: Send> Sync for Shared<'_, T> {}
 unsafe impl<T: Send> Send for Shared<'_, T> {}
 
 impl<'a, T: Copy> Shared<'a, T> {
+    /// Prefetches entry i (bounds-checked; see [`prefetch`]).
+    #[inline(always)]
+    pub fn prefetch(&self, i: usize) {
+        assert!(i < self.len, "index {i} out of {}", self.len);
+        prefetch_ptr(self.ptr.wrapping_add(i));
+    }
+
     /// Shares `slice` for the lifetime of the borrow.
     pub fn new(slice: &'a mut [T]) -> Self {
         Shared {

@@ -1711,7 +1711,20 @@ impl HybridState {
             let pool = par::Shared::new(&mut self.windows.pool);
             par::map(opened.chunks(par::CHUNK).collect(), |piece| {
                 let (mut keep, mut ends, mut freed) = (Vec::new(), Vec::new(), Vec::new());
-                for &i in piece {
+                for (q, &i) in piece.iter().enumerate() {
+                    // The records are scattered: fetched some particles ahead, the slot (to
+                    // know the record) twice as far (measured 29 % faster at 1e5 particles,
+                    // the same at 4000).
+                    if let Some(&a) = piece.get(q + 16) {
+                        slot.prefetch(a as usize);
+                    }
+                    if let Some(&a) = piece.get(q + 8) {
+                        // SAFETY: as below (read only; written by this piece alone).
+                        let k = unsafe { slot.get(a as usize) };
+                        if k != NONE {
+                            pool.prefetch(k as usize);
+                        }
+                    }
                     // SAFETY (every access here): the list holds each particle once after the
                     // dedup, and each particle has its own record.
                     let k = unsafe { slot.get(i as usize) };
@@ -2477,7 +2490,21 @@ impl HybridState {
         let out = par::map(chunks, |bins| {
             let mut ev = Vec::with_capacity(3 * bins.len());
             let mut opened = Vec::with_capacity(2 * bins.len());
-            for bin in bins.iter().filter(|b| b.a != NONE) {
+            for (kb, bin) in bins.iter().enumerate() {
+                // The particles' records and states are scattered: fetched a few binaries
+                // ahead (measured 13 - 17 % faster at 4000 and at 1e5 particles).
+                if let Some(ahead) = bins.get(kb + 8).filter(|b| b.a != NONE) {
+                    for i in [ahead.a, ahead.b].into_iter().filter(|&i| i != NONE) {
+                        let i = i as usize;
+                        pool.prefetch(slot[i] as usize);
+                        xs.prefetch(i);
+                        vs.prefetch(i);
+                        ws.prefetch(i);
+                    }
+                }
+                if bin.a == NONE {
+                    continue;
+                }
                 let tau_c = t_n + bin.t_c;
                 for (who, x2, v2, normal, lambda, partner, dw, dv_t) in [
                     (
