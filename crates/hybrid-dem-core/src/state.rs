@@ -59,6 +59,20 @@ pub fn permute_in_place<T: Copy>(v: &mut [T], perm: &[u32], done: &mut Vec<bool>
 }
 
 impl Particles {
+    /// Asks the cache for every array's entry of particle i ahead of its use (a hint, see
+    /// [`crate::par::prefetch`]), for passes over scattered particles.
+    #[inline(always)]
+    pub fn prefetch(&self, i: usize) {
+        use crate::par::prefetch;
+        prefetch(&self.positions[i]);
+        prefetch(&self.velocities[i]);
+        prefetch(&self.angular_velocities[i]);
+        prefetch(&self.radii[i]);
+        prefetch(&self.masses[i]);
+        prefetch(&self.inv_masses[i]);
+        prefetch(&self.inv_inertias[i]);
+    }
+
     /// Builds solid spheres from radii [m] and densities [kg/m^3], validating every value.
     pub fn new(
         positions: Vec<Vec3>,
