@@ -2776,8 +2776,12 @@ impl HybridState {
             }
             absorbed += 1;
         }
-        // Persistent soft contacts of SOFT members (keys have the lower index first).
-        for &g in members {
+        // Persistent soft contacts of SOFT members (keys have the lower index first; only a
+        // SOFT particle has any, see `commit_clusters`).
+        for &g in members
+            .iter()
+            .filter(|&&g| self.status[g as usize] == Status::Soft)
+        {
             for (&key, c) in self.soft_pairs.range((g, 0)..=(g, u32::MAX)) {
                 touching_pairs.insert(key, *c);
             }
