@@ -254,4 +254,21 @@ mod tests {
         });
         assert_eq!(v, serial);
     }
+
+    #[test]
+    fn prefetch_leaves_values_alone_and_checks_bounds() {
+        let mut v: Vec<u64> = (0..100).collect();
+        let before = v.clone();
+        v.iter().for_each(prefetch);
+        let shared = Shared::new(&mut v);
+        (0..100).for_each(|i| shared.prefetch(i));
+        assert_eq!(v, before);
+        let mut w = vec![0u8; 4];
+        let shared = Shared::new(&mut w);
+        let out_of_range = std::panic::catch_unwind(|| shared.prefetch(4));
+        assert!(
+            out_of_range.is_err(),
+            "an index past the end must be refused"
+        );
+    }
 }
