@@ -2107,7 +2107,7 @@ impl HybridState {
             };
             // The partners' stamps are scattered over an array larger than the cache from
             // about PREFETCH_MIN_PARTICLES on: fetched some records ahead (below that, the
-            // hint only costs: measured about 10 % slower at 4000 particles, 7 - 15 % faster
+            // hint only costs: measured about 10 % slower at 4000 particles, 5 - 12 % faster
             // at 1e5).
             const SCAN_AHEAD: usize = 64;
             let lead = if n >= PREFETCH_MIN_PARTICLES {
