@@ -168,16 +168,23 @@ impl Particles {
     /// Moves particle `perm[k]` to storage index k for every k (`perm` a permutation of the
     /// storage indices); ids travel with their particles.
     pub fn permute(&mut self, perm: &[u32]) {
-        let mut done = Vec::new();
-        permute_in_place(&mut self.ids, perm, &mut done);
-        permute_in_place(&mut self.positions, perm, &mut done);
-        permute_in_place(&mut self.velocities, perm, &mut done);
-        permute_in_place(&mut self.angular_velocities, perm, &mut done);
-        permute_in_place(&mut self.radii, perm, &mut done);
-        permute_in_place(&mut self.masses, perm, &mut done);
-        permute_in_place(&mut self.inv_masses, perm, &mut done);
-        permute_in_place(&mut self.inv_inertias, perm, &mut done);
-        permute_in_place(&mut self.images, perm, &mut done);
+        // The arrays are independent: two groups of about equal bytes side by side.
+        let (a, b) = (&mut Vec::new(), &mut Vec::new());
+        crate::par::join(
+            || {
+                permute_in_place(&mut self.positions, perm, a);
+                permute_in_place(&mut self.velocities, perm, a);
+                permute_in_place(&mut self.ids, perm, a);
+            },
+            || {
+                permute_in_place(&mut self.angular_velocities, perm, b);
+                permute_in_place(&mut self.radii, perm, b);
+                permute_in_place(&mut self.masses, perm, b);
+                permute_in_place(&mut self.inv_masses, perm, b);
+                permute_in_place(&mut self.inv_inertias, perm, b);
+                permute_in_place(&mut self.images, perm, b);
+            },
+        );
     }
 
     /// The values of a per-particle array `v` (in storage order) in id order: entry k is that

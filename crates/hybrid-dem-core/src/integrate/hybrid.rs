@@ -1334,19 +1334,15 @@ impl HybridState {
         let mut in_cluster = std::mem::take(&mut self.in_cluster);
         let mut members = std::mem::take(&mut self.buffers.members);
         members.clear();
-        let mut binary_roots = std::mem::take(&mut self.buffers.binary_roots);
-        binary_roots.clear();
-        for b in &binaries {
-            binary_roots.push(self.uf.find(b.a));
-        }
-        binary_roots.sort_unstable();
+        // A binary's component is its particles only, so an involved particle is in a binary
+        // exactly when the index of binaries names it.
+        self.index_binaries(&binaries);
         for &i in &involved {
-            if binary_roots.binary_search(&self.uf.find(i)).is_err() && !in_cluster[i as usize] {
+            if self.binary_of[i as usize] == 0 && !in_cluster[i as usize] {
                 in_cluster[i as usize] = true;
                 members.push(i);
             }
         }
-        self.index_binaries(&binaries);
 
         self.timings.classify += lap(&mut clock);
         // 4. Pass 2 (5.2-3): the neighbours of each tentative binary against its virtual path
@@ -1562,13 +1558,17 @@ impl HybridState {
         }
         binaries.retain(|b| !in_cluster[b.a as usize]);
         self.index_binaries(&binaries);
-        // Members in ascending order: each cluster lists its particles by index.
-        members.sort_unstable();
-        let mut groups: BTreeMap<u32, Vec<u32>> = BTreeMap::new();
+        // The clusters in the order of their roots, each listing its particles by index.
+        let mut grouping = std::mem::take(&mut self.buffers.grouping);
+        grouping.clear();
         for &i in &members {
-            groups.entry(self.uf.find(i)).or_default().push(i);
+            grouping.push((self.uf.find(i), i));
         }
-        let mut clusters: Vec<Vec<u32>> = groups.into_values().collect();
+        grouping.sort_unstable();
+        let mut clusters: Vec<Vec<u32>> = grouping
+            .chunk_by(|a, b| a.0 == b.0)
+            .map(|group| group.iter().map(|&(_, i)| i).collect())
+            .collect();
         for &i in &members {
             in_cluster[i as usize] = false;
         }
@@ -1816,11 +1816,12 @@ impl HybridState {
             (&mut b.forced, forced),
             (&mut b.involved, involved),
             (&mut b.members, members),
-            (&mut b.binary_roots, binary_roots),
         ] {
             *v = keep;
             v.clear();
         }
+        grouping.clear();
+        b.grouping = grouping;
         (b.pp_edges, b.wall_edges) = (pp_edges, wall_edges);
         (b.comps, b.binary_comps) = (comps, binary_comps);
         (b.binaries, b.outcomes) = (binaries, outcomes);
@@ -3141,7 +3142,8 @@ struct StepBuffers {
     comps: Vec<Component>,
     binary_comps: Vec<Component>,
     binaries: Vec<Binary>,
-    binary_roots: Vec<u32>,
+    /// (root, particle) of every cluster particle, for grouping them into clusters.
+    grouping: Vec<(u32, u32)>,
     members: Vec<u32>,
     outcomes: Vec<Option<ClusterOutcome>>,
     /// Working arrays of each group of clusters integrated together.
