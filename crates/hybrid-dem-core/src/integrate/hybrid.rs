@@ -544,6 +544,14 @@ impl UnionFind {
         self.parent.clear();
         self.parent.extend(0..n as u32);
     }
+    /// Makes `items` their own sets again: after a step, every particle that was joined to
+    /// another is among the ones it lists, so the whole array is the identity again without a
+    /// pass over every particle.
+    fn reset_some(&mut self, items: &[u32]) {
+        for &i in items {
+            self.parent[i as usize] = i;
+        }
+    }
     fn find(&mut self, mut i: u32) -> u32 {
         while self.parent[i as usize] != i {
             let p = self.parent[i as usize];
@@ -1811,6 +1819,10 @@ impl HybridState {
         }
         self.opened = opened;
         self.predictions.clock = self.predictions.clock.saturating_add(1);
+        // Every union joined involved particles, or cluster members (partners, demoted and
+        // absorbed bodies), to each other.
+        self.uf.reset_some(&involved);
+        self.uf.reset_some(&members);
         let b = &mut self.buffers;
         for (v, keep) in [
             (&mut b.forced, forced),
@@ -1847,7 +1859,20 @@ impl HybridState {
         let walled = [0, 1, 2].map(|k| ctx.domain.walled(k));
         let g = ctx.gravity;
         let law = ctx.law;
-        self.uf.reset(n);
+        if self.uf.parent.len() != n {
+            self.uf.reset(n);
+        }
+        if self.predictions.audit.is_some() {
+            // Test hook: the step before left every particle in its own set.
+            assert!(
+                self.uf
+                    .parent
+                    .iter()
+                    .enumerate()
+                    .all(|(i, &q)| i == q as usize),
+                "union-find not reset"
+            );
+        }
         let mut forced = std::mem::take(&mut self.buffers.forced);
         let mut pp_edges = std::mem::take(&mut self.buffers.pp_edges);
         let mut wall_edges = std::mem::take(&mut self.buffers.wall_edges);
