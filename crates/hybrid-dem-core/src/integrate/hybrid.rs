@@ -851,6 +851,11 @@ struct PairRecord {
     next: u32,
 }
 
+thread_local! {
+    /// Each thread's list of the due pairs of the pair pass's chunk at hand.
+    static DUE_SCRATCH: std::cell::Cell<Vec<u32>> = const { std::cell::Cell::new(Vec::new()) };
+}
+
 /// Particles from which the stamp scan of the pair pass prefetches (see there).
 const PREFETCH_MIN_PARTICLES: usize = 16_384;
 
@@ -2116,7 +2121,13 @@ impl HybridState {
             // The pairs whose prediction has lapsed (a line changed, a special particle, or
             // the predicted step reached), gathered without a branch per pair; special
             // particles have `changed` = now.
-            let mut due: Vec<u32> = vec![0; recs.len()];
+            // Into this thread's scratch (allocated and zeroed once, not per chunk and step;
+            // its contents beyond `count` never matter).
+            let mut due_buf = DUE_SCRATCH.take();
+            if due_buf.len() < recs.len() {
+                due_buf.resize(recs.len(), 0);
+            }
+            let due = &mut due_buf[..recs.len()];
             let mut count = 0;
             let mut lapsed = |q: usize| {
                 let rec = &recs[q];
@@ -2142,7 +2153,7 @@ impl HybridState {
                 lapsed(q);
             }
             (lead..recs.len()).for_each(&mut lapsed);
-            due.truncate(count);
+            let due = &due[..count];
             if audit {
                 let mut next_due = due.iter().peekable();
                 for (q, rec) in recs.iter().enumerate() {
@@ -2308,6 +2319,7 @@ impl HybridState {
                     }
                 }
             }
+            DUE_SCRATCH.set(due_buf);
             out
         });
         for c in chunks {
