@@ -266,17 +266,19 @@ impl StepScan {
         lo: Vec3,
         hi: Vec3,
     ) {
-        self.v2_max = larger(self.v2_max, vec3::norm2(v));
+        let v2 = vec3::norm2(v);
+        self.v2_max = larger(self.v2_max, v2);
         self.d2.push(vec3::norm2(vec3::sub(x, reference)));
-        // NaN fails every comparison; open axes have infinite bounds. A finite sum of the
-        // components is a finite vector (an infinite or NaN one makes the sum infinite or NaN).
+        // NaN fails every comparison; open axes have infinite bounds. The squared speed is
+        // finite for a finite velocity (an infinite or NaN component makes it infinite or NaN;
+        // speeds beyond 1e154 m/s count as unhealthy too).
         let ok = (x[0] > lo[0] - r)
             & (x[0] < hi[0] + r)
             & (x[1] > lo[1] - r)
             & (x[1] < hi[1] + r)
             & (x[2] > lo[2] - r)
             & (x[2] < hi[2] + r)
-            & (v[0].abs() + v[1].abs() + v[2].abs()).is_finite();
+            & (v2 < f64::INFINITY);
         // The first bad particle, without a branch per particle.
         self.first_bad = self.first_bad.min(if ok { usize::MAX } else { i });
     }

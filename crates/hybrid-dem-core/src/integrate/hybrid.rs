@@ -827,8 +827,9 @@ struct Predictions {
     /// gap to a wall was below the skin at the build. (The list is rebuilt before any particle
     /// has moved by `skin - 4 v_max dt` since; within a step a particle comes closer to a
     /// wall by at most `v_max dt + lambda`, lambda <= 0.57 v_max dt (E28), so a particle
-    /// farther at the build cannot touch a wall before the next build.)
-    wall_candidates: Vec<u32>,
+    /// farther at the build cannot touch a wall before the next build.) With each, the axes
+    /// (bit k for axis k) of the walls it was that close to: the same bound holds per axis.
+    wall_candidates: Vec<(u32, u8)>,
     /// Test hook: when set, every skipped pair is checked with the exact test; the counts of
     /// pairs skipped and of those the exact test would have accepted (must stay zero).
     audit: Option<(u64, u64)>,
@@ -1937,14 +1938,16 @@ impl HybridState {
             let (refs, skin) = (&nl.reference, nl.skin);
             let found = par::map(cuts.windows(2).collect(), |c| {
                 (c[0]..c[1])
-                    .filter(|&i| {
+                    .filter_map(|i| {
                         let (x, r) = (refs[i], p.radii[i]);
-                        (0..3).any(|k| {
-                            walled[k] & ((x[k] - r < skin) | (lengths[k] - x[k] - r < skin))
-                        })
+                        let axes = (0..3).fold(0u8, |axes, k| {
+                            let near =
+                                walled[k] & ((x[k] - r < skin) | (lengths[k] - x[k] - r < skin));
+                            axes | (near as u8) << k
+                        });
+                        (axes != 0).then_some((i as u32, axes))
                     })
-                    .map(|i| i as u32)
-                    .collect::<Vec<u32>>()
+                    .collect::<Vec<(u32, u8)>>()
             });
             pr.wall_candidates.clear();
             pr.wall_candidates.extend(found.into_iter().flatten());
@@ -2023,52 +2026,62 @@ impl HybridState {
             });
         }
         // The wall tests of each chunk: its wall candidates and its special particles, in
-        // particle order; SOFT ones always, the others when within reach of a wall.
-        let wall_due: Vec<Vec<u32>> = {
+        // particle order, with the axes to test; SOFT ones always (every axis), the others on
+        // the axes where they are within reach of a wall (of those near it at the build, for
+        // a candidate that is not special).
+        let wall_due: Vec<Vec<(u32, u8)>> = {
             let (cand, specials) = (&self.predictions.wall_candidates, &special_list);
             let (special, extra) = (&special, &extra);
             par::map(cuts.windows(2).collect(), |c| {
                 let (lo, hi) = (c[0] as u32, c[1] as u32);
-                let range = |v: &[u32]| {
-                    let a = v.partition_point(|&i| i < lo);
-                    let b = v.partition_point(|&i| i < hi);
-                    (a, b)
-                };
-                let (a0, a1) = range(cand);
-                let (b0, b1) = range(specials);
+                let (a0, a1) = (
+                    cand.partition_point(|&(i, _)| i < lo),
+                    cand.partition_point(|&(i, _)| i < hi),
+                );
+                let (b0, b1) = (
+                    specials.partition_point(|&i| i < lo),
+                    specials.partition_point(|&i| i < hi),
+                );
                 let mut due = Vec::new();
-                let mut visit = |i: usize| {
+                const EVERY_AXIS: u8 = 0b111;
+                let mut visit = |i: usize, mut axes: u8| {
                     let mut lambda = 0.0;
                     if special[i] != NONE {
                         let e = &extra[special[i] as usize];
                         if e.soft {
-                            due.push(i as u32);
+                            due.push((i as u32, EVERY_AXIS));
                             return;
                         }
                         lambda = e.lambda.max(0.0);
+                        axes = EVERY_AXIS;
                     }
                     let (x, v, r) = (p.positions[i], p.velocities[i], p.radii[i]);
-                    if (0..3).fold(false, |near, axis| near | near_wall(x, v, r, lambda, axis)) {
-                        due.push(i as u32);
+                    let near = (0..3).fold(0u8, |near, axis| {
+                        let test = axes >> axis & 1 == 1;
+                        near | ((test && near_wall(x, v, r, lambda, axis)) as u8) << axis
+                    });
+                    if near != 0 {
+                        due.push((i as u32, near));
                     }
                 };
                 // Both lists ascending: merged, each particle once.
                 let mut sp = specials[b0..b1].iter().copied().peekable();
-                for &i in &cand[a0..a1] {
+                for &(i, axes) in &cand[a0..a1] {
                     while let Some(s) = sp.next_if(|&s| s < i) {
-                        visit(s as usize);
+                        visit(s as usize, EVERY_AXIS);
                     }
                     sp.next_if_eq(&i);
-                    visit(i as usize);
+                    visit(i as usize, axes);
                 }
-                sp.for_each(|s| visit(s as usize));
+                sp.for_each(|s| visit(s as usize, EVERY_AXIS));
                 due
             })
         };
         if let Some(audit) = self.predictions.audit.as_mut() {
             // Test hook: the scan over every particle that the lists replace must find no
             // special particle and no wall contact that they miss.
-            let due: std::collections::BTreeSet<u32> = wall_due.iter().flatten().copied().collect();
+            let due: std::collections::BTreeSet<u32> =
+                wall_due.iter().flatten().map(|&(i, _)| i).collect();
             for i in 0..n {
                 let w = &self.windows[i];
                 let open = w.open_at(t_n);
@@ -2255,16 +2268,13 @@ impl HybridState {
                 }
             }
             // Walls, for the particles near one (or SOFT), gathered with the records.
-            for &iu in wall_due {
+            for &(iu, axes) in wall_due {
                 let i = iu as usize;
                 let hi = hot(i);
                 let ei = ext(i, &hi);
                 let open_i = ei.tau_e > t_n;
                 for axis in 0..3 {
-                    if !walled[axis] {
-                        continue;
-                    }
-                    if !ei.soft && !near_wall(hi.x, hi.v, hi.r, ei.lambda.max(0.0), axis) {
+                    if !walled[axis] || axes >> axis & 1 == 0 {
                         continue;
                     }
                     for upper in [false, true] {
