@@ -455,25 +455,31 @@ impl NeighborList {
                     (lo as usize, (hi as usize).max(lo as usize))
                 };
                 let candidates: usize = runs.iter().map(&range).map(|(lo, hi)| hi - lo).sum();
-                entries.resize(before + candidates, Entry::default());
-                let out = &mut entries[before..];
+                entries.reserve(candidates);
+                let out = &mut entries.spare_capacity_mut()[..candidates];
                 let mut w = 0;
+                let ri_skin = ri + skin;
                 for seg in runs {
-                    let s = shifts[seg.image as usize];
+                    // The candidate's image relative to i, as i's position in its frame (a
+                    // different rounding than shifting every candidate, at most an ulp at the
+                    // reach, where the skin makes either answer safe).
+                    let xs = vec3::sub(xi, shifts[seg.image as usize]);
                     let (lo, hi) = range(seg);
                     let (qs, js) = (&packed[lo..hi], &grid.particles[lo..hi]);
                     for (q, &j) in qs.iter().zip(js) {
-                        let d = vec3::sub(vec3::add([q[0], q[1], q[2]], s), xi);
-                        let reach = ri + q[3] + skin;
-                        out[w] = Entry {
+                        let d = vec3::sub([q[0], q[1], q[2]], xs);
+                        let reach = ri_skin + q[3];
+                        out[w].write(Entry {
                             j,
                             image: seg.image,
                             touching: false,
-                        };
+                        });
                         w += (vec3::norm2(d) < reach * reach) as usize;
                     }
                 }
-                entries.truncate(before + w);
+                // SAFETY: places `before..before + w` were written: place k when w was k (the
+                // later writes go to places at or beyond the kept count), within the reserve.
+                unsafe { entries.set_len(before + w) };
                 counts.push((entries.len() - before) as u32);
             }
             (counts, entries)
