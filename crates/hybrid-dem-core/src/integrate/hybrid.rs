@@ -846,8 +846,8 @@ struct PairRecord {
     i: u32,
     j: u32,
     image: u8,
-    /// Step from which the prediction holds (`STALE`: none; see [`Predictions`]), and the
-    /// first step at which the pair must be tested again.
+    /// Step from which the prediction holds (`STALE`: none, always with `next` = 0; see
+    /// [`Predictions`]), and the first step at which the pair must be tested again.
     made: u32,
     next: u32,
 }
@@ -2144,8 +2144,8 @@ impl HybridState {
             let mut count = 0;
             let mut lapsed = |q: usize| {
                 let rec = &recs[q];
-                let known = (rec.made != STALE)
-                    & (rec.made > changed[rec.i as usize])
+                // (A record without a prediction has `next` = 0: always due.)
+                let known = (rec.made > changed[rec.i as usize])
                     & (rec.made > changed[rec.j as usize])
                     & (clock < rec.next);
                 due[count] = q as u32;
