@@ -1732,12 +1732,14 @@ impl HybridState {
                     // pieces, a store-forwarding stall per particle.
                     let (mut xk, mut vk) = (x[k], v[k]);
                     if (cluster_of[k] | binary_of[k]) == 0 {
-                        xk = fall(xk, vk, g, dt);
-                        x[k] = xk;
                         if falling {
+                            xk = fall(xk, vk, g, dt);
                             vk = vec3::axpy(vk, dt, g);
                             v[k] = vk;
+                        } else {
+                            xk = vec3::axpy(xk, dt, vk);
                         }
+                        x[k] = xk;
                     }
                     scan.push(i0 + k, xk, vk, radii[k], refs[k], lo, hi);
                 }
