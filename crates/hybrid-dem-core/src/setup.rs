@@ -283,15 +283,20 @@ pub fn spatial_order(positions: &[Vec3], cell: f64) -> Vec<u32> {
         let c = |k: usize| (((x[k] - lo[k]) / cell).max(0.0) as u64).min(0x1f_ffff);
         spread3(c(0)) | spread3(c(1)) << 1 | spread3(c(2)) << 2
     };
-    // Keys and sort in parallel: every item is distinct (its index), so the unstable sort of
-    // any thread count gives the same order.
+    // Keys (in place, no second copy at the peak memory of a re-sort) and sort in parallel:
+    // every item is distinct (its index), so the unstable sort of any thread count gives the
+    // same order.
     let cuts = par::chunk_cuts(positions.len());
-    let keys = par::map(cuts.windows(2).collect(), |c| {
-        (c[0]..c[1])
-            .map(|i| (key(&positions[i]), i as u32))
-            .collect::<Vec<_>>()
+    let mut order: Vec<(u64, u32)> = vec![(0, 0); positions.len()];
+    let parts: Vec<_> = par::split_at_cuts(&mut order, &cuts)
+        .into_iter()
+        .zip(cuts.windows(2))
+        .collect();
+    par::for_each(parts, |(out, c)| {
+        for (o, i) in out.iter_mut().zip(c[0]..c[1]) {
+            *o = (key(&positions[i]), i as u32);
+        }
     });
-    let mut order: Vec<(u64, u32)> = keys.into_iter().flatten().collect();
     par::sort_unstable_by(&mut order, |a, b| a.cmp(b));
     order.into_iter().map(|(_, i)| i).collect()
 }
