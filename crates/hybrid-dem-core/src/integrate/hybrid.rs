@@ -2034,7 +2034,9 @@ impl HybridState {
         let wall_due: Vec<Vec<(u32, u8)>> = {
             let (cand, specials) = (&self.predictions.wall_candidates, &special_list);
             let (special, extra) = (&special, &extra);
-            par::map(cuts.windows(2).collect(), |c| {
+            let mut lists = std::mem::take(&mut self.buffers.wall_due);
+            lists.resize_with(cuts.len() - 1, Vec::new);
+            par::map(cuts.windows(2).zip(lists).collect(), |(c, mut due)| {
                 let (lo, hi) = (c[0] as u32, c[1] as u32);
                 let (a0, a1) = (
                     cand.partition_point(|&(i, _)| i < lo),
@@ -2044,7 +2046,6 @@ impl HybridState {
                     specials.partition_point(|&i| i < lo),
                     specials.partition_point(|&i| i < hi),
                 );
-                let mut due = Vec::new();
                 const EVERY_AXIS: u8 = 0b111;
                 let mut visit = |i: usize, mut axes: u8| {
                     let mut lambda = 0.0;
@@ -2113,11 +2114,14 @@ impl HybridState {
         let audit = pr.audit.is_some();
         // The pairs of each particle chunk, in the chunk order of the particles that found them.
         let pair_cuts: Vec<usize> = cuts.iter().map(|&i| pr.firsts[i] as usize).collect();
+        let mut outs = std::mem::take(&mut self.buffers.graph_chunks);
+        outs.resize_with(pair_cuts.len() - 1, GraphChunk::default);
         let items: Vec<_> = par::split_at_cuts(&mut pr.pairs, &pair_cuts)
             .into_iter()
             .zip(&wall_due)
+            .zip(outs)
             .collect();
-        let chunks = par::map(items, |(recs, wall_due)| {
+        let chunks = par::map(items, |((recs, wall_due), mut out)| {
             // A particle's record, read where it is needed (most pairs never are).
             let hot = |i: usize| Hot {
                 x: p.positions[i],
@@ -2132,7 +2136,6 @@ impl HybridState {
                     HotExtra::PLAIN
                 }
             };
-            let mut out = GraphChunk::default();
             // The pairs whose prediction has lapsed (a line changed, a special particle, or
             // the predicted step reached), gathered without a branch per pair; special
             // particles have `changed` = now.
@@ -2334,23 +2337,28 @@ impl HybridState {
             DUE_SCRATCH.set(due_buf);
             out
         });
-        for c in chunks {
+        let mut outs = chunks;
+        for c in &mut outs {
             if let Some(v) = self.predictions.audit.as_mut() {
                 v.0 += c.audit.0;
                 v.1 += c.audit.1;
             }
-            for (a, b) in c.unions {
+            for (a, b) in c.unions.drain(..) {
                 self.uf.union(a, b);
             }
-            for i in c.forced {
+            for i in c.forced.drain(..) {
                 if !self.forced[i as usize] {
                     self.forced[i as usize] = true;
                     forced.push(i);
                 }
             }
-            pp_edges.extend(c.pp);
-            wall_edges.extend(c.walls);
+            pp_edges.append(&mut c.pp);
+            wall_edges.append(&mut c.walls);
+            c.audit = (0, 0);
         }
+        self.buffers.graph_chunks = outs;
+        self.buffers.wall_due = wall_due;
+        self.buffers.wall_due.iter_mut().for_each(Vec::clear);
         // All plain again between steps (so that a re-sort need not move them).
         for &i in &special_list {
             special[i as usize] = NONE;
@@ -3193,6 +3201,11 @@ struct StepBuffers {
     outcomes: Vec<Option<ClusterOutcome>>,
     /// Working arrays of each group of clusters integrated together.
     cluster_scratches: Vec<ClusterScratch>,
+    /// The pair pass's outcome lists, one set per particle chunk (their growth from empty in
+    /// every chunk and step was about a quarter of a step's allocations).
+    graph_chunks: Vec<GraphChunk>,
+    /// The wall tests of each particle chunk (as `graph_chunks`).
+    wall_due: Vec<Vec<(u32, u8)>>,
 }
 
 impl Clone for StepBuffers {
