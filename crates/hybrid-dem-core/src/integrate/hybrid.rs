@@ -2147,13 +2147,21 @@ impl HybridState {
             }
             let due = &mut due_buf[..recs.len()];
             let mut count = 0;
+            debug_assert!(recs.iter().all(|r| (r.i.max(r.j) as usize) < changed.len()));
             let mut lapsed = |q: usize| {
                 let rec = &recs[q];
+                // SAFETY: the records hold pairs of the list's n particles (`i`, `j` < n, made
+                // from it above) and `changed` has n entries (resized above); `count` <= q <
+                // `due.len()`. (The checked accesses were a fifth of this scan's instructions.)
+                let (ci, cj) = unsafe {
+                    (
+                        *changed.get_unchecked(rec.i as usize),
+                        *changed.get_unchecked(rec.j as usize),
+                    )
+                };
                 // (A record without a prediction has `next` = 0: always due.)
-                let known = (rec.made > changed[rec.i as usize])
-                    & (rec.made > changed[rec.j as usize])
-                    & (clock < rec.next);
-                due[count] = q as u32;
+                let known = (rec.made > ci) & (rec.made > cj) & (clock < rec.next);
+                unsafe { *due.get_unchecked_mut(count) = q as u32 };
                 count += !known as usize;
             };
             // The partners' stamps are scattered over an array larger than the cache from
