@@ -2123,11 +2123,18 @@ impl HybridState {
             .collect();
         let chunks = par::map(items, |((recs, wall_due), mut out)| {
             // A particle's record, read where it is needed (most pairs never are).
-            let hot = |i: usize| Hot {
-                x: p.positions[i],
-                r: p.radii[i],
-                v: p.velocities[i],
-                special: special_ref[i] != NONE,
+            let hot = |i: usize| {
+                debug_assert!(i < n && special_ref.len() == n);
+                // SAFETY: i is a particle of the records or the wall lists (< n, every array
+                // here has n entries).
+                unsafe {
+                    Hot {
+                        x: *p.positions.get_unchecked(i),
+                        r: *p.radii.get_unchecked(i),
+                        v: *p.velocities.get_unchecked(i),
+                        special: *special_ref.get_unchecked(i) != NONE,
+                    }
+                }
             };
             let ext = |i: usize, h: &Hot| {
                 if h.special {
@@ -2754,6 +2761,8 @@ impl HybridState {
             drift,
             drift_of_path,
             jump_of_path,
+            kick_v,
+            kick_w,
         } = scratch;
         let law = ctx.law;
         let t_n = ctx.t_n;
@@ -3033,23 +3042,39 @@ impl HybridState {
                 .map(|(path, _)| path.reach_bounds(0.0, ctx.dt).1),
         );
         fill(drift, (0..m).map(|_| 0.0));
-        for s in 0..n_sub {
-            // Velocity Verlet, kick-drift-kick (spec 6.3): no half-step velocities at hand-over.
-            for k in 0..m {
-                v[k] = vec3::axpy(vec3::axpy(v[k], 0.5 * h / masses[k], f[k]), 0.5 * h, grav);
-                x[k] = vec3::axpy(x[k], h, v[k]);
-                drift[k] = h * vec3::norm(v[k]);
-                if friction {
-                    w[k] = vec3::axpy(w[k], 0.5 * h * inv_i[k], tq[k]);
+        // (The same products and quotients as evaluated in every half kick before: once per
+        // cluster and step instead of a division per member and half kick.)
+        fill(kick_v, masses.iter().map(|&mk| 0.5 * h / mk));
+        fill(kick_w, inv_i.iter().map(|&ik| 0.5 * h * ik));
+        // A half kick of every member (the loops run over equal lengths, without index checks).
+        let half_kick = |v: &mut [Vec3], w: &mut [Vec3], f: &[Vec3], tq: &[Vec3]| {
+            for ((vk, &kv), fk) in v.iter_mut().zip(kick_v.iter()).zip(f) {
+                *vk = vec3::axpy(vec3::axpy(*vk, kv, *fk), 0.5 * h, grav);
+            }
+            if friction {
+                for ((wk, &kw), tk) in w.iter_mut().zip(kick_w.iter()).zip(tq) {
+                    *wk = vec3::axpy(*wk, kw, *tk);
                 }
             }
+        };
+        for s in 0..n_sub {
+            // Velocity Verlet, kick-drift-kick (spec 6.3): no half-step velocities at hand-over.
+            half_kick(&mut v, &mut w, f, tq);
+            for ((xk, vk), dk) in x.iter_mut().zip(&v).zip(drift.iter_mut()) {
+                *xk = vec3::axpy(*xk, h, *vk);
+                *dk = h * vec3::norm(*vk);
+            }
             let tau = (s + 1) as f64 * h;
-            for (o, &(k, j, shift)) in outside.iter().enumerate() {
-                slack[o] -= drift[k as usize] + drift_of_path[o] * h;
-                if slack[o] > 0.0 {
+            let per_outside = outside
+                .iter()
+                .zip(slack.iter_mut())
+                .zip(drift_of_path.iter().zip(jump_of_path.iter()))
+                .zip(paths.iter());
+            for (((&(k, j, shift), slack), (&path_drift, &jump)), (path, lam)) in per_outside {
+                *slack -= drift[k as usize] + path_drift * h;
+                if *slack > 0.0 {
                     continue;
                 }
-                let (path, lam) = &paths[o];
                 let xj = vec3::add(path.at(tau), shift);
                 let sigma = radii[k as usize] + p.radii[j as usize] + lam;
                 let d2 = vec3::norm2(vec3::sub(xj, x[k as usize]));
@@ -3057,7 +3082,7 @@ impl HybridState {
                     hits.push(j);
                 }
                 // (less 1e-9 sigma, far above the round-off of the drift sums)
-                slack[o] = d2.sqrt() - sigma * (1.0 + 1e-9) - jump_of_path[o];
+                *slack = d2.sqrt() - sigma * (1.0 + 1e-9) - jump;
             }
             if !hits.is_empty() {
                 hits.sort_unstable();
@@ -3065,12 +3090,7 @@ impl HybridState {
                 return Err(hits);
             }
             forces(&x, &v, &w, t_n + tau, h, f, tq);
-            for k in 0..m {
-                v[k] = vec3::axpy(vec3::axpy(v[k], 0.5 * h / masses[k], f[k]), 0.5 * h, grav);
-                if friction {
-                    w[k] = vec3::axpy(w[k], 0.5 * h * inv_i[k], tq[k]);
-                }
-            }
+            half_kick(&mut v, &mut w, f, tq);
         }
         // Contacts open at the end persist into the next step.
         let touching_pairs: BTreeMap<(u32, u32), SoftContact> = pairs
@@ -3247,6 +3267,10 @@ struct ClusterScratch {
     drift: Vec<f64>,
     drift_of_path: Vec<f64>,
     jump_of_path: Vec<f64>,
+    /// Per member: the half kicks' velocity change per unit force [s/kg] and spin change per
+    /// unit torque [1/(kg m^2) s], fixed over the step.
+    kick_v: Vec<f64>,
+    kick_w: Vec<f64>,
 }
 
 /// Replaces the contents of `v` with `items`, keeping its allocation.
