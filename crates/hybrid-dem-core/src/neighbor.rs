@@ -152,10 +152,30 @@ impl CellGrid {
     fn coords(&self, x: Vec3) -> [usize; 3] {
         let mut c = [0usize; 3];
         for k in 0..3 {
-            let f = ((x[k] - self.origin[k]) / self.width[k]).floor();
-            let d = self.dims[k] as f64;
-            let f = if self.periodic[k] { f.rem_euclid(d) } else { f };
-            c[k] = f.clamp(0.0, d - 1.0) as usize;
+            let t = (x[k] - self.origin[k]) / self.width[k];
+            let d = self.dims[k];
+            c[k] = if t.abs() < 4.0e15 {
+                // floor(t) in integers, exact where every integer is a double: the baseline
+                // x86-64 has no rounding instruction, and `f64::floor` and `rem_euclid` were
+                // calls into the maths library (a tenth of a hybrid list build's instructions).
+                let i = t as i64;
+                let f = i - (t < i as f64) as i64;
+                let f = if self.periodic[k] {
+                    f.rem_euclid(d as i64)
+                } else {
+                    f
+                };
+                f.clamp(0, d as i64 - 1) as usize
+            } else {
+                // Far outside the grid, or not finite (a NaN goes to cell 0).
+                let f = t.floor();
+                let f = if self.periodic[k] {
+                    f.rem_euclid(d as f64)
+                } else {
+                    f
+                };
+                f.clamp(0.0, d as f64 - 1.0) as usize
+            };
         }
         c
     }
@@ -710,4 +730,55 @@ pub fn brute_force_pairs(
     }
     out.sort_unstable();
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The integer floor of `coords` puts every position in the cell of the floating-point
+    /// formula it replaced (`floor`, `rem_euclid` and `clamp` on f64), on walled and periodic
+    /// axes, at and next to cell faces, outside the grid and for non-finite values.
+    #[test]
+    fn cells_match_the_floating_point_floor() {
+        let grid = CellGrid {
+            origin: [-0.25, 0.0, 0.0],
+            width: [0.1, 0.3, 1.0 / 3.0],
+            dims: [7, 5, 3],
+            periodic: [false, true, true],
+            cell_start: Vec::new(),
+            particles: Vec::new(),
+            cell_of: Vec::new(),
+        };
+        let reference = |x: Vec3| {
+            let mut c = [0usize; 3];
+            for k in 0..3 {
+                let f = ((x[k] - grid.origin[k]) / grid.width[k]).floor();
+                let d = grid.dims[k] as f64;
+                let f = if grid.periodic[k] { f.rem_euclid(d) } else { f };
+                c[k] = f.clamp(0.0, d - 1.0) as usize;
+            }
+            c
+        };
+        let mut values = vec![f64::NAN, f64::INFINITY, f64::NEG_INFINITY, 0.0, -0.0, 1e300];
+        for m in -40..=40 {
+            // Faces of the cells of every axis and their neighbouring doubles.
+            for w in [0.1, 0.3, 1.0 / 3.0] {
+                let face = m as f64 * w;
+                values.extend([face, face.next_up(), face.next_down(), face + 0.5 * w]);
+                values.extend([
+                    face - 0.25,
+                    (face - 0.25).next_up(),
+                    (face - 0.25).next_down(),
+                ]);
+            }
+        }
+        for &a in &values {
+            for &b in &[0.0, 0.45, -0.3, 1.5, 0.9, f64::NAN] {
+                for x in [[a, b, b], [b, a, b], [b, b, a]] {
+                    assert_eq!(grid.coords(x), reference(x), "x = {x:?}");
+                }
+            }
+        }
+    }
 }

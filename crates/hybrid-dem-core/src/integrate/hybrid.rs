@@ -882,7 +882,9 @@ fn steps_to_contact(r: Vec3, w: Vec3, sigma: f64, dt: f64) -> u32 {
         return u32::MAX;
     }
     let t = c / (-b + disc.sqrt());
-    let m = (t / dt * (1.0 - 1e-9)).floor();
+    // (t >= 0: the conversion truncates to the floor without the maths library's call; a
+    // value from 2^31 - 1/2 on gives u32::MAX / 2 either way.)
+    let m = t / dt * (1.0 - 1e-9);
     if m >= u32::MAX as f64 / 2.0 {
         u32::MAX / 2
     } else {
