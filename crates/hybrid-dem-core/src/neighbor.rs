@@ -760,17 +760,27 @@ mod tests {
             }
             c
         };
+        // The neighbouring doubles (`f64::next_up` is newer than the crate's Rust version).
+        let around = |v: f64| {
+            let step = |up: bool| {
+                if v == 0.0 {
+                    f64::from_bits(1) * if up { 1.0 } else { -1.0 }
+                } else if (v > 0.0) == up {
+                    f64::from_bits(v.to_bits() + 1)
+                } else {
+                    f64::from_bits(v.to_bits() - 1)
+                }
+            };
+            [v, step(true), step(false)]
+        };
         let mut values = vec![f64::NAN, f64::INFINITY, f64::NEG_INFINITY, 0.0, -0.0, 1e300];
         for m in -40..=40 {
             // Faces of the cells of every axis and their neighbouring doubles.
             for w in [0.1, 0.3, 1.0 / 3.0] {
                 let face = m as f64 * w;
-                values.extend([face, face.next_up(), face.next_down(), face + 0.5 * w]);
-                values.extend([
-                    face - 0.25,
-                    (face - 0.25).next_up(),
-                    (face - 0.25).next_down(),
-                ]);
+                values.extend(around(face));
+                values.extend(around(face - 0.25));
+                values.push(face + 0.5 * w);
             }
         }
         for &a in &values {
