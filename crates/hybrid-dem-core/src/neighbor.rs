@@ -251,6 +251,10 @@ impl CellGrid {
                 }
             }
             start.push(runs.len() as u32);
+            assert!(
+                runs.len() - start[cell] as usize <= MAX_RUNS,
+                "a cell's half stencil has at most {MAX_RUNS} runs"
+            );
         }
         (start, runs)
     }
@@ -297,6 +301,10 @@ impl CellGrid {
         }
     }
 }
+
+/// Runs of a cell's half stencil at most: the two cells of its own row and four rows of three
+/// (fewer where neighbouring cells in x merge into one run).
+const MAX_RUNS: usize = 14;
 
 /// A run of consecutive cells `first..end` that a half stencil visits (their particles are
 /// one run of cell-sorted positions), with the periodic image that brings them next to the
@@ -474,17 +482,24 @@ impl NeighborList {
                     let lo = if seg.own { lo.max(own) } else { lo };
                     (lo as usize, (hi as usize).max(lo as usize))
                 };
-                let candidates: usize = runs.iter().map(&range).map(|(lo, hi)| hi - lo).sum();
+                // Each run's candidates once (they were looked up twice, for the count and the
+                // loop).
+                debug_assert!(runs.len() <= MAX_RUNS);
+                let mut spans = [(0usize, 0usize); MAX_RUNS];
+                let mut candidates = 0;
+                for (span, seg) in spans.iter_mut().zip(runs) {
+                    *span = range(seg);
+                    candidates += span.1 - span.0;
+                }
                 entries.reserve(candidates);
                 let out = &mut entries.spare_capacity_mut()[..candidates];
                 let mut w = 0;
                 let ri_skin = ri + skin;
-                for seg in runs {
+                for (seg, &(lo, hi)) in runs.iter().zip(&spans) {
                     // The candidate's image relative to i, as i's position in its frame (a
                     // different rounding than shifting every candidate, at most an ulp at the
                     // reach, where the skin makes either answer safe).
                     let xs = vec3::sub(xi, shifts[seg.image as usize]);
-                    let (lo, hi) = range(seg);
                     let (qs, js) = (&packed[lo..hi], &grid.particles[lo..hi]);
                     for (q, &j) in qs.iter().zip(js) {
                         let d = vec3::sub([q[0], q[1], q[2]], xs);
