@@ -2123,7 +2123,7 @@ impl HybridState {
             .zip(&wall_due)
             .zip(outs)
             .collect();
-        let chunks = par::map(items, |((recs, wall_due), mut out)| {
+        let mut chunks = par::map(items, |((recs, wall_due), mut out)| {
             // A particle's record, read where it is needed (most pairs never are).
             let hot = |i: usize| {
                 debug_assert!(i < n && special_ref.len() == n);
@@ -2354,8 +2354,7 @@ impl HybridState {
             DUE_SCRATCH.set(due_buf);
             out
         });
-        let mut outs = chunks;
-        for c in &mut outs {
+        for c in &mut chunks {
             if let Some(v) = self.predictions.audit.as_mut() {
                 v.0 += c.audit.0;
                 v.1 += c.audit.1;
@@ -2373,7 +2372,7 @@ impl HybridState {
             wall_edges.append(&mut c.walls);
             c.audit = (0, 0);
         }
-        self.buffers.graph_chunks = outs;
+        self.buffers.graph_chunks = chunks;
         self.buffers.wall_due = wall_due;
         self.buffers.wall_due.iter_mut().for_each(Vec::clear);
         // All plain again between steps (so that a re-sort need not move them).
@@ -3231,8 +3230,9 @@ struct StepBuffers {
     outcomes: Vec<Option<ClusterOutcome>>,
     /// Working arrays of each group of clusters integrated together.
     cluster_scratches: Vec<ClusterScratch>,
-    /// The pair pass's outcome lists, one set per particle chunk (their growth from empty in
-    /// every chunk and step was about a quarter of a step's allocations).
+    /// The pair pass's outcome lists, one set per particle chunk (grown from empty in every
+    /// chunk and step they were a ninth of a step's allocations: 92.9k -> 82.7k mallocs over
+    /// 215 steps at 4000 particles, callgrind).
     graph_chunks: Vec<GraphChunk>,
     /// The wall tests of each particle chunk (as `graph_chunks`).
     wall_due: Vec<Vec<(u32, u8)>>,
@@ -3270,7 +3270,7 @@ struct ClusterScratch {
     drift_of_path: Vec<f64>,
     jump_of_path: Vec<f64>,
     /// Per member: the half kicks' velocity change per unit force [s/kg] and spin change per
-    /// unit torque [1/(kg m^2) s], fixed over the step.
+    /// unit torque [s/(kg m^2)], fixed over the step.
     kick_v: Vec<f64>,
     kick_w: Vec<f64>,
 }
