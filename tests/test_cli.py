@@ -196,6 +196,15 @@ def test_bench_repeats_and_keeps_the_fastest_round(
         assert len(r["wall_times"]) == 2
         assert r["wall_time"] == min(r["wall_times"])
         assert r["particle_steps_per_second"] == pytest.approx(200 * r["steps"] / r["wall_time"])
-    assert "hybrid/soft speed-up" in capsys.readouterr().out
+    hybrid = next(r for r in rows if r["scheme"] == "hybrid")
+    soft = next(r for r in rows if r["scheme"] == "soft")
+    per_round = [s / h for s, h in zip(soft["wall_times"], hybrid["wall_times"], strict=True)]
+    assert hybrid["speedup_over_soft_per_round"] == pytest.approx(per_round)
+    assert hybrid["speedup_over_soft_median"] == pytest.approx(sum(per_round) / 2)
+    text = capsys.readouterr().out
+    assert "hybrid/soft speed-up" in text and "median" in text
+    # The second round runs in the reverse order.
+    order = [line.split()[1] for line in text.splitlines() if "(round" in line]
+    assert order == ["soft", "hybrid", "hybrid", "soft"]
     assert main(["bench", "--n", "200", "--repeat", "0"]) == 2
     assert "--repeat = 0" in capsys.readouterr().err

@@ -9,9 +9,10 @@ Exports the state as a LAMMPS data file, runs it in LAMMPS (gran/hooke with the 
 wall/gran on the six walls, nve/sphere, dt = t_coll/10, skin 0.1 d, one rank, one thread) and in
 hybrid-dem (soft sphere at dt = t_coll/10 and the hybrid, one thread each), and prints wall
 times, particle-steps/s and the ratios, measured in the same run. With --repeat R the three
-runs are repeated R times in turn (LAMMPS, soft, hybrid, LAMMPS, ...), so that a change in the
-load of a shared machine affects every code alike; the table gives each code's fastest run and
-the ratios of every round are printed too. The kinetic-energy curves of all three go to
+runs are repeated R times in turn (LAMMPS, soft, hybrid, LAMMPS, hybrid, soft, ...: hybrid-dem's
+two in reverse order every other round), so that a change in the load of a shared machine
+affects every code alike; the table gives each code's fastest run, and the ratios of every round
+and their medians are printed too. The kinetic-energy curves of all three go to
 OUT/kinetic_energy.png, the numbers to OUT/results.json. Not part of CI.
 
 Damping for e < 1: LAMMPS's gran/hooke force is -m_eff gamma_n v_n, so gamma_n = 2 zeta omega_0
@@ -25,6 +26,7 @@ import argparse
 import json
 import math
 import os
+import statistics
 import subprocess
 import sys
 from pathlib import Path
@@ -103,7 +105,9 @@ def main() -> None:
             "lammps", {"wall_time": math.inf, "steps": lmp["steps"], "version": lmp["version"]}
         )
         curves["lammps"] = np.array(lmp["series"])
-        for scheme in ("soft", "hybrid"):
+        # Every other round in the reverse order (the first of two runs in a row was
+        # repeatably the faster on the shared machine measured here: see `hybrid-dem bench`).
+        for scheme in ("soft", "hybrid") if rnd % 2 == 0 else ("hybrid", "soft"):
             print(f"hybrid-dem {scheme}{tag} ...", flush=True)
             sim = (
                 soft
@@ -122,6 +126,15 @@ def main() -> None:
         r["particle_steps_per_second"] = a.n * r["steps"] / r["wall_time"]
         r["speedup_over_lammps"] = rows["lammps"]["wall_time"] / r["wall_time"]
     rows["hybrid"]["speedup_over_soft"] = rows["soft"]["wall_time"] / rows["hybrid"]["wall_time"]
+    # The ratios of each round compare runs made next to each other; their medians.
+    medians = {
+        name: statistics.median(rw[a_] / rw[b_] for rw in rounds)
+        for name, a_, b_ in (
+            ("soft/lammps", "lammps", "soft"),
+            ("hybrid/lammps", "lammps", "hybrid"),
+            ("hybrid/soft", "soft", "hybrid"),
+        )
+    }
 
     print(
         f"\nN = {a.n}, phi = {a.solids_fraction}, e = {e}, {a.end_time} s, "
@@ -147,6 +160,10 @@ def main() -> None:
                 f"{rnd + 1:<7}{rw['lammps'] / rw['soft']:>12.2f}x"
                 f"{rw['lammps'] / rw['hybrid']:>14.2f}x{rw['soft'] / rw['hybrid']:>12.2f}x"
             )
+        print(
+            f"{'median':<7}{medians['soft/lammps']:>12.2f}x"
+            f"{medians['hybrid/lammps']:>14.2f}x{medians['hybrid/soft']:>12.2f}x"
+        )
 
     import matplotlib
 
@@ -173,6 +190,7 @@ def main() -> None:
             "dt": dt,
             "rows": rows,
             "rounds": rounds,
+            "median_ratios": medians,
             "curves": {k_: v.tolist() for k_, v in curves.items()},
         },
     )

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import statistics
 import sys
 import time
 import warnings
@@ -151,8 +152,9 @@ def _parser() -> argparse.ArgumentParser:
         "--repeat",
         type=int,
         default=1,
-        help="rounds of all the runs of each N, in turn (each row reports its fastest round; "
-        "on a shared machine a change of load then affects every run alike)",
+        help="rounds of all the runs of each N, in turn, every other round in reverse order "
+        "(each row reports its fastest round, and each ratio its value per round and their "
+        "median; on a shared machine a change of load then affects every run alike)",
     )
     bench.add_argument("--json", type=Path, help="also write the table as JSON here")
 
@@ -572,6 +574,21 @@ def _bench_line(r: dict[str, Any]) -> str:
     )
 
 
+def _round_ratios(r: dict[str, Any], base: dict[str, Any], name: str) -> str:
+    """Stores the ratio of `base`'s wall time to `r`'s in each round, and their median, in `r`
+    (as `name` + `_per_round` and `_median`); returns them as text for the table (empty for one
+    round). The fastest runs of two kinds may come from rounds of different load; the ratios
+    of one round compare runs made next to each other."""
+    walls, base_walls = r.get("wall_times", []), base.get("wall_times", [])
+    if len(walls) < 2 or len(walls) != len(base_walls):
+        return ""
+    ratios = [b / w for b, w in zip(base_walls, walls, strict=True)]
+    r[f"{name}_per_round"] = ratios
+    r[f"{name}_median"] = statistics.median(ratios)
+    listed = ", ".join(f"{x:.2f}" for x in ratios)
+    return f"; per round {listed}, median {r[f'{name}_median']:.2f}x"
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     ns = _list(args.n, int)
     schemes = _list(args.scheme, str)
@@ -592,31 +609,33 @@ def cmd_bench(args: argparse.Namespace) -> int:
     for n in ns:
         box = hd.BoundingBox(n=n, solids_fraction=args.solids_fraction)
         best: dict[tuple[str, int], dict[str, Any]] = {}
+        combos = [(scheme, threads) for scheme in schemes for threads in thread_counts]
         for rnd in range(args.repeat):
-            for scheme in schemes:
-                for threads in thread_counts:
-                    row = _bench_run(box, n, scheme, threads, args.end_time)
-                    tag = f"  (round {rnd + 1})" if args.repeat > 1 else ""
-                    print(_bench_line(row) + tag, flush=True)
-                    key = (scheme, threads)
-                    if key not in best:
-                        row["wall_times"] = [row["wall_time"]]
-                        best[key] = row
-                        continue
-                    b = best[key]
-                    walls = b["wall_times"] + [row["wall_time"]]
-                    peaks = [x for x in (b["peak_rss_mb"], row["peak_rss_mb"]) if x is not None]
-                    owns = [
-                        x
-                        for x in (b["bytes_per_particle"], row["bytes_per_particle"])
-                        if x is not None
-                    ]
-                    if row["wall_time"] < b["wall_time"]:
-                        b = best[key] = row
-                    # The fastest round's speed, the largest memory of any round.
-                    b["wall_times"] = walls
-                    b["peak_rss_mb"] = max(peaks) if peaks else None
-                    b["bytes_per_particle"] = max(owns) if owns else None
+            # Every other round in the reverse order: on the shared machine measured here the
+            # first of two runs in a row was repeatably the faster (13 - 18 % in every phase of
+            # the step, two builds of the same code), which alternation cancels out of the
+            # medians of the per-round ratios.
+            for scheme, threads in combos if rnd % 2 == 0 else combos[::-1]:
+                row = _bench_run(box, n, scheme, threads, args.end_time)
+                tag = f"  (round {rnd + 1})" if args.repeat > 1 else ""
+                print(_bench_line(row) + tag, flush=True)
+                key = (scheme, threads)
+                if key not in best:
+                    row["wall_times"] = [row["wall_time"]]
+                    best[key] = row
+                    continue
+                b = best[key]
+                walls = b["wall_times"] + [row["wall_time"]]
+                peaks = [x for x in (b["peak_rss_mb"], row["peak_rss_mb"]) if x is not None]
+                owns = [
+                    x for x in (b["bytes_per_particle"], row["bytes_per_particle"]) if x is not None
+                ]
+                if row["wall_time"] < b["wall_time"]:
+                    b = best[key] = row
+                # The fastest round's speed, the largest memory of any round.
+                b["wall_times"] = walls
+                b["peak_rss_mb"] = max(peaks) if peaks else None
+                b["bytes_per_particle"] = max(owns) if owns else None
         if args.repeat > 1:
             print(f"fastest of {args.repeat} rounds (memory: the largest of any round):")
             for row in best.values():
@@ -630,9 +649,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
         ]
         if r["scheme"] == "hybrid" and soft:
             r["speedup_over_soft"] = soft[0]["wall_time"] / r["wall_time"]
+            rounds = _round_ratios(r, soft[0], "speedup_over_soft")
             print(
                 f"N={r['n']:>8}  threads={r['threads']}  hybrid/soft speed-up: "
-                f"{r['speedup_over_soft']:.2f}x (same initial state, same run)"
+                f"{r['speedup_over_soft']:.2f}x (same initial state, same run){rounds}"
             )
     for r in rows:
         one = [
@@ -640,9 +660,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
         ]
         if r["threads"] > 1 and one:
             r["speedup_over_one_thread"] = one[0]["wall_time"] / r["wall_time"]
+            rounds = _round_ratios(r, one[0], "speedup_over_one_thread")
             print(
                 f"N={r['n']:>8}  {r['scheme']:<6} {r['threads']} threads vs 1: "
-                f"{r['speedup_over_one_thread']:.2f}x"
+                f"{r['speedup_over_one_thread']:.2f}x{rounds}"
             )
     if args.json:
         output.write_json(args.json, {"end_time": args.end_time, "rows": rows})
