@@ -347,10 +347,10 @@ pub struct Simulation {
     /// Scratch for the contact events of a hybrid step, with their times (its saved contents
     /// are not read).
     events: Vec<(f64, ContactChange)>,
-    /// The last hybrid step's contact events, in time order, not yet fed to the collision
-    /// statistics: the next step feeds them while it runs (on a second thread when there is
-    /// one), and anything that reads the statistics or relabels particles feeds them first
-    /// (`flush_events`); empty between calls of `run_steps`.
+    /// The last hybrid step's contact events, in the order the step made them, not yet fed to
+    /// the collision statistics: the next step sorts and feeds them while it runs (on a second
+    /// thread when there is one), and anything that reads the statistics or relabels particles
+    /// feeds them first (`flush_events`); empty between calls of `run_steps`.
     #[serde(skip)]
     pending_events: Vec<(f64, ContactChange)>,
     /// Hybrid: (largest speed [m/s], sum of the two largest displacements since the list build
@@ -682,8 +682,7 @@ impl Simulation {
     /// `pending_events`).
     fn flush_events(&mut self) {
         if !self.pending_events.is_empty() {
-            self.tracker
-                .apply_ordered(self.pending_events.iter().map(|e| e.1));
+            apply_events(&mut self.tracker, &mut self.pending_events);
             self.pending_events.clear();
         }
     }
@@ -919,26 +918,20 @@ impl Simulation {
         };
         let mut events = std::mem::take(&mut self.events);
         events.clear();
-        let pending = std::mem::take(&mut self.pending_events);
+        let mut pending = std::mem::take(&mut self.pending_events);
         let state = self.hybrid.as_mut().expect("hybrid state");
         let tracker = &mut self.tracker;
         let particles = &mut self.particles;
         let neighbors = &self.neighbors;
-        // The last step's events go to the statistics alongside this step (which does not read
-        // them): the statistics do not depend on when, only on the order of the events.
+        // The last step's events are sorted and go to the statistics alongside this step (which
+        // does not read them): the statistics do not depend on when, only on the order of the
+        // events. (Sorted after the step instead, they were a serial 3 % of a step on two
+        // threads at 1e5 particles.)
         let (scan, ()) = par::join(
             || state.step(particles, neighbors, &ctx, &mut events),
-            || tracker.apply_ordered(pending.iter().map(|e| e.1)),
+            || apply_events(tracker, &mut pending),
         );
-        // The contact events in time order; at equal times ends first (they never coexisted).
-        // The key orders every field of an event.
         let mut t = Instant::now();
-        par::sort_unstable_by(&mut events, |a, b| {
-            a.0.total_cmp(&b.0)
-                .then(a.1.started.cmp(&b.1.started))
-                .then(a.1.particle.cmp(&b.1.particle))
-                .then(a.1.other.cmp(&b.1.other))
-        });
         self.pending_events = events;
         self.events = pending;
         self.step += 1;
@@ -1492,6 +1485,19 @@ fn apply_reactions(
             add(&mut l[jj], &mut d[jj], r);
         }
     });
+}
+
+/// Feeds contact events to the statistics in time order; at equal times ends first (they never
+/// coexisted). The key orders every field of an event, so the order does not depend on the
+/// order the events came in.
+fn apply_events(tracker: &mut CollisionTracker, events: &mut [(f64, ContactChange)]) {
+    events.sort_unstable_by(|a, b| {
+        a.0.total_cmp(&b.0)
+            .then(a.1.started.cmp(&b.1.started))
+            .then(a.1.particle.cmp(&b.1.particle))
+            .then(a.1.other.cmp(&b.1.other))
+    });
+    tracker.apply_ordered(events.iter().map(|e| e.1));
 }
 
 /// The skin to use and the cautions for the speeds present; refuses a stiffness so low that a
