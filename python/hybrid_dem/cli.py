@@ -613,8 +613,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         for rnd in range(args.repeat):
             # Every other round in the reverse order: on the shared machine measured here the
             # first of two runs in a row was repeatably the faster (13 - 18 % in every phase of
-            # the step, two builds of the same code), which alternation cancels out of the
-            # medians of the per-round ratios.
+            # the step, with two binaries that differ in one phase only), which alternation
+            # cancels out of the medians of the per-round ratios.
             for scheme, threads in combos if rnd % 2 == 0 else combos[::-1]:
                 row = _bench_run(box, n, scheme, threads, args.end_time)
                 tag = f"  (round {rnd + 1})" if args.repeat > 1 else ""
