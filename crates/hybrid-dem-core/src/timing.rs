@@ -26,8 +26,9 @@ pub struct Timings {
     pub clusters: f64,
     /// Hybrid: committing binaries and clusters, free flight, closing windows [s].
     pub commit: f64,
-    /// Contact events for the collision statistics, and the per-step state checks (largest
-    /// speed and displacement, non-finite values, particles outside the walls) [s].
+    /// Hybrid: the per-step state checks (largest speed and displacement, non-finite values,
+    /// particles outside the walls) [s]. (The contact events are sorted and fed to the
+    /// collision statistics beside the next step, within its phases' time.)
     pub bookkeeping: f64,
     /// Energy samples [s].
     pub sampling: f64,
