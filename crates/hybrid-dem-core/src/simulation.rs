@@ -927,10 +927,18 @@ impl Simulation {
         // does not read them): the statistics do not depend on when, only on the order of the
         // events. (Sorted after the step instead, they were a serial 3 % of a step on two
         // threads at 1e5 particles.)
-        let (scan, ()) = par::join(
+        let (scan, fed) = par::join(
             || state.step(particles, neighbors, &ctx, &mut events),
-            || apply_events(tracker, &mut pending),
+            || {
+                let t = Instant::now();
+                apply_events(tracker, &mut pending);
+                t.elapsed().as_secs_f64()
+            },
         );
+        // On one thread the feed ran after the step, outside its phases.
+        if self.threads.count() == 1 {
+            self.timings.bookkeeping += fed;
+        }
         let mut t = Instant::now();
         self.pending_events = events;
         self.events = pending;

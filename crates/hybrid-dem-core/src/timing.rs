@@ -27,8 +27,9 @@ pub struct Timings {
     /// Hybrid: committing binaries and clusters, free flight, closing windows [s].
     pub commit: f64,
     /// Hybrid: the per-step state checks (largest speed and displacement, non-finite values,
-    /// particles outside the walls) [s]. (The contact events are sorted and fed to the
-    /// collision statistics beside the next step, within its phases' time.)
+    /// particles outside the walls), and on one thread the contact events sorted and fed to
+    /// the collision statistics (on more, that runs beside the next step, within its phases'
+    /// time) [s].
     pub bookkeeping: f64,
     /// Energy samples [s].
     pub sampling: f64,
