@@ -1270,14 +1270,21 @@ impl HybridState {
             if joined.is_empty() {
                 break;
             }
-            // The partner's own component (if any) merges into the cluster.
-            for (i, q) in joined {
+            // The partner's own component (if any) merges into the cluster; partners not yet
+            // involved join the sorted list in one merge. (Inserted one by one, each shifted the
+            // rest of the list, a cost quadratic in N: at 1e5 particles about 80 partners a step
+            // into a list of about 5000, some 0.8 MB moved.)
+            for &(i, q) in &joined {
                 self.uf.union(i, q);
-                if involved.binary_search(&q).is_err() {
-                    let pos = involved.partition_point(|&x| x < q);
-                    involved.insert(pos, q);
-                }
             }
+            let mut add: Vec<u32> = joined
+                .iter()
+                .map(|&(_, q)| q)
+                .filter(|q| involved.binary_search(q).is_err())
+                .collect();
+            add.sort_unstable();
+            add.dedup();
+            merge_sorted_disjoint(&mut involved, &add);
         }
 
         // 3. Tentative binaries; every other component is a cluster. Their outcomes are pure
@@ -3306,6 +3313,24 @@ fn remove_keyed_by<K: Ord + Copy, V>(map: &mut BTreeMap<(u32, K), V>, g: u32, lo
     }
 }
 
+/// Merges the ascending `add` into the ascending `list` (no value in both), in place from the
+/// back: each element of `list` moves at most once.
+fn merge_sorted_disjoint(list: &mut Vec<u32>, add: &[u32]) {
+    let (mut i, mut j) = (list.len(), add.len());
+    list.resize(i + j, 0);
+    let mut w = list.len();
+    while j > 0 {
+        w -= 1;
+        if i > 0 && list[i - 1] > add[j - 1] {
+            i -= 1;
+            list[w] = list[i];
+        } else {
+            j -= 1;
+            list[w] = add[j];
+        }
+    }
+}
+
 fn is_binary(c: &Component) -> bool {
     !c.forced
         && ((c.particles == 2 && c.predicted_pp == 1 && c.walls == 0)
@@ -3322,4 +3347,29 @@ fn min_image(mut d: Vec3, domain: &Domain) -> Vec3 {
         }
     }
     d
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    proptest! {
+        /// The merge gives the sorted union, as inserting each new value at its place did.
+        #[test]
+        fn merge_is_the_sorted_union(
+            list in proptest::collection::btree_set(0u32..200, 0..40),
+            add in proptest::collection::btree_set(0u32..200, 0..20),
+        ) {
+            let add: Vec<u32> = add.difference(&list).copied().collect();
+            let mut merged: Vec<u32> = list.iter().copied().collect();
+            merge_sorted_disjoint(&mut merged, &add);
+            let mut inserted: Vec<u32> = list.iter().copied().collect();
+            for &q in &add {
+                let pos = inserted.partition_point(|&x| x < q);
+                inserted.insert(pos, q);
+            }
+            prop_assert_eq!(merged, inserted);
+        }
+    }
 }
