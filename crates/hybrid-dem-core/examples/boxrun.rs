@@ -1,7 +1,8 @@
 //! The paper's box with either scheme:
-//! `boxrun N THREADS SCHEME [PHI E END N_SUB SEED SKIN_D SORT_EVERY SHUFFLE]` (SKIN_D in
+//! `boxrun N THREADS SCHEME [PHI E END N_SUB SEED SKIN_D SORT_EVERY SHUFFLE SAMPLES]` (SKIN_D in
 //! diameters, `-` for the default; SORT_EVERY in builds, `-` for the default; SHUFFLE = 1
-//! starts from a randomly ordered storage).
+//! starts from a randomly ordered storage; SAMPLES energy samples over the run, default 100,
+//! 1 as `hybrid-dem bench`).
 use hybrid_dem_core::*;
 fn main() {
     let a: Vec<String> = std::env::args().collect();
@@ -18,6 +19,7 @@ fn main() {
     let skin: Option<f64> = opt(9).map(|s| s.parse::<f64>().unwrap() * 3e-3);
     let sort_every: Option<u64> = opt(10).map(|s| s.parse().unwrap());
     let shuffle = get(11, "0") == "1";
+    let samples: f64 = get(12, "100").parse().unwrap();
     let b = setup::BoundingBox {
         n,
         solids_fraction: phi,
@@ -53,7 +55,7 @@ fn main() {
     };
     let mut sim = Simulation::new(p, c.domain, &params).unwrap();
     let t = std::time::Instant::now();
-    sim.run_until(end, Some(end / 100.0)).unwrap();
+    sim.run_until(end, Some(end / samples)).unwrap();
     let wall = t.elapsed().as_secs_f64();
     let s = sim.samples();
     let e0 = s[0].total();

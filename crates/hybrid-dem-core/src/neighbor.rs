@@ -42,6 +42,8 @@ pub struct CellGrid {
     pub particles: Vec<u32>,
     /// Cell of every particle.
     pub cell_of: Vec<u32>,
+    /// Place of every particle in `particles`.
+    pub rank: Vec<u32>,
 }
 
 /// Makes the capacity of the empty `v` about `len`: exact when it grows (the amortised doubling
@@ -119,6 +121,7 @@ impl CellGrid {
             cell_start: vec![0; dims[0] * dims[1] * dims[2] + 1],
             particles: vec![0; n],
             cell_of: Vec::with_capacity(n),
+            rank: vec![0; n],
         };
         {
             let g = &grid;
@@ -143,6 +146,7 @@ impl CellGrid {
         for i in 0..n {
             let c = grid.cell_of[i] as usize;
             grid.particles[fill[c] as usize] = i as u32;
+            grid.rank[i] = fill[c];
             fill[c] += 1;
         }
         grid
@@ -439,20 +443,26 @@ impl NeighborList {
         }
         let (seg_start, segs) = (&self.stencil.start, &self.stencil.runs);
         let cell_start = &grid.cell_start;
-        let packed: Vec<[f64; 4]> = grid
-            .particles
-            .iter()
-            .map(|&j| {
-                let x = positions[j as usize];
-                [x[0], x[1], x[2], radii[j as usize]]
-            })
-            .collect();
-        let mut rank = vec![0u32; n];
-        for (s, &j) in grid.particles.iter().enumerate() {
-            rank[j as usize] = s as u32;
-        }
-        let skin = self.skin;
         let cuts = par::chunk_cuts(n);
+        // The positions and radii in cell order, gathered in parallel (every place once).
+        let mut packed: Vec<[f64; 4]> = Vec::with_capacity(n);
+        {
+            let order = &grid.particles;
+            let slots = par::split_at_cuts(&mut packed.spare_capacity_mut()[..n], &cuts);
+            par::for_each(
+                slots.into_iter().zip(cuts.windows(2)).collect(),
+                |(out, c)| {
+                    for (o, &j) in out.iter_mut().zip(&order[c[0]..c[1]]) {
+                        let x = positions[j as usize];
+                        o.write([x[0], x[1], x[2], radii[j as usize]]);
+                    }
+                },
+            );
+        }
+        // SAFETY: the chunks cover the first n places and each wrote every one of its places.
+        unsafe { packed.set_len(n) };
+        let rank = &grid.rank;
+        let skin = self.skin;
         let ranges: Vec<(usize, usize)> = cuts.windows(2).map(|w| (w[0], w[1])).collect();
         let mut bufs = std::mem::take(&mut spare.chunks);
         bufs.resize_with(ranges.len(), Default::default);
@@ -521,15 +531,54 @@ impl NeighborList {
         });
         // The search's copies go before the list is assembled (the peak memory of a build).
         drop(packed);
-        drop(rank);
         drop(grid);
         // CSR: each particle's own finds first (`upper`), then the transposed ones, in the order
-        // of the particles that found them.
+        // of the particles that found them. Assembled in parallel over pieces of the rows (whole
+        // chunks, one piece per thread), each writing only into its own rows: the finds of a
+        // piece's particles whose partner is in another piece (few: partners are near in the
+        // Morton order of the storage) go through that piece's outbox, read by the others in
+        // piece order, so that every row gets its transposes in the order of their finders, as
+        // in one serial pass, whatever the split (integers placed, nothing summed). (Serially,
+        // on two threads, the assembly took half as long as the whole search at 1e5 particles.)
+        let chunks = cuts.len() - 1;
+        let pieces = par::threads().clamp(1, chunks);
+        let piece_chunks: Vec<usize> = (0..=pieces).map(|p| p * chunks / pieces).collect();
+        let piece_cuts: Vec<usize> = piece_chunks.iter().map(|&k| cuts[k]).collect();
+        // Rows `lo .. lo + len` of a piece.
+        let rows_of = |p: usize| {
+            (
+                piece_cuts[p] as u32,
+                (piece_cuts[p + 1] - piece_cuts[p]) as u32,
+            )
+        };
         let mut lower = vec![0u32; n];
-        for (_, e) in &per_chunk {
-            for x in e {
-                lower[x.j as usize] += 1;
-            }
+        let outboxes: Vec<Vec<(u32, Entry)>> = {
+            let parts = par::split_at_cuts(&mut lower, &piece_cuts);
+            let per_chunk = &per_chunk;
+            par::map(parts.into_iter().enumerate().collect(), |(p, part)| {
+                let (lo, len) = rows_of(p);
+                let mut outbox = Vec::new();
+                let mut i = lo;
+                for (counts, e) in &per_chunk[piece_chunks[p]..piece_chunks[p + 1]] {
+                    let mut k = 0;
+                    for &c in counts {
+                        for x in &e[k..k + c as usize] {
+                            let q = x.j.wrapping_sub(lo);
+                            if q < len {
+                                part[q as usize] += 1;
+                            } else {
+                                outbox.push((i, *x));
+                            }
+                        }
+                        k += c as usize;
+                        i += 1;
+                    }
+                }
+                outbox
+            })
+        };
+        for (_, x) in outboxes.iter().flatten() {
+            lower[x.j as usize] += 1;
         }
         let mut start = std::mem::take(&mut spare.start);
         let mut upper_end = std::mem::take(&mut spare.upper_end);
@@ -547,36 +596,81 @@ impl NeighborList {
                 }
             }
         }
+        drop(lower);
         let total = *start.last().unwrap() as usize;
         let mut entries = std::mem::take(&mut spare.entries);
         entries.clear();
         fit(&mut entries, total);
-        entries.resize(total, Entry::default());
-        let mut fill = upper_end.clone();
         {
-            let mut i = 0;
-            for (counts, e) in &per_chunk {
-                let mut k = 0;
-                for &c in counts {
-                    let (s0, c) = (start[i] as usize, c as usize);
-                    entries[s0..s0 + c].copy_from_slice(&e[k..k + c]);
-                    for x in &e[k..k + c] {
-                        let f = &mut fill[x.j as usize];
-                        entries[*f as usize] = Entry {
-                            j: i as u32,
-                            image: 26 - x.image,
-                            touching: false,
-                        };
-                        *f += 1;
+            let e_cuts: Vec<usize> = piece_cuts.iter().map(|&i| start[i] as usize).collect();
+            let slots = par::split_at_cuts(&mut entries.spare_capacity_mut()[..total], &e_cuts);
+            let (per_chunk, start, upper_end, outboxes) =
+                (&per_chunk, &start, &upper_end, &outboxes);
+            par::for_each(slots.into_iter().enumerate().collect(), |(p, out)| {
+                let (lo, len) = rows_of(p);
+                let base = start[lo as usize];
+                // Next free place of each row of the piece for a transpose (from `base`).
+                let mut fill: Vec<u32> = upper_end[lo as usize..(lo + len) as usize]
+                    .iter()
+                    .map(|&u| u - base)
+                    .collect();
+                let mut written = 0usize;
+                let transpose = |out: &mut [std::mem::MaybeUninit<Entry>],
+                                 fill: &mut [u32],
+                                 i: u32,
+                                 x: &Entry| {
+                    let f = &mut fill[(x.j - lo) as usize];
+                    out[*f as usize].write(Entry {
+                        j: i,
+                        image: 26 - x.image,
+                        touching: false,
+                    });
+                    *f += 1;
+                };
+                for (q, outbox) in outboxes.iter().enumerate() {
+                    if q != p {
+                        for (i, x) in outbox {
+                            if x.j.wrapping_sub(lo) < len {
+                                transpose(out, &mut fill, *i, x);
+                                written += 1;
+                            }
+                        }
+                        continue;
                     }
-                    k += c;
-                    i += 1;
+                    let mut i = lo;
+                    for (counts, e) in &per_chunk[piece_chunks[p]..piece_chunks[p + 1]] {
+                        let mut k = 0;
+                        for &c in counts {
+                            let found = &e[k..k + c as usize];
+                            let s0 = (start[i as usize] - base) as usize;
+                            for (o, x) in out[s0..s0 + found.len()].iter_mut().zip(found) {
+                                o.write(*x);
+                            }
+                            written += found.len();
+                            for x in found {
+                                if x.j.wrapping_sub(lo) < len {
+                                    transpose(out, &mut fill, i, x);
+                                    written += 1;
+                                }
+                            }
+                            k += c as usize;
+                            i += 1;
+                        }
+                    }
                 }
-            }
+                // Every place of the piece once: its rows' own finds and exactly `lower`
+                // transposes per row (counted above from the same finds).
+                assert_eq!(
+                    written,
+                    out.len(),
+                    "a piece of the list left places unwritten"
+                );
+            });
         }
+        // SAFETY: the pieces cover the first `total` places and each wrote every one of its
+        // places (asserted above; a panic there leaves the length at 0).
+        unsafe { entries.set_len(total) };
         spare.chunks = per_chunk;
-        drop(lower);
-        drop(fill);
         let mut xi = std::mem::take(&mut spare.xi);
         xi.clear();
         if with_springs {
@@ -764,6 +858,7 @@ mod tests {
             cell_start: Vec::new(),
             particles: Vec::new(),
             cell_of: Vec::new(),
+            rank: Vec::new(),
         };
         let reference = |x: Vec3| {
             let mut c = [0usize; 3];

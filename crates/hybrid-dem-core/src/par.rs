@@ -32,6 +32,16 @@ pub fn chunk_cuts(n: usize) -> Vec<usize> {
     cuts
 }
 
+/// Threads of the current pool (1 without the `parallel` feature). For splits of work whose
+/// result does not depend on the split (integers placed, nothing summed); everything else is
+/// split into fixed chunks.
+pub fn threads() -> usize {
+    #[cfg(feature = "parallel")]
+    return rayon::current_num_threads();
+    #[cfg(not(feature = "parallel"))]
+    1
+}
+
 /// Runs `f` on every item, in parallel when the feature is on and the current pool has more than
 /// one thread (on one thread the rayon dispatch costs more than it saves).
 pub fn for_each<I, F>(items: Vec<I>, f: F)

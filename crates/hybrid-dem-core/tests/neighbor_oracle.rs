@@ -67,3 +67,46 @@ proptest! {
         prop_assert_eq!(list.pairs(), brute_force_pairs(&y, &radii, &domain, skin));
     }
 }
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(12))]
+    /// Lists of several chunks (`par::CHUNK` particles each) are assembled in one piece of rows
+    /// per thread, the finds that cross pieces going through outboxes: 1, 2, 3 and 5 threads
+    /// must give the same arrays (every row's transposes in the order of their finders), and
+    /// the pairs of the O(N^2) search. The storage is in random order (no spatial sort), so
+    /// many finds cross pieces.
+    #[test]
+    fn list_arrays_do_not_depend_on_the_thread_count(
+        n in 300usize..2500,
+        seed in 0u64..1_000_000,
+        periodic in proptest::array::uniform3(any::<bool>()),
+    ) {
+        let mut state = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        let mut rand = move || {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (state >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let r0 = 1e-3;
+        let radii: Vec<f64> = (0..n).map(|_| r0 * (0.8 + 0.4 * rand())).collect();
+        let l = 2.0 * r0 * (n as f64 / 0.3).cbrt();
+        let domain = Domain::new(Some([l, l, l]), periodic).unwrap();
+        let x: Vec<[f64; 3]> = (0..n).map(|_| [0, 1, 2].map(|_| rand() * l)).collect();
+        let skin = 0.2 * r0;
+        let build = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            pool.install(|| {
+                let mut list = NeighborList::new(skin);
+                list.build(&x, &radii, &domain, &domain.image_shifts(), false);
+                list
+            })
+        };
+        let one = build(1);
+        prop_assert_eq!(one.pairs(), brute_force_pairs(&x, &radii, &domain, skin));
+        for threads in [2, 3, 5] {
+            let other = build(threads);
+            prop_assert_eq!(&other.start, &one.start);
+            prop_assert_eq!(&other.upper_end, &one.upper_end);
+            prop_assert_eq!(&other.entries, &one.entries);
+        }
+    }
+}
