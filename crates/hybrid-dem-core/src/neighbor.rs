@@ -29,6 +29,10 @@ pub struct Entry {
     pub touching: bool,
 }
 
+/// Pieces of the particles that a grid's counting sort splits between threads at most (each
+/// holds a count per cell: 4 bytes per cell and piece while the grid is built).
+const SORT_PIECES: usize = 4;
+
 /// A uniform grid of cells, each at least `cell` wide, with particles bucketed by counting sort.
 #[derive(Debug, Clone)]
 pub struct CellGrid {
@@ -123,31 +127,61 @@ impl CellGrid {
             cell_of: Vec::with_capacity(n),
             rank: vec![0; n],
         };
+        let mut cell_of = vec![0u32; n];
         {
             let g = &grid;
-            let cells: Vec<Vec<u32>> = par::map(ranges, |(a, b)| {
-                positions[a..b]
-                    .iter()
-                    .map(|&x| g.cell_index(g.coords(x)) as u32)
-                    .collect()
+            let parts = par::split_at_cuts(&mut cell_of, &cuts);
+            par::for_each(parts.into_iter().zip(ranges).collect(), |(out, (a, b))| {
+                for (o, &x) in out.iter_mut().zip(&positions[a..b]) {
+                    *o = g.cell_index(g.coords(x)) as u32;
+                }
             });
-            grid.cell_of.clear();
-            for c in cells {
-                grid.cell_of.extend(c);
+        }
+        grid.cell_of = cell_of;
+        // Counting sort in parallel over pieces of the particles, one per thread (at most
+        // `SORT_PIECES`, each with a count per cell): a cell holds the particles of the first
+        // piece first, so every cell lists its particles in ascending order, as one serial pass
+        // would, whatever the split.
+        let cells = grid.cell_start.len() - 1;
+        let pieces = par::threads().clamp(1, SORT_PIECES).min(n.max(1));
+        let piece_cuts: Vec<usize> = (0..=pieces).map(|p| p * n / pieces).collect();
+        let cell_of = &grid.cell_of;
+        let mut next: Vec<Vec<u32>> = par::map(piece_cuts.windows(2).collect(), |r| {
+            let mut count = vec![0u32; cells];
+            for &c in &cell_of[r[0]..r[1]] {
+                count[c as usize] += 1;
+            }
+            count
+        });
+        // Each piece's first place in each cell.
+        let mut run = 0u32;
+        for c in 0..cells {
+            grid.cell_start[c] = run;
+            for piece in next.iter_mut() {
+                let k = piece[c];
+                piece[c] = run;
+                run += k;
             }
         }
-        for i in 0..n {
-            grid.cell_start[grid.cell_of[i] as usize + 1] += 1;
-        }
-        for c in 0..grid.cell_start.len() - 1 {
-            grid.cell_start[c + 1] += grid.cell_start[c];
-        }
-        let mut fill = grid.cell_start.clone();
-        for i in 0..n {
-            let c = grid.cell_of[i] as usize;
-            grid.particles[fill[c] as usize] = i as u32;
-            grid.rank[i] = fill[c];
-            fill[c] += 1;
+        grid.cell_start[cells] = run;
+        {
+            let particles = par::Shared::new(&mut grid.particles);
+            let ranks = par::split_at_cuts(&mut grid.rank, &piece_cuts);
+            let items: Vec<_> = next
+                .iter_mut()
+                .zip(ranks)
+                .zip(piece_cuts.windows(2))
+                .collect();
+            par::for_each(items, |((next, rank), r)| {
+                for (i, rank) in (r[0]..r[1]).zip(rank) {
+                    let place = &mut next[cell_of[i] as usize];
+                    // SAFETY: every place is taken once (the pieces' places in a cell are
+                    // disjoint ranges of it, and each particle is in one piece).
+                    unsafe { particles.set(*place as usize, i as u32) };
+                    *rank = *place;
+                    *place += 1;
+                }
+            });
         }
         grid
     }
