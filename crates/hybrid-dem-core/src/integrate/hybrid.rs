@@ -755,7 +755,7 @@ pub struct HybridState {
     binary_of: Vec<u32>,
     /// Per particle: cluster index + 1, or 0.
     cluster_of: Vec<u32>,
-    /// Per union-find root: component index during classification (`NONE` otherwise).
+    /// Per involved particle: its component index during classification (`NONE` otherwise).
     slot: Vec<u32>,
     /// Scratch: which particles are special this step (open window or SOFT), as each one's
     /// entry in `hot_extra` (`NONE` for a plain particle), and their details, in particle
@@ -1230,23 +1230,30 @@ impl HybridState {
         let mut comps = std::mem::take(&mut self.buffers.comps);
         loop {
             comps.clear();
+            // Every involved particle gets its component's number in `slot` (one find each):
+            // a set's root is its smallest index, so it comes first in the sorted list and
+            // numbers the component before its other particles read it. Every particle of a
+            // set is involved, so a particle outside the list has no number (NONE).
             for &i in &involved {
                 let root = self.uf.find(i) as usize;
                 if self.slot[root] == NONE {
+                    assert_eq!(root, i as usize, "a set's root comes first");
                     self.slot[root] = comps.len() as u32;
                     comps.push(Component::default());
                 }
-                let c = &mut comps[self.slot[root] as usize];
+                let k = self.slot[root];
+                self.slot[i as usize] = k;
+                let c = &mut comps[k as usize];
                 c.particles += 1;
                 c.forced |= self.forced[i as usize];
             }
             for &(a, b, t_c, image) in &pp_edges {
-                let c = &mut comps[self.slot[self.uf.find(a) as usize] as usize];
+                let c = &mut comps[self.slot[a as usize] as usize];
                 c.predicted_pp += 1;
                 c.pair = (a, b, t_c, image);
             }
             for &(a, w, t_c) in &wall_edges {
-                let c = &mut comps[self.slot[self.uf.find(a) as usize] as usize];
+                let c = &mut comps[self.slot[a as usize] as usize];
                 c.walls += 1;
                 c.wall = (a, w, t_c);
             }
@@ -1256,16 +1263,13 @@ impl HybridState {
                 if !w.open_at(t_n) || w.partner == NONE {
                     continue;
                 }
-                let ri = self.uf.find(i);
-                if !is_binary(&comps[self.slot[ri as usize] as usize])
-                    && self.uf.find(w.partner) != ri
-                {
+                let k = self.slot[i as usize];
+                if !is_binary(&comps[k as usize]) && self.slot[w.partner as usize] != k {
                     joined.push((i, w.partner));
                 }
             }
             for &i in &involved {
-                let root = self.uf.find(i) as usize;
-                self.slot[root] = NONE;
+                self.slot[i as usize] = NONE;
             }
             if joined.is_empty() {
                 break;
