@@ -1139,17 +1139,32 @@ impl Simulation {
         for (k, &i) in perm.iter().enumerate() {
             inv[i as usize] = k as u32;
         }
-        let mut done = Vec::new();
-        self.particles.permute(&perm);
-        self.neighbors.permute(&perm, &inv);
-        self.tracker.permute(&perm, &inv);
-        permute_in_place(&mut self.loads, &perm, &mut done);
-        permute_in_place(&mut self.dissipated, &perm, &mut done);
-        permute_in_place(&mut self.wall_touching, &perm, &mut done);
-        permute_in_place(&mut self.wall_xi, &perm, &mut done);
-        if let Some(h) = self.hybrid.as_mut() {
-            h.permute(&perm, &inv);
-        }
+        // The records are independent and each is moved by one serial pass (in place, see
+        // `permute_in_place`): the passes run side by side (on one thread, in turn).
+        let (perm, inv) = (&perm, &inv);
+        let (particles, neighbors) = (&mut self.particles, &mut self.neighbors);
+        let (tracker, hybrid) = (&mut self.tracker, self.hybrid.as_mut());
+        let (loads, dissipated) = (&mut self.loads, &mut self.dissipated);
+        let (wall_touching, wall_xi) = (&mut self.wall_touching, &mut self.wall_xi);
+        par::join(
+            || particles.permute(perm),
+            || {
+                par::join(
+                    || neighbors.permute(perm, inv),
+                    || {
+                        let mut done = Vec::new();
+                        tracker.permute(perm, inv);
+                        permute_in_place(loads, perm, &mut done);
+                        permute_in_place(dissipated, perm, &mut done);
+                        permute_in_place(wall_touching, perm, &mut done);
+                        permute_in_place(wall_xi, perm, &mut done);
+                        if let Some(h) = hybrid {
+                            h.permute(perm, inv);
+                        }
+                    },
+                )
+            },
+        );
         self.sorts += 1;
     }
 
