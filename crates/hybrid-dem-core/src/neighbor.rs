@@ -146,13 +146,17 @@ impl CellGrid {
         let pieces = par::threads().clamp(1, SORT_PIECES).min(n.max(1));
         let piece_cuts: Vec<usize> = (0..=pieces).map(|p| p * n / pieces).collect();
         let cell_of = &grid.cell_of;
-        let mut next: Vec<Vec<u32>> = par::map(piece_cuts.windows(2).collect(), |r| {
-            let mut count = vec![0u32; cells];
-            for &c in &cell_of[r[0]..r[1]] {
-                count[c as usize] += 1;
-            }
-            count
-        });
+        // (Allocated here, on the calling thread, as every array of a build: a worker thread's
+        // heap would keep the memory it frees for itself.)
+        let mut next: Vec<Vec<u32>> = vec![vec![0u32; cells]; pieces];
+        par::for_each(
+            next.iter_mut().zip(piece_cuts.windows(2)).collect(),
+            |(count, r)| {
+                for &c in &cell_of[r[0]..r[1]] {
+                    count[c as usize] += 1;
+                }
+            },
+        );
         // Each piece's first place in each cell.
         let mut run = 0u32;
         for c in 0..cells {
@@ -635,19 +639,21 @@ impl NeighborList {
         let mut entries = std::mem::take(&mut spare.entries);
         entries.clear();
         fit(&mut entries, total);
+        // Next free place of each row for a transpose (from its piece's first place).
+        let mut fill: Vec<u32> = Vec::with_capacity(n);
+        for (p, r) in piece_cuts.windows(2).enumerate() {
+            let base = start[piece_cuts[p]];
+            fill.extend(upper_end[r[0]..r[1]].iter().map(|&u| u - base));
+        }
         {
             let e_cuts: Vec<usize> = piece_cuts.iter().map(|&i| start[i] as usize).collect();
+            let fills = par::split_at_cuts(&mut fill, &piece_cuts);
             let slots = par::split_at_cuts(&mut entries.spare_capacity_mut()[..total], &e_cuts);
-            let (per_chunk, start, upper_end, outboxes) =
-                (&per_chunk, &start, &upper_end, &outboxes);
-            par::for_each(slots.into_iter().enumerate().collect(), |(p, out)| {
+            let (per_chunk, start, outboxes) = (&per_chunk, &start, &outboxes);
+            let items: Vec<_> = slots.into_iter().zip(fills).enumerate().collect();
+            par::for_each(items, |(p, (out, fill))| {
                 let (lo, len) = rows_of(p);
                 let base = start[lo as usize];
-                // Next free place of each row of the piece for a transpose (from `base`).
-                let mut fill: Vec<u32> = upper_end[lo as usize..(lo + len) as usize]
-                    .iter()
-                    .map(|&u| u - base)
-                    .collect();
                 let mut written = 0usize;
                 let transpose = |out: &mut [std::mem::MaybeUninit<Entry>],
                                  fill: &mut [u32],
@@ -665,7 +671,7 @@ impl NeighborList {
                     if q != p {
                         for (i, x) in outbox {
                             if x.j.wrapping_sub(lo) < len {
-                                transpose(out, &mut fill, *i, x);
+                                transpose(out, fill, *i, x);
                                 written += 1;
                             }
                         }
@@ -683,7 +689,7 @@ impl NeighborList {
                             written += found.len();
                             for x in found {
                                 if x.j.wrapping_sub(lo) < len {
-                                    transpose(out, &mut fill, i, x);
+                                    transpose(out, fill, i, x);
                                     written += 1;
                                 }
                             }

@@ -1140,17 +1140,20 @@ impl Simulation {
             inv[i as usize] = k as u32;
         }
         // The records are independent and each is moved by one serial pass (in place, see
-        // `permute_in_place`): the passes run side by side (on one thread, in turn).
+        // `permute_in_place`): the passes run side by side (on one thread, in turn). The list,
+        // whose new arrays are the largest allocations, is moved on this thread (the first
+        // task of a join stays on it), so that they come from this thread's heap, as the
+        // list's other arrays do (a second heap would keep its own freed memory).
         let (perm, inv) = (&perm, &inv);
         let (particles, neighbors) = (&mut self.particles, &mut self.neighbors);
         let (tracker, hybrid) = (&mut self.tracker, self.hybrid.as_mut());
         let (loads, dissipated) = (&mut self.loads, &mut self.dissipated);
         let (wall_touching, wall_xi) = (&mut self.wall_touching, &mut self.wall_xi);
         par::join(
-            || particles.permute(perm),
+            || neighbors.permute(perm, inv),
             || {
                 par::join(
-                    || neighbors.permute(perm, inv),
+                    || particles.permute(perm),
                     || {
                         let mut done = Vec::new();
                         tracker.permute(perm, inv);
