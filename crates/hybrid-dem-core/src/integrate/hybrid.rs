@@ -1015,16 +1015,21 @@ impl HybridState {
         for i in self.opened.iter_mut() {
             *i = inv[*i as usize];
         }
-        // Scratch that is in its reset state between steps: uniform, so it stays as it is
-        // (checked: a scan is cheaper than a move).
-        assert!(
-            self.binary_of.iter().all(|&k| k == 0)
-                && self.cluster_of.iter().all(|&k| k == 0)
-                && self.slot.iter().all(|&k| k == NONE)
-                && !self.forced.iter().any(|&f| f)
-                && !self.in_cluster.iter().any(|&f| f),
-            "per-step scratch not reset between steps"
-        );
+        // Scratch that is in its reset state between steps: uniform, so it stays as it is (a
+        // scan is cheaper than a move; moved all the same if it were not).
+        let uniform = self.binary_of.iter().all(|&k| k == 0)
+            && self.cluster_of.iter().all(|&k| k == 0)
+            && self.slot.iter().all(|&k| k == NONE)
+            && !self.forced.iter().any(|&f| f)
+            && !self.in_cluster.iter().any(|&f| f);
+        debug_assert!(uniform, "per-step scratch not reset between steps");
+        if !uniform {
+            permute_in_place(&mut self.binary_of, perm, &mut done);
+            permute_in_place(&mut self.cluster_of, perm, &mut done);
+            permute_in_place(&mut self.slot, perm, &mut done);
+            permute_in_place(&mut self.forced, perm, &mut done);
+            permute_in_place(&mut self.in_cluster, perm, &mut done);
+        }
         debug_assert!(self.binary_marked.is_empty());
         permute_in_place(&mut self.predictions.changed, perm, &mut done);
         self.forget_predictions();
