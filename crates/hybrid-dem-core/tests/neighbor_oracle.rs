@@ -8,6 +8,19 @@ use hybrid_dem_core::domain::Domain;
 use hybrid_dem_core::neighbor::{brute_force_pairs, NeighborList};
 use proptest::prelude::*;
 
+/// A stream of uniform numbers in [0, 1) from `seed` (a 64-bit LCG's top 53 bits).
+fn uniform(seed: u64) -> impl FnMut() -> f64 {
+    let mut state = seed
+        .wrapping_mul(6364136223846793005)
+        .wrapping_add(1442695040888963407);
+    move || {
+        state = state
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (state >> 11) as f64 / (1u64 << 53) as f64
+    }
+}
+
 proptest! {
     #![proptest_config(ProptestConfig::with_cases(64))]
     #[test]
@@ -19,11 +32,7 @@ proptest! {
         skin_rel in 0.0f64..0.5,
         spread in 0.0f64..1.0,
     ) {
-        let mut state = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-        let mut rand = move || {
-            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            (state >> 11) as f64 / (1u64 << 53) as f64
-        };
+        let mut rand = uniform(seed);
         let r0 = 1e-3;
         let radii: Vec<f64> = (0..n).map(|_| r0 * (1.0 + spread * (rand() - 0.5))).collect();
         let skin = skin_rel * r0;
@@ -81,11 +90,7 @@ proptest! {
         seed in 0u64..1_000_000,
         periodic in proptest::array::uniform3(any::<bool>()),
     ) {
-        let mut state = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-        let mut rand = move || {
-            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            (state >> 11) as f64 / (1u64 << 53) as f64
-        };
+        let mut rand = uniform(seed);
         let r0 = 1e-3;
         let radii: Vec<f64> = (0..n).map(|_| r0 * (0.8 + 0.4 * rand())).collect();
         let l = 2.0 * r0 * (n as f64 / 0.3).cbrt();
