@@ -577,7 +577,7 @@ impl NeighborList {
         // Morton order of the storage) go through that piece's outbox, read by the others in
         // piece order, so that every row gets its transposes in the order of their finders, as
         // in one serial pass, whatever the split (integers placed, nothing summed). (Serially,
-        // on two threads, the assembly took half as long as the whole search at 1e5 particles.)
+        // on two threads, the assembly took 0.6 of the whole search's time at 1e5 particles.)
         let chunks = cuts.len() - 1;
         let pieces = par::threads().clamp(1, chunks);
         let piece_chunks: Vec<usize> = (0..=pieces).map(|p| p * chunks / pieces).collect();
