@@ -52,6 +52,12 @@ pub const DEFAULT_SORT_EVERY: u64 = 10;
 /// particle, 8 MB at this size) stays in the last-level cache, where the order matters little.
 pub const SORT_MIN_PARTICLES: usize = 16384;
 
+/// Particles from which the soft sphere's force pass prefetches the partners of a particle
+/// some places ahead (see `compute_forces`).
+const SOFT_PREFETCH_MIN: usize = 16_384;
+/// How many particles ahead the soft sphere's force pass prefetches.
+const SOFT_PREFETCH_AHEAD: usize = 8;
+
 impl SimulationParams {
     /// Checks the run parameters and their fit to the scheme; case files call it before any
     /// particle is generated.
@@ -1287,6 +1293,11 @@ impl Simulation {
                 (c, l, d, e, t, ch, x, wx)
             })
             .collect();
+        // From about SOFT_PREFETCH_MIN particles on the partners' positions and radii are
+        // scattered over arrays larger than the caches: fetched for the particle
+        // SOFT_PREFETCH_AHEAD places ahead (below that, the hints only cost).
+        let prefetch = self.particles.len() >= SOFT_PREFETCH_MIN;
+        let (positions, radii) = (&p.positions, &p.radii);
         par::for_each(items, |(c, l, d, e, t, (ch, re), mut x, mut wx)| {
             ch.clear();
             re.clear();
@@ -1294,6 +1305,14 @@ impl Simulation {
             let base = starts[first] as usize;
             for k in 0..l.len() {
                 let i = first + k;
+                if prefetch && k + SOFT_PREFETCH_AHEAD < l.len() {
+                    let a = i + SOFT_PREFETCH_AHEAD;
+                    let (lo, hi) = (starts[a] as usize - base, upper_end[a] as usize - base);
+                    for ea in &e[lo..hi] {
+                        par::prefetch(&positions[ea.j as usize]);
+                        par::prefetch(&radii[ea.j as usize]);
+                    }
+                }
                 // The pairs that i found itself: each pair once (see `soft`).
                 let (lo, hi) = (starts[i] as usize - base, upper_end[i] as usize - base);
                 let xi_i: &mut [Vec3] = match x.as_deref_mut() {

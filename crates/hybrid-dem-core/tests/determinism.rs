@@ -2,14 +2,15 @@
 //! Monte-Carlo cells draw from per-cell streams), a frictional, dissipative soft-sphere run with
 //! gravity, walls on two axes and one periodic axis, and a dissipative hybrid run (its parallel
 //! contact-graph pass replays its findings in particle order, its clusters are integrated in
-//! parallel rounds), which also re-sorts its particle storage every other neighbour-list build.
+//! parallel rounds), which also re-sorts its particle storage every other neighbour-list build;
+//! and a soft-sphere run large enough for the force pass to prefetch (re-sorted at every build).
 
 use hybrid_dem_core::vec3::Vec3;
 use hybrid_dem_core::*;
 
-/// Positions, velocities and angular velocities as bits, the statistics and the last sample, and
-/// the number of cluster closure restarts.
-type Outcome = (Vec<u64>, String, u64);
+/// Positions, velocities and angular velocities as bits, the statistics and the last sample, the
+/// number of cluster closure restarts and of storage re-sorts.
+type Outcome = (Vec<u64>, String, u64, u64);
 
 fn run(
     threads: usize,
@@ -51,6 +52,7 @@ fn run(
             bits,
             format!("{:?} {:?}", stats, sim.sample()),
             stats.closure_restarts,
+            sim.sorts(),
         )
     })
 }
@@ -103,4 +105,21 @@ fn hybrid_one_and_two_threads_are_bit_identical() {
     // The clusters are integrated in parallel rounds and merged on closure hits: the run must
     // have some, or the comparison says nothing about them.
     assert!(a.2 > 0, "no closure restart in the dense run");
+}
+
+#[test]
+fn soft_run_with_prefetching_and_sorting_is_bit_identical() {
+    // From 16384 particles on the soft force pass prefetches partners ahead and the storage is
+    // re-sorted by default: neither may change a bit, on any thread count.
+    let b = setup::BoundingBox {
+        n: 17_000,
+        solids_fraction: 0.4,
+        restitution: 0.9,
+        equilibration_sweeps: 10,
+        ..Default::default()
+    };
+    let a = assert_thread_independent(Scheme::Soft, b, [0.0; 3], 300, Some(1));
+    // The re-sorts in the run (beyond the one at the start) move the records: the comparison
+    // must include some.
+    assert!(a.3 > 1, "{} re-sorts", a.3);
 }
