@@ -1,0 +1,57 @@
+//! Runs from a stored initial state, so that binaries can be alternated at 10⁶ particles without
+//! generating the box (minutes) for every run:
+//! `staterun gen FILE N` stores the paper's box (phi 0.4, e 1, seed 1) with N particles;
+//! `staterun run FILE STEPS THREADS SCHEME` builds a simulation from it (arrays sized exactly,
+//! as the Python layer passes them) and prints the wall time of STEPS steps. The fourteenth
+//! session's alternated figures were taken with glibc's mmap threshold at 1 MiB, as the CLI
+//! sets it (`MALLOC_MMAP_THRESHOLD_=1048576` in the environment does the same).
+use hybrid_dem_core::*;
+
+/// Positions [m], velocities [m/s], radii [m], densities [kg/m^3] and the box.
+type Stored = (Vec<vec3::Vec3>, Vec<vec3::Vec3>, Vec<f64>, Vec<f64>, Domain);
+
+fn main() {
+    let a: Vec<String> = std::env::args().collect();
+    let usage = "usage: staterun gen FILE N | staterun run FILE STEPS THREADS SCHEME";
+    let arg = |k: usize| a.get(k).map(String::as_str).expect(usage);
+    let path = std::path::Path::new(arg(2));
+    match arg(1) {
+        "gen" => {
+            let box_ = setup::BoundingBox {
+                n: arg(3).parse().expect("N: a particle count"),
+                solids_fraction: 0.4,
+                restitution: 1.0,
+                seed: 1,
+                ..Default::default()
+            };
+            let c = box_.generate().expect("a valid box");
+            let stored: Stored = (c.positions, c.velocities, c.radii, c.densities, c.domain);
+            std::fs::write(path, postcard::to_allocvec(&stored).expect("encodable"))
+                .expect("a writable FILE");
+        }
+        "run" => {
+            let steps: u64 = arg(3).parse().expect("STEPS: a step count");
+            let threads: usize = arg(4).parse().expect("THREADS: a thread count");
+            let scheme = Scheme::parse(arg(5)).expect("SCHEME: soft or hybrid");
+            let bytes = std::fs::read(path).expect("a readable FILE");
+            let (x, v, r, rho, domain): Stored =
+                postcard::from_bytes(&bytes).expect("a FILE written by `staterun gen`");
+            drop(bytes);
+            // Copies sized exactly (decoding grows its vectors step by step).
+            let p = Particles::new(x.to_vec(), v.to_vec(), r.to_vec(), rho.to_vec())
+                .expect("valid particles");
+            drop((x, v, r, rho));
+            let params = SimulationParams {
+                threads: Some(threads),
+                scheme,
+                restitution: 1.0,
+                ..Default::default()
+            };
+            let mut sim = Simulation::new(p, domain, &params).expect("a valid simulation");
+            let t = std::time::Instant::now();
+            sim.run_steps(steps, u64::MAX).expect("a healthy run");
+            println!("{steps} steps {:.3}s", t.elapsed().as_secs_f64());
+        }
+        _ => panic!("{usage}"),
+    }
+}
