@@ -109,8 +109,8 @@ fn hybrid_one_and_two_threads_are_bit_identical() {
 
 #[test]
 fn soft_run_with_prefetching_and_sorting_is_bit_identical() {
-    // From 16384 particles on the soft force pass prefetches partners ahead and the storage is
-    // re-sorted by default: neither may change a bit, on any thread count.
+    // From 16384 particles on the soft force pass prefetches partners ahead, and the storage
+    // is re-sorted (here at every list build): neither may change a bit, on any thread count.
     let b = setup::BoundingBox {
         n: 17_000,
         solids_fraction: 0.4,
