@@ -1,8 +1,8 @@
 //! Runs from a stored initial state, so that binaries can be alternated at 10⁶ particles without
 //! generating the box (minutes) for every run:
 //! `staterun gen FILE N` stores the paper's box (phi 0.4, e 1, seed 1) with N particles;
-//! `staterun run FILE STEPS THREADS SCHEME` builds a simulation from it (arrays sized exactly,
-//! as the Python layer passes them) and prints the wall time of STEPS steps. The fourteenth
+//! `staterun run FILE STEPS THREADS SCHEME [SORT_EVERY]` builds a simulation from it (arrays sized exactly,
+//! as the Python layer passes them; SORT_EVERY in list builds, the default when left out) and prints the wall time of STEPS steps. The fourteenth
 //! session's alternated figures were taken with glibc's mmap threshold at 1 MiB, as the CLI
 //! sets it (`MALLOC_MMAP_THRESHOLD_=1048576` in the environment does the same).
 use hybrid_dem_core::*;
@@ -12,7 +12,7 @@ type Stored = (Vec<vec3::Vec3>, Vec<vec3::Vec3>, Vec<f64>, Vec<f64>, Domain);
 
 fn main() {
     let a: Vec<String> = std::env::args().collect();
-    let usage = "usage: staterun gen FILE N | staterun run FILE STEPS THREADS SCHEME";
+    let usage = "usage: staterun gen FILE N | staterun run FILE STEPS THREADS SCHEME [SORT_EVERY]";
     let arg = |k: usize| a.get(k).map(String::as_str).expect(usage);
     let path = std::path::Path::new(arg(2));
     match arg(1) {
@@ -33,6 +33,9 @@ fn main() {
             let steps: u64 = arg(3).parse().expect("STEPS: a step count");
             let threads: usize = arg(4).parse().expect("THREADS: a thread count");
             let scheme = Scheme::parse(arg(5)).expect("SCHEME: soft or hybrid");
+            let sort_every = a
+                .get(6)
+                .map(|s| s.parse().expect("SORT_EVERY: a build count"));
             let bytes = std::fs::read(path).expect("a readable FILE");
             let (x, v, r, rho, domain): Stored =
                 postcard::from_bytes(&bytes).expect("a FILE written by `staterun gen`");
@@ -45,6 +48,7 @@ fn main() {
                 threads: Some(threads),
                 scheme,
                 restitution: 1.0,
+                sort_every,
                 ..Default::default()
             };
             let mut sim = Simulation::new(p, domain, &params).expect("a valid simulation");
