@@ -1299,7 +1299,6 @@ impl Simulation {
         // 1e6 particles, 6 % at 1e5). Below that they sit in cache, where such hints cost (the
         // hybrid's stamp scan measured 10 % slower at 4000).
         let prefetch = self.particles.len() >= SOFT_PREFETCH_MIN;
-        let (positions, radii) = (&p.positions, &p.radii);
         par::for_each(items, |(c, l, d, e, t, (ch, re), mut x, mut wx)| {
             ch.clear();
             re.clear();
@@ -1311,8 +1310,8 @@ impl Simulation {
                     let a = i + SOFT_PREFETCH_AHEAD;
                     let (lo, hi) = (starts[a] as usize - base, upper_end[a] as usize - base);
                     for ea in &e[lo..hi] {
-                        par::prefetch(&positions[ea.j as usize]);
-                        par::prefetch(&radii[ea.j as usize]);
+                        par::prefetch(&inp.positions[ea.j as usize]);
+                        par::prefetch(&inp.radii[ea.j as usize]);
                     }
                 }
                 // The pairs that i found itself: each pair once (see `soft`).
