@@ -1295,7 +1295,7 @@ impl Simulation {
             .collect();
         // From about SOFT_PREFETCH_MIN particles on the partners' positions and radii are
         // scattered over arrays larger than the caches: fetched for the particle
-        // SOFT_PREFETCH_AHEAD places ahead, read from its list row (measured 13 % faster at
+        // SOFT_PREFETCH_AHEAD places ahead, read from its list row (measured 13 % less time at
         // 1e6 particles, 6 % at 1e5). Below that they sit in cache, where such hints cost (the
         // hybrid's stamp scan measured 10 % slower at 4000).
         let prefetch = self.particles.len() >= SOFT_PREFETCH_MIN;
