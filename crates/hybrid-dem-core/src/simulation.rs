@@ -54,7 +54,7 @@ pub const SORT_MIN_PARTICLES: usize = 16384;
 
 /// Particles from which the soft sphere's force pass prefetches the partners of a particle
 /// some places ahead (see `compute_forces`).
-const SOFT_PREFETCH_MIN: usize = 16_384;
+pub const SOFT_PREFETCH_MIN: usize = 16_384;
 /// How many particles ahead the soft sphere's force pass prefetches.
 const SOFT_PREFETCH_AHEAD: usize = 8;
 

@@ -109,10 +109,11 @@ fn hybrid_one_and_two_threads_are_bit_identical() {
 
 #[test]
 fn soft_run_with_prefetching_and_sorting_is_bit_identical() {
-    // From 16384 particles on the soft force pass prefetches partners ahead, and the storage
-    // is re-sorted (here at every list build): neither may change a bit, on any thread count.
+    // From SOFT_PREFETCH_MIN particles on the soft force pass prefetches partners ahead, and
+    // the storage is re-sorted (here at every list build): neither may change a bit, on any
+    // thread count. (Sized from the threshold, so that the test follows it if it moves.)
     let b = setup::BoundingBox {
-        n: 17_000,
+        n: simulation::SOFT_PREFETCH_MIN + 1000,
         solids_fraction: 0.4,
         restitution: 0.9,
         equilibration_sweeps: 10,
