@@ -524,6 +524,62 @@ fn wrap(x: &mut [Vec3], domain: &Domain) {
     }
 }
 
+/// `x[ids[k]] = from[k]` for every k.
+fn scatter(x: &mut [Vec3], from: &[Vec3], ids: &[u32]) {
+    for (p, &i) in from.iter().zip(ids) {
+        x[i as usize] = *p;
+    }
+}
+
+/// The neighbouring cells on one axis of the Monte-Carlo grid, which wraps (the grid's offset
+/// moves particles near one end into the last cell even on a walled axis).
+struct AxisCells {
+    /// Per cell: the distinct cells next to it, itself first (1 to 3).
+    rows: Vec<([usize; 3], usize)>,
+    /// Per cell: the same cells as runs of consecutive indices `[a, b)` (1 or 2).
+    runs: Vec<([(usize, usize); 2], usize)>,
+}
+
+impl AxisCells {
+    fn new(dim: usize) -> Self {
+        let mut rows = Vec::with_capacity(dim);
+        let mut runs = Vec::with_capacity(dim);
+        for c in 0..dim {
+            let mut v = [c, (c + dim - 1) % dim, (c + 1) % dim];
+            let mut n = 1;
+            for k in 1..3 {
+                if !v[..n].contains(&v[k]) {
+                    v[n] = v[k];
+                    n += 1;
+                }
+            }
+            rows.push((v, n));
+            let mut sorted = v[..n].to_vec();
+            sorted.sort_unstable();
+            let mut r = [(0, 0); 2];
+            let mut m = 0;
+            for q in sorted {
+                if m > 0 && r[m - 1].1 == q {
+                    r[m - 1].1 = q + 1;
+                } else {
+                    r[m] = (q, q + 1);
+                    m += 1;
+                }
+            }
+            runs.push((r, m));
+        }
+        AxisCells { rows, runs }
+    }
+    fn rows(&self, c: usize) -> &[usize] {
+        let (v, n) = &self.rows[c];
+        &v[..*n]
+    }
+    fn runs(&self, c: usize) -> &[(usize, usize)] {
+        let (r, m) = &self.runs[c];
+        &r[..*m]
+    }
+}
+
 /// Hard-sphere Monte Carlo with checkerboard-parallel cells (module docs, step 3).
 fn monte_carlo(
     x: &mut [Vec3],
@@ -553,6 +609,13 @@ fn monte_carlo(
     let mut sorted = vec![[0.0; 3]; n];
     let mut sorted_r = vec![0.0; n];
     let mut order = vec![0u32; n];
+    // The particles in the slot order of the last sweep, with their indices: from one sweep to
+    // the next the cells change little, so the counting sort reads and writes nearly in
+    // sequence instead of scattering over arrays larger than the caches.
+    let mut work_x = x.to_vec();
+    let mut work_r = radii.to_vec();
+    let mut work_id: Vec<u32> = (0..n as u32).collect();
+    let mut cells = vec![0u32; n];
     let mut cell_start = vec![0u32; n_cells + 1];
     let mut accepted_recent = 0u64;
     let mut trials_recent = 0u64;
@@ -572,43 +635,34 @@ fn monte_carlo(
                 .collect()
         })
         .collect();
-    // Neighbouring cells of every cell, deduplicated (with one or two cells on an axis the
-    // offsets revisit cells). A shifted cell may straddle the periodic boundary, so distances use
-    // the minimum image rather than a per-cell shift (L >= 2 range holds).
-    let neighbour_cells: Vec<Vec<usize>> = (0..n_cells)
-        .map(|c| {
-            let cc = [
-                c % dims[0],
-                (c / dims[0]) % dims[1],
-                c / (dims[0] * dims[1]),
-            ];
-            let mut out: Vec<usize> = Vec::with_capacity(27);
-            for o in 0..27i64 {
-                let o = [o % 3 - 1, (o / 3) % 3 - 1, o / 9 - 1];
-                let q =
-                    [0, 1, 2].map(|k| (cc[k] as i64 + o[k]).rem_euclid(dims[k] as i64) as usize);
-                let qi = q[0] + dims[0] * (q[1] + dims[1] * q[2]);
-                if !out.contains(&qi) {
-                    out.push(qi);
-                }
-            }
-            out
-        })
-        .collect();
+    let tables = dims.map(AxisCells::new);
+    // (One test per candidate pair instead of one per axis where no axis is periodic.)
+    let any_periodic = domain.periodic.iter().any(|&p| p);
     let mut done = 0;
     for sweep in 0..sweeps {
         let mut rng = stream(seed, 0x6d63_6f66, sweep as u64);
         let offset: Vec3 = [0, 1, 2].map(|k| rng.random::<f64>() * width[k]);
-        let cell_of = |p: &Vec3| -> [usize; 3] {
-            [0, 1, 2].map(|k| {
-                let u = (p[k] - offset[k]).rem_euclid(l[k]);
-                ((u / width[k]) as usize).min(dims[k] - 1)
-            })
+        // The cell of a position, numbered x fastest.
+        let cell_of = |p: &Vec3| -> usize {
+            let (mut index, mut stride) = (0, 1);
+            for k in 0..3 {
+                // `(p - offset) mod L` for p in [0, L) and an offset in [0, L): the same value
+                // as `rem_euclid` without its call to the maths library.
+                debug_assert!((0.0..l[k]).contains(&p[k]));
+                let mut u = p[k] - offset[k];
+                if u < 0.0 {
+                    u += l[k];
+                }
+                index += ((u / width[k]) as usize).min(dims[k] - 1) * stride;
+                stride *= dims[k];
+            }
+            index
         };
-        let index = |c: [usize; 3]| c[0] + dims[0] * (c[1] + dims[1] * c[2]);
         // Counting sort by cell.
-        cell_start.iter_mut().for_each(|c| *c = 0);
-        let cells: Vec<u32> = x.iter().map(|p| index(cell_of(p)) as u32).collect();
+        cell_start.fill(0);
+        for (c, p) in cells.iter_mut().zip(&work_x) {
+            *c = cell_of(p) as u32;
+        }
         for &c in &cells {
             cell_start[c as usize + 1] += 1;
         }
@@ -616,12 +670,26 @@ fn monte_carlo(
             cell_start[c + 1] += cell_start[c];
         }
         let mut fill = cell_start.clone();
-        for (i, &c) in cells.iter().enumerate() {
+        for (w, &c) in cells.iter().enumerate() {
             let slot = fill[c as usize] as usize;
-            order[slot] = i as u32;
-            sorted[slot] = x[i];
-            sorted_r[slot] = radii[i];
+            order[slot] = work_id[w];
+            sorted[slot] = work_x[w];
+            sorted_r[slot] = work_r[w];
             fill[c as usize] += 1;
+        }
+        // Within a cell by particle index, as the trial moves pick slots (a cell holds about
+        // one particle: insertion sort).
+        for c in 0..n_cells {
+            let (lo, hi) = (cell_start[c] as usize, cell_start[c + 1] as usize);
+            for a in lo + 1..hi {
+                let mut b = a;
+                while b > lo && order[b - 1] > order[b] {
+                    order.swap(b - 1, b);
+                    sorted.swap(b - 1, b);
+                    sorted_r.swap(b - 1, b);
+                    b -= 1;
+                }
+            }
         }
         // During a colour pass every task writes only the entries of its own cell and reads
         // only its own cell and the 26 neighbouring ones, which have other colours (an even
@@ -631,14 +699,34 @@ fn monte_carlo(
         let mut accepted = 0u64;
         let mut trials = 0u64;
         for (color, active) in colors.iter().enumerate() {
-            let neighbour_cells = &neighbour_cells;
             let counts = par::map(active.clone(), |c| {
                 let (lo, hi) = (starts[c] as usize, starts[c + 1] as usize);
                 if lo == hi {
                     return (0u64, 0u64);
                 }
                 let mut rng = cell_stream(seed, sweep as u64, (color * n_cells + c) as u64 + 1);
-                let neighbours = &neighbour_cells[c];
+                // The slots of this cell and its neighbours: per row of cells along x (y, z
+                // fixed), the neighbouring cells are one run of slots, or two where the row
+                // wraps; this cell's row first, where an overlap is likeliest (a rejected trial
+                // stops at the first one; the order of the scan does not change the outcome).
+                let mut runs = [(0usize, 0usize); 18];
+                let mut n_runs = 0;
+                let (cx, cy, cz) = (
+                    c % dims[0],
+                    (c / dims[0]) % dims[1],
+                    c / (dims[0] * dims[1]),
+                );
+                for &qz in tables[2].rows(cz) {
+                    for &qy in tables[1].rows(cy) {
+                        let row = dims[0] * (qy + dims[1] * qz);
+                        for &(a, b) in tables[0].runs(cx) {
+                            let (lo, hi) = (starts[row + a] as usize, starts[row + b] as usize);
+                            runs[n_runs] = (lo, hi);
+                            n_runs += (lo < hi) as usize;
+                        }
+                    }
+                }
+                let runs = &runs[..n_runs];
                 let mut acc = 0u64;
                 let m = (hi - lo) as u64;
                 for _ in 0..m {
@@ -659,22 +747,24 @@ fn monte_carlo(
                     if (0..3).any(|k| !domain.periodic[k] && (new[k] < r || new[k] > l[k] - r)) {
                         continue;
                     }
-                    if index(cell_of(&new)) != c {
+                    if cell_of(&new) != c {
                         continue;
                     }
                     let mut free = true;
-                    'scan: for &qc in neighbours {
-                        for t in starts[qc] as usize..starts[qc + 1] as usize {
+                    'scan: for &(lo, hi) in runs {
+                        for t in lo..hi {
                             if t == s {
                                 continue;
                             }
                             // SAFETY: t is in this cell or a neighbouring one (contract).
                             let p = unsafe { shared.get(t) };
                             let sigma = r + rs[t];
+                            // A shifted cell may straddle the periodic boundary: the minimum
+                            // image rather than a per-cell shift (L >= 2 range holds).
                             let mut d2 = 0.0;
                             for k in 0..3 {
                                 let mut d = p[k] - new[k];
-                                if domain.periodic[k] {
+                                if any_periodic && domain.periodic[k] {
                                     d -= l[k] * (d / l[k]).round();
                                 }
                                 d2 += d * d;
@@ -698,9 +788,9 @@ fn monte_carlo(
                 trials += t;
             }
         }
-        for (slot, &i) in order.iter().enumerate() {
-            x[i as usize] = sorted[slot];
-        }
+        std::mem::swap(&mut work_x, &mut sorted);
+        std::mem::swap(&mut work_r, &mut sorted_r);
+        std::mem::swap(&mut work_id, &mut order);
         accepted_recent += accepted;
         trials_recent += trials;
         // Tune the step towards 30-50 % acceptance every 10 sweeps (integer counts: deterministic).
@@ -717,10 +807,14 @@ fn monte_carlo(
         }
         done = sweep + 1;
         // Stop once the near-contact excess has relaxed to its equilibrium value.
-        if done % CHECK_EVERY == 0 && near_contact_excess(x, radii, domain) < TARGET_EXCESS {
-            break;
+        if done % CHECK_EVERY == 0 {
+            scatter(x, &work_x, &work_id);
+            if near_contact_excess(x, radii, domain) < TARGET_EXCESS {
+                break;
+            }
         }
     }
+    scatter(x, &work_x, &work_id);
     report.mc_sweeps = done;
     report.mc_step = step;
 }
