@@ -415,6 +415,13 @@ pub fn random_packing(
 }
 
 /// Jacobi projection (module docs, step 2). Returns the iterations used.
+///
+/// The pass runs over the particles in Morton order of their first positions, with the
+/// neighbour list's rows copied in that order and their partners renumbered: the reads of the
+/// partners' positions then stay near each other in memory instead of scattering over arrays
+/// larger than the caches (at 1e6 particles the pass took half of the generation). Each
+/// particle's pushes are still added in the order of its list row, so the result is the same
+/// bit for bit as a pass in index order.
 fn remove_overlaps(
     x: &mut [Vec3],
     inflated: &[f64],
@@ -422,83 +429,104 @@ fn remove_overlaps(
     radii: &[f64],
 ) -> Result<usize> {
     let l = domain.lengths.expect("box");
+    let n = x.len();
     let shifts = domain.image_shifts();
     let mean_d = 2.0 * radii.iter().sum::<f64>() / radii.len() as f64;
     let tolerance = 0.5 * EPS * 2.0 * radii.iter().cloned().fold(f64::INFINITY, f64::min);
-    let mut list = NeighborList::new(0.3 * mean_d);
-    let mut disp = vec![[0.0; 3]; x.len()];
+    let skin = 0.3 * mean_d;
+    // Storage slot s holds particle ids[s]; particle i sits in slot slot_of[i].
+    let ids = spatial_order(x, mean_d);
+    let mut slot_of = vec![0u32; n];
+    for (s, &i) in ids.iter().enumerate() {
+        slot_of[i as usize] = s as u32;
+    }
+    let mut xs: Vec<Vec3> = ids.iter().map(|&i| x[i as usize]).collect();
+    let rs: Vec<f64> = ids.iter().map(|&i| inflated[i as usize]).collect();
+    let mut reference = xs.clone();
+    // The list's rows in slot order: partners as (slot, image).
+    let mut row_start = vec![0u32; n + 1];
+    let mut rows: Vec<(u32, u8)> = Vec::new();
+    let mut disp = vec![[0.0; 3]; n];
+    let cuts = par::chunk_cuts(n);
     const MAX_ITER: usize = 100_000;
     for iter in 0..MAX_ITER {
-        wrap(x, domain);
-        let half = 0.5 * list.skin;
-        if list.builds == 0 || list.max_displacement2(x) > half * half {
+        wrap(&mut xs, domain);
+        let half = 0.5 * skin;
+        let moved = xs
+            .iter()
+            .zip(&reference)
+            .map(|(a, b)| vec3::norm2(vec3::sub(*a, *b)))
+            .fold(0.0, f64::max);
+        if iter == 0 || moved > half * half {
+            // A fresh list, dropped once its rows are copied (the copy replaces it at the
+            // peak of memory).
+            rows = Vec::new();
+            scatter(x, &xs, &ids);
+            let mut list = NeighborList::new(skin);
             list.build(x, inflated, domain, &shifts, false);
+            reference.copy_from_slice(&xs);
+            rows.reserve_exact(list.start[n] as usize);
+            for (s, &i) in ids.iter().enumerate() {
+                rows.extend(
+                    list.of(i as usize)
+                        .iter()
+                        .map(|e| (slot_of[e.j as usize], e.image)),
+                );
+                row_start[s + 1] = rows.len() as u32;
+            }
         }
-        let xs: &[Vec3] = x;
-        let worst = {
-            let lst = &list;
-            let parts = par::map(
-                par::chunk_cuts(xs.len())
-                    .windows(2)
-                    .map(|w| (w[0], w[1]))
-                    .collect(),
-                |(a, b)| {
-                    let mut worst = 0.0f64;
-                    let mut out = Vec::with_capacity(b - a);
-                    for i in a..b {
-                        let mut push = [0.0; 3];
-                        let mut count = 0u32;
-                        for e in lst.of(i) {
-                            let j = e.j as usize;
-                            let d = vec3::sub(xs[i], vec3::add(xs[j], shifts[e.image as usize]));
-                            let sigma = inflated[i] + inflated[j];
-                            let dist2 = vec3::norm2(d);
-                            if dist2 < sigma * sigma {
-                                let dist = dist2.sqrt();
-                                let overlap = sigma - dist;
-                                worst = worst.max(overlap);
-                                // Coincident centres: push along a direction fixed by the indices.
-                                let axis = if dist > 0.0 {
-                                    vec3::scale(d, 1.0 / dist)
-                                } else if i < j {
-                                    [1.0, 0.0, 0.0]
-                                } else {
-                                    [-1.0, 0.0, 0.0]
-                                };
-                                push = vec3::axpy(push, 0.5 * overlap, axis);
-                                count += 1;
-                            }
-                        }
-                        out.push(if count > 0 {
-                            vec3::scale(push, 1.0 / count as f64)
-                        } else {
-                            [0.0; 3]
-                        });
-                    }
-                    (worst, out)
-                },
-            );
+        let (xr, rows, row_start, ids) = (&xs, &rows, &row_start, &ids);
+        let items: Vec<_> = par::split_at_cuts(&mut disp, &cuts)
+            .into_iter()
+            .zip(cuts.windows(2))
+            .collect();
+        let worst = par::map(items, |(out, c)| {
             let mut worst = 0.0f64;
-            let mut k = 0;
-            for (w, out) in parts {
-                worst = worst.max(w);
-                for d in out {
-                    disp[k] = d;
-                    k += 1;
+            for (o, s) in out.iter_mut().zip(c[0]..c[1]) {
+                let mut push = [0.0; 3];
+                let mut count = 0u32;
+                for &(t, image) in &rows[row_start[s] as usize..row_start[s + 1] as usize] {
+                    let t = t as usize;
+                    let d = vec3::sub(xr[s], vec3::add(xr[t], shifts[image as usize]));
+                    let sigma = rs[s] + rs[t];
+                    let dist2 = vec3::norm2(d);
+                    if dist2 < sigma * sigma {
+                        let dist = dist2.sqrt();
+                        let overlap = sigma - dist;
+                        worst = worst.max(overlap);
+                        // Coincident centres: push along a direction fixed by the indices.
+                        let axis = if dist > 0.0 {
+                            vec3::scale(d, 1.0 / dist)
+                        } else if ids[s] < ids[t] {
+                            [1.0, 0.0, 0.0]
+                        } else {
+                            [-1.0, 0.0, 0.0]
+                        };
+                        push = vec3::axpy(push, 0.5 * overlap, axis);
+                        count += 1;
+                    }
                 }
+                *o = if count > 0 {
+                    vec3::scale(push, 1.0 / count as f64)
+                } else {
+                    [0.0; 3]
+                };
             }
             worst
-        };
+        })
+        .into_iter()
+        .fold(0.0f64, f64::max);
         if worst < tolerance {
+            scatter(x, &xs, ids);
             return Ok(iter);
         }
-        for i in 0..x.len() {
+        for ((p, d), &r) in xs.iter_mut().zip(&disp).zip(&rs) {
             for k in 0..3 {
-                let mut v = x[i][k] + disp[i][k];
+                let mut v = p[k] + d[k];
                 if !domain.periodic[k] {
-                    v = v.clamp(inflated[i], l[k] - inflated[i]);
+                    v = v.clamp(r, l[k] - r);
                 }
-                x[i][k] = v;
+                p[k] = v;
             }
         }
     }
