@@ -3,7 +3,7 @@
 //! `staterun gen FILE N` stores the paper's box (phi 0.4, e 1, seed 1) with N particles;
 //! `staterun run FILE STEPS THREADS SCHEME [SORT_EVERY]` builds a simulation from it (arrays
 //! sized exactly, as the Python layer passes them; SORT_EVERY in list builds, the default when
-//! left out) and prints the wall time of STEPS steps. The fourteenth session's alternated
+//! left out) and prints the wall time of STEPS steps and the time by phase. The fourteenth session's alternated
 //! figures were taken with glibc's mmap threshold at 1 MiB, as the CLI sets it
 //! (`MALLOC_MMAP_THRESHOLD_=1048576` in the environment does the same).
 use hybrid_dem_core::*;
@@ -56,6 +56,7 @@ fn main() {
             let t = std::time::Instant::now();
             sim.run_steps(steps, u64::MAX).expect("a healthy run");
             println!("{steps} steps {:.3}s", t.elapsed().as_secs_f64());
+            println!("{:?}", sim.timings());
         }
         _ => panic!("{usage}"),
     }
