@@ -328,7 +328,16 @@ def _start(args: argparse.Namespace) -> tuple[hd.Simulation, dict[str, Any], dic
     run = case["run"]
     if args.lammps_data is not None:
         return _from_lammps(args.lammps_data, case)
-    box = hd.BoundingBox(**case["bounding_box"])
+    bb = case["bounding_box"]
+    if not args.quiet and sys.stderr.isatty() and bb["n"] >= 100_000:
+        # The packing of a large box takes a while (about 80 s at 1e6 on 2 cores): say so
+        # before the progress bar of the run appears.
+        print(
+            f"hybrid-dem: packing {bb['n']} particles (overlap removal, then Monte-Carlo sweeps)",
+            file=sys.stderr,
+            flush=True,
+        )
+    box = hd.BoundingBox(**bb)
     sim = hd.Simulation.from_case(
         box,
         scheme=run["scheme"],
