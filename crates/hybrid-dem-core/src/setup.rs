@@ -1,4 +1,4 @@
-//! Initial states: random non-overlapping packings at solids fractions up to 0.6, their
+//! Initial states: random non-overlapping packings at solids fractions up to about 0.58, their
 //! equilibration, Gaussian velocity fields, and the paper's bounding-box case (spec section 9).
 //!
 //! Random sequential addition saturates near phi = 0.38 in 3D (Torquato, Uche & Stillinger,
@@ -8,7 +8,9 @@
 //! 2. overlap removal by Jacobi projection at a diameter inflated by `1 + EPS`: every pair closer
 //!    than that is pushed apart by half its overlap along its axis (the pushes on one particle
 //!    averaged), until every residual overlap is below `EPS sigma / 2`, which leaves a true gap of
-//!    at least `EPS sigma / 2` between every pair;
+//!    at least `EPS sigma / 2` between every pair; near jamming (phi above about 0.55), where
+//!    that converges slowly, it continues with FIRE after `JACOBI_ITER` iterations, and a
+//!    packing that jams is refused;
 //! 3. hard-sphere Monte-Carlo displacement sweeps at the diameter `sigma (1 + EPS/2)`, which keep
 //!    that gap, to remove the excess of near-contacts that step 2 leaves (without it the early
 //!    collision rate is about twice the equilibrium one and MBCs are over-represented, spec 9.3).
@@ -40,8 +42,11 @@ pub const MAX_SOLIDS_FRACTION: f64 = 0.6;
 /// How the packing was made, for the record.
 #[derive(Debug, Clone, PartialEq, Serialize, Default)]
 pub struct PackingReport {
-    /// Jacobi projection iterations until no overlap remained.
+    /// Overlap-removal iterations until no overlap remained (Jacobi projection, then FIRE).
     pub projection_iterations: usize,
+    /// Of those, the FIRE iterations (0 when the Jacobi projection converged within its cap of
+    /// 5000 iterations, as it does up to phi of about 0.55).
+    pub fire_iterations: usize,
     /// Monte-Carlo sweeps (one trial move per particle each).
     pub mc_sweeps: usize,
     /// Acceptance ratio of the last sweeps [-].
@@ -366,7 +371,9 @@ pub fn random_packing(
     let n = radii.len();
     let volume: f64 = radii.iter().map(|r| 4.0 / 3.0 * PI * r * r * r).sum();
     let phi = volume / (l[0] * l[1] * l[2]);
-    if phi > MAX_SOLIDS_FRACTION {
+    // (The fraction recomputed from the radii and the box may exceed the one asked for by
+    // round-off.)
+    if phi > MAX_SOLIDS_FRACTION * (1.0 + 1e-12) {
         return Err(Error::config(
             "solids_fraction",
             phi,
@@ -404,7 +411,7 @@ pub fn random_packing(
         .collect();
     let mut report = PackingReport::default();
     if n > 1 {
-        report.projection_iterations = remove_overlaps(&mut x, &inflated, domain, radii)?;
+        remove_overlaps(&mut x, &inflated, domain, radii, &mut report)?;
         let mc_radii: Vec<f64> = radii.iter().map(|r| r * (1.0 + 0.5 * EPS)).collect();
         monte_carlo(&mut x, &mc_radii, domain, seed, sweeps, &mut report);
     }
@@ -414,9 +421,37 @@ pub fn random_packing(
     Ok((x, report))
 }
 
-/// Jacobi projection (module docs, step 2). Returns the iterations used.
+/// Jacobi iterations of the overlap removal after which it continues with FIRE (see
+/// [`remove_overlaps`]); packings that converge sooner (phi up to about 0.55) are untouched by
+/// it.
+const JACOBI_ITER: usize = 5_000;
+/// Cap on the overlap removal's iterations, Jacobi and FIRE together.
+const MAX_ITER: usize = 100_000;
+/// FIRE iterations within which the worst overlap must shrink by a tenth (see
+/// [`remove_overlaps`]).
+const STALL_ITER: usize = 5_000;
+
+/// FIRE's constants (Bitzek, Koskinen, Gähler, Moseler & Gumbsch, PRL 97, 170201, 2006), in
+/// the time unit of the overlap energy `sum delta^2 / 2` with unit masses: the first and the
+/// largest step (below the stability limit 2 / omega_max, omega_max^2 <= 4 z for z <= 12
+/// contacts of unit stiffness), the steps of downhill motion before it speeds up, the growth and
+/// cut of the step, the start and the decay of the mixing.
+const FIRE_DT0: f64 = 0.05;
+const FIRE_DT_MAX: f64 = 0.25;
+const FIRE_N_MIN: u32 = 5;
+const FIRE_INC: f64 = 1.1;
+const FIRE_DEC: f64 = 0.5;
+const FIRE_ALPHA0: f64 = 0.1;
+const FIRE_F_ALPHA: f64 = 0.99;
+
+/// Overlap removal (module docs, step 2). Returns the iterations used (Jacobi and FIRE).
 ///
-/// The pass runs over the particles in Morton order of their first positions, with the
+/// Jacobi projection: every particle moves by the mean of half its overlaps, along their axes.
+/// Near jamming (phi above about 0.55) that converges slowly (96 439 iterations at phi = 0.58),
+/// so after [`JACOBI_ITER`] iterations the removal continues with FIRE, a damped descent of the
+/// overlap energy with inertia that converges in far fewer (`report.fire_iterations`).
+///
+/// The passes run over the particles in Morton order of their first positions, with the
 /// neighbour list's rows copied in that order and their partners renumbered: the reads of the
 /// partners' positions then stay near each other in memory instead of scattering over arrays
 /// larger than the caches (at 1e6 particles the pass took half of the generation). Each
@@ -427,7 +462,8 @@ fn remove_overlaps(
     inflated: &[f64],
     domain: &Domain,
     radii: &[f64],
-) -> Result<usize> {
+    report: &mut PackingReport,
+) -> Result<()> {
     let l = domain.lengths.expect("box");
     let n = x.len();
     let shifts = domain.image_shifts();
@@ -446,9 +482,32 @@ fn remove_overlaps(
     // The list's rows in slot order: partners as (slot, image).
     let mut row_start = vec![0u32; n + 1];
     let mut rows: Vec<(u32, u8)> = Vec::new();
+    // Per slot: the Jacobi displacement [m], or FIRE's force (the sum of the overlaps along
+    // their axes) [m].
     let mut disp = vec![[0.0; 3]; n];
     let cuts = par::chunk_cuts(n);
-    const MAX_ITER: usize = 100_000;
+    // FIRE's state: velocities, step, mixing, downhill steps so far.
+    let mut fire_v: Vec<Vec3> = Vec::new();
+    let (mut dt, mut alpha, mut downhill) = (FIRE_DT0, FIRE_ALPHA0, 0u32);
+    // The smallest worst overlap [m] of the FIRE iterations, and its value at the last check.
+    let (mut best, mut best_before) = (f64::INFINITY, f64::INFINITY);
+    let phi = radii
+        .iter()
+        .map(|r| 4.0 / 3.0 * PI * r * r * r)
+        .sum::<f64>()
+        / (l[0] * l[1] * l[2]);
+    let jammed = |iter: usize, worst: f64| {
+        Error::config(
+            "solids_fraction",
+            format!("{phi:.4}"),
+            format!(
+                "the random packing jammed: overlap removal left overlaps of {:.1} % of a \
+                 diameter after {iter} iterations; use a lower solids fraction (0.58 is \
+                 reached at N = 4000 with walls, not always in smaller boxes; 0.6 is not)",
+                100.0 * worst / mean_d
+            ),
+        )
+    };
     for iter in 0..MAX_ITER {
         wrap(&mut xs, domain);
         let half = 0.5 * skin;
@@ -475,6 +534,7 @@ fn remove_overlaps(
                 row_start[s + 1] = rows.len() as u32;
             }
         }
+        let jacobi = iter < JACOBI_ITER;
         let (xr, rows, row_start, ids) = (&xs, &rows, &row_start, &ids);
         let items: Vec<_> = par::split_at_cuts(&mut disp, &cuts)
             .into_iter()
@@ -502,14 +562,15 @@ fn remove_overlaps(
                         } else {
                             [-1.0, 0.0, 0.0]
                         };
-                        push = vec3::axpy(push, 0.5 * overlap, axis);
+                        let share = if jacobi { 0.5 * overlap } else { overlap };
+                        push = vec3::axpy(push, share, axis);
                         count += 1;
                     }
                 }
-                *o = if count > 0 {
+                *o = if count > 0 && jacobi {
                     vec3::scale(push, 1.0 / count as f64)
                 } else {
-                    [0.0; 3]
+                    push
                 };
             }
             worst
@@ -518,23 +579,88 @@ fn remove_overlaps(
         .fold(0.0f64, f64::max);
         if worst < tolerance {
             scatter(x, &xs, ids);
-            return Ok(iter);
+            report.projection_iterations = iter;
+            report.fire_iterations = iter.saturating_sub(JACOBI_ITER);
+            return Ok(());
         }
-        for ((p, d), &r) in xs.iter_mut().zip(&disp).zip(&rs) {
-            for k in 0..3 {
-                let mut v = p[k] + d[k];
-                if !domain.periodic[k] {
-                    v = v.clamp(r, l[k] - r);
+        if !jacobi {
+            // A jammed packing (a local minimum of the overlap energy with overlaps left) stops
+            // the descent: refused once the worst overlap has not shrunk by a tenth within
+            // STALL_ITER iterations, instead of running to the cap.
+            best = best.min(worst);
+            if (iter - JACOBI_ITER) % STALL_ITER == 0 {
+                if best > 0.9 * best_before {
+                    return Err(jammed(iter, best));
                 }
-                p[k] = v;
+                best_before = best;
+            }
+        }
+        if jacobi {
+            for ((p, d), &r) in xs.iter_mut().zip(&disp).zip(&rs) {
+                for k in 0..3 {
+                    let mut v = p[k] + d[k];
+                    if !domain.periodic[k] {
+                        v = v.clamp(r, l[k] - r);
+                    }
+                    p[k] = v;
+                }
+            }
+            continue;
+        }
+        // FIRE (the "FIRE 2.0" order of Guénolé et al., Comput. Mater. Sci. 175, 109584,
+        // 2020): judge the last motion by the power F.v, then a semi-implicit Euler step
+        // with the velocity mixed towards the force. The sums are taken per fixed chunk and
+        // added in chunk order, so they do not depend on the thread count.
+        if fire_v.is_empty() {
+            fire_v = vec![[0.0; 3]; n];
+        }
+        let sums = |f: &(dyn Fn(usize) -> f64 + Sync)| -> f64 {
+            par::map(cuts.windows(2).collect(), |c| {
+                (c[0]..c[1]).map(f).sum::<f64>()
+            })
+            .into_iter()
+            .sum()
+        };
+        let (force, vel) = (&disp, &fire_v);
+        let power = sums(&|s| vec3::dot(force[s], vel[s]));
+        // (Zero power: at rest, as at the start; not a reason to slow down.)
+        if power >= 0.0 {
+            downhill += 1;
+            if downhill > FIRE_N_MIN {
+                dt = (dt * FIRE_INC).min(FIRE_DT_MAX);
+                alpha *= FIRE_F_ALPHA;
+            }
+        } else {
+            downhill = 0;
+            dt *= FIRE_DEC;
+            alpha = FIRE_ALPHA0;
+            fire_v.iter_mut().for_each(|v| *v = [0.0; 3]);
+        }
+        for (v, f) in fire_v.iter_mut().zip(&disp) {
+            *v = vec3::axpy(*v, dt, *f);
+        }
+        let (force, vel) = (&disp, &fire_v);
+        let v_norm = sums(&|s| vec3::norm2(vel[s])).sqrt();
+        let f_norm = sums(&|s| vec3::norm2(force[s])).sqrt();
+        let mix = if f_norm > 0.0 {
+            alpha * v_norm / f_norm
+        } else {
+            0.0
+        };
+        for (((p, v), f), &r) in xs.iter_mut().zip(&mut fire_v).zip(&disp).zip(&rs) {
+            *v = vec3::axpy(vec3::scale(*v, 1.0 - alpha), mix, *f);
+            for k in 0..3 {
+                let mut q = p[k] + dt * v[k];
+                if !domain.periodic[k] && !(r..=l[k] - r).contains(&q) {
+                    // Held by the wall: the motion into it stops.
+                    q = q.clamp(r, l[k] - r);
+                    v[k] = 0.0;
+                }
+                p[k] = q;
             }
         }
     }
-    Err(Error::config(
-        "solids_fraction",
-        "too dense",
-        format!("overlap removal did not converge in {MAX_ITER} iterations; use a lower solids fraction (0.58 is reached at N = 4000, 0.6 is not)"),
-    ))
+    Err(jammed(MAX_ITER, best))
 }
 
 fn wrap(x: &mut [Vec3], domain: &Domain) {
@@ -970,6 +1096,62 @@ mod tests {
                     }
                 }
             }
+        }
+    }
+
+    #[test]
+    fn dense_packing_continues_with_fire_without_overlaps_on_any_thread_count() {
+        // phi = 0.57 at N = 2000 needs more Jacobi iterations than JACOBI_ITER (about 5900 in
+        // all), so FIRE finishes it; its sums are per fixed chunk, so 1 and 2 threads agree.
+        let b = BoundingBox {
+            n: 2000,
+            solids_fraction: 0.57,
+            equilibration_sweeps: 0,
+            ..Default::default()
+        };
+        let run = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| b.generate().unwrap())
+        };
+        let (one, two) = (run(1), run(2));
+        assert!(one.packing.fire_iterations > 0, "{:?}", one.packing);
+        assert!(
+            one.packing.min_gap_over_diameter >= 0.5 * EPS * 0.999,
+            "{:?}",
+            one.packing
+        );
+        let l = b.box_length();
+        let r = 0.5 * b.diameter;
+        assert!(one
+            .positions
+            .iter()
+            .all(|p| p.iter().all(|&c| c >= r && c <= l - r)));
+        assert_eq!(one.positions, two.positions);
+        assert_eq!(one.packing, two.packing);
+    }
+
+    #[test]
+    fn jammed_packing_is_refused_naming_the_solids_fraction() {
+        let b = BoundingBox {
+            n: 300,
+            solids_fraction: MAX_SOLIDS_FRACTION,
+            equilibration_sweeps: 0,
+            ..Default::default()
+        };
+        match b.generate() {
+            Err(Error::Config {
+                parameter,
+                value,
+                expected,
+            }) => {
+                assert_eq!(parameter, "solids_fraction");
+                assert_eq!(value, "0.6000");
+                assert!(expected.contains("jammed"), "{expected}");
+            }
+            other => panic!("expected a jammed packing to be refused, got {other:?}"),
         }
     }
 }
