@@ -444,7 +444,8 @@ const FIRE_DEC: f64 = 0.5;
 const FIRE_ALPHA0: f64 = 0.1;
 const FIRE_F_ALPHA: f64 = 0.99;
 
-/// Overlap removal (module docs, step 2). Returns the iterations used (Jacobi and FIRE).
+/// Overlap removal (module docs, step 2); records the iterations used (Jacobi and FIRE) in
+/// `report`.
 ///
 /// Jacobi projection: every particle moves by the mean of half its overlaps, along their axes.
 /// Near jamming (phi above about 0.55) that converges slowly (96 439 iterations at phi = 0.58),
