@@ -87,6 +87,15 @@ def test_bad_bounding_box(changes: dict[str, object], match: str) -> None:
         hd.BoundingBox(**changes)  # type: ignore[arg-type]
 
 
+def test_jammed_packing_is_a_config_error() -> None:
+    # phi = 0.6 is in the valid range, but a random packing of 300 spheres between walls jams
+    # there: refused (not a panic, not a run to the iteration cap) with the overlaps left.
+    with pytest.raises(
+        hd.ConfigError, match=r"solids_fraction = 0.6000: the random packing jammed"
+    ):
+        hd.BoundingBox(n=300, solids_fraction=0.6, equilibration_sweeps=0)
+
+
 def test_bad_run_arguments(small_box: hd.BoundingBox) -> None:
     sim = hd.Simulation.from_case(small_box)
     with pytest.raises(hd.ConfigError, match=r"end_time = -1.*> 0"):
