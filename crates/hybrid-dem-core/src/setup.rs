@@ -411,7 +411,7 @@ pub fn random_packing(
         .collect();
     let mut report = PackingReport::default();
     if n > 1 {
-        remove_overlaps(&mut x, &inflated, domain, radii, &mut report)?;
+        remove_overlaps(&mut x, &inflated, domain, radii, phi, &mut report)?;
         let mc_radii: Vec<f64> = radii.iter().map(|r| r * (1.0 + 0.5 * EPS)).collect();
         monte_carlo(&mut x, &mc_radii, domain, seed, sweeps, &mut report);
     }
@@ -433,9 +433,9 @@ const STALL_ITER: usize = 5_000;
 
 /// FIRE's constants (Bitzek, Koskinen, Gähler, Moseler & Gumbsch, PRL 97, 170201, 2006), in
 /// the time unit of the overlap energy `sum delta^2 / 2` with unit masses: the first and the
-/// largest step (below the stability limit 2 / omega_max, omega_max^2 <= 4 z for z <= 12
-/// contacts of unit stiffness), the steps of downhill motion before it speeds up, the growth and
-/// cut of the step, the start and the decay of the mixing.
+/// largest step (below the stability limit 2 / omega_max = 0.41, omega_max^2 <= 2 z by
+/// Gershgorin for z <= 12 contacts of unit stiffness), the steps of downhill motion before it
+/// speeds up, the growth and cut of the step, the start and the decay of the mixing.
 const FIRE_DT0: f64 = 0.05;
 const FIRE_DT_MAX: f64 = 0.25;
 const FIRE_N_MIN: u32 = 5;
@@ -444,8 +444,8 @@ const FIRE_DEC: f64 = 0.5;
 const FIRE_ALPHA0: f64 = 0.1;
 const FIRE_F_ALPHA: f64 = 0.99;
 
-/// Overlap removal (module docs, step 2); records the iterations used (Jacobi and FIRE) in
-/// `report`.
+/// Overlap removal (module docs, step 2) of a packing at solids fraction `phi` [-]; records the
+/// iterations used (Jacobi and FIRE) in `report`.
 ///
 /// Jacobi projection: every particle moves by the mean of half its overlaps, along their axes.
 /// Near jamming (phi above about 0.55) that converges slowly (96 439 iterations at phi = 0.58),
@@ -463,6 +463,7 @@ fn remove_overlaps(
     inflated: &[f64],
     domain: &Domain,
     radii: &[f64],
+    phi: f64,
     report: &mut PackingReport,
 ) -> Result<()> {
     let l = domain.lengths.expect("box");
@@ -492,11 +493,6 @@ fn remove_overlaps(
     let (mut dt, mut alpha, mut downhill) = (FIRE_DT0, FIRE_ALPHA0, 0u32);
     // The smallest worst overlap [m] of the FIRE iterations, and its value at the last check.
     let (mut best, mut best_before) = (f64::INFINITY, f64::INFINITY);
-    let phi = radii
-        .iter()
-        .map(|r| 4.0 / 3.0 * PI * r * r * r)
-        .sum::<f64>()
-        / (l[0] * l[1] * l[2]);
     let jammed = |iter: usize, worst: f64| {
         Error::config(
             "solids_fraction",
