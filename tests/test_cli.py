@@ -10,6 +10,7 @@ import subprocess
 import sys
 import xml.etree.ElementTree as ET
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -208,3 +209,41 @@ def test_bench_repeats_and_keeps_the_fastest_round(
     assert order == ["soft", "hybrid", "hybrid", "soft"]
     assert main(["bench", "--n", "200", "--repeat", "0"]) == 2
     assert "--repeat = 0" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("flag", "value", "named"),
+    [("--n", "200,0", "n = 0"), ("--threads", "1,0", "threads = 0")],
+)
+def test_bench_refuses_a_bad_value_late_in_a_list_before_any_run(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], flag: str, value: str, named: str
+) -> None:
+    out = tmp_path / "bench.json"
+    args = ["bench", "--n", "200", "--end-time", "0.002", flag, value, "--json", str(out)]
+    assert main(args) == 2
+    captured = capsys.readouterr()
+    assert named in captured.err
+    # Refused before the first run: no table row and no file.
+    assert "particle-steps/s" not in captured.out and not out.exists()
+
+
+def test_bench_interrupted_keeps_the_particle_counts_it_finished(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import hybrid_dem.cli as cli
+
+    measure = cli._bench_run
+
+    def interrupted_at_150(box: Any, n: int, *rest: Any) -> dict[str, Any]:
+        if n == 150:
+            raise KeyboardInterrupt
+        return measure(box, n, *rest)
+
+    monkeypatch.setattr(cli, "_bench_run", interrupted_at_150)
+    out = tmp_path / "bench.json"
+    args = ["bench", "--n", "100,150", "--end-time", "0.002", "--json", str(out)]
+    assert main(args) == 130
+    assert f"finished particle counts are in {out}" in capsys.readouterr().err
+    rows = json.loads(out.read_text())["rows"]
+    assert {(r["n"], r["scheme"]) for r in rows} == {(100, "soft"), (100, "hybrid")}
+    assert next(r for r in rows if r["scheme"] == "hybrid")["speedup_over_soft"] > 0

@@ -143,11 +143,24 @@ def _parser() -> argparse.ArgumentParser:
         "wall time and particle-steps per second (setup excluded). Not a test: numbers depend "
         "on the machine.",
     )
-    bench.add_argument("--n", default="4000", help="comma-separated particle counts")
-    bench.add_argument("--scheme", default="soft,hybrid", help="comma-separated schemes")
-    bench.add_argument("--threads", default="1", help="comma-separated thread counts")
-    bench.add_argument("--end-time", type=float, default=0.1, help="simulated time [s]")
-    bench.add_argument("--solids-fraction", type=float, default=0.4)
+    bench.add_argument(
+        "--n", default="4000", help="comma-separated particle counts [-] (default 4000)"
+    )
+    bench.add_argument(
+        "--scheme", default="soft,hybrid", help="comma-separated schemes (default soft,hybrid)"
+    )
+    bench.add_argument(
+        "--threads", default="1", help="comma-separated worker thread counts (default 1)"
+    )
+    bench.add_argument(
+        "--end-time", type=float, default=0.1, help="simulated time [s] (default 0.1)"
+    )
+    bench.add_argument(
+        "--solids-fraction",
+        type=float,
+        default=0.4,
+        help="solids fraction phi of the box [-], (0, 0.6] (default 0.4)",
+    )
     bench.add_argument(
         "--repeat",
         type=int,
@@ -598,64 +611,11 @@ def _round_ratios(r: dict[str, Any], base: dict[str, Any], name: str) -> str:
     return f"; per round {listed}, median {r[f'{name}_median']:.2f}x"
 
 
-def cmd_bench(args: argparse.Namespace) -> int:
-    ns = _list(args.n, int)
-    schemes = _list(args.scheme, str)
-    thread_counts = _list(args.threads, int)
-    for scheme in schemes:
-        if scheme not in ("soft", "hybrid"):
-            raise ConfigError(f"invalid --scheme = {scheme!r}: expected soft and/or hybrid")
-    if not args.end_time > 0:
-        raise ConfigError(f"invalid --end-time = {args.end_time}: must be > 0 [s]")
-    if args.repeat < 1:
-        raise ConfigError(f"invalid --repeat = {args.repeat}: must be at least 1")
-    rows: list[dict[str, Any]] = []
-    print(
-        f"{'N':>8} {'scheme':<7}{'threads':>7}{'steps':>8}{'wall [s]':>10}"
-        f"{'particle-steps/s':>18}{'sim s/wall s':>13}{'peak MB':>9}{'B/particle':>11}",
-        flush=True,
-    )
-    for n in ns:
-        box = hd.BoundingBox(n=n, solids_fraction=args.solids_fraction)
-        best: dict[tuple[str, int], dict[str, Any]] = {}
-        combos = [(scheme, threads) for scheme in schemes for threads in thread_counts]
-        for rnd in range(args.repeat):
-            # Every other round in the reverse order: on the shared machine measured here the
-            # first of two runs in a row was repeatably the faster (13 - 18 % in every phase of
-            # the step, with two binaries that differ in one phase only), which alternation
-            # cancels out of the medians of the per-round ratios.
-            for scheme, threads in combos if rnd % 2 == 0 else combos[::-1]:
-                row = _bench_run(box, n, scheme, threads, args.end_time)
-                tag = f"  (round {rnd + 1})" if args.repeat > 1 else ""
-                print(_bench_line(row) + tag, flush=True)
-                key = (scheme, threads)
-                if key not in best:
-                    row["wall_times"] = [row["wall_time"]]
-                    best[key] = row
-                    continue
-                b = best[key]
-                walls = b["wall_times"] + [row["wall_time"]]
-                peaks = [x for x in (b["peak_rss_mb"], row["peak_rss_mb"]) if x is not None]
-                owns = [
-                    x for x in (b["bytes_per_particle"], row["bytes_per_particle"]) if x is not None
-                ]
-                if row["wall_time"] < b["wall_time"]:
-                    b = best[key] = row
-                # The fastest round's speed, the largest memory of any round.
-                b["wall_times"] = walls
-                b["peak_rss_mb"] = max(peaks) if peaks else None
-                b["bytes_per_particle"] = max(owns) if owns else None
-        if args.repeat > 1:
-            print(f"fastest of {args.repeat} rounds (memory: the largest of any round):")
-            for row in best.values():
-                print(_bench_line(row), flush=True)
-        rows.extend(best.values())
+def _bench_ratios(rows: list[dict[str, Any]]) -> None:
+    """Adds to the rows of one N, and prints, the hybrid/soft ratio at each thread count and
+    each scheme's speed-up over one thread (per round and their median when repeated)."""
     for r in rows:
-        soft = [
-            q
-            for q in rows
-            if q["n"] == r["n"] and q["threads"] == r["threads"] and q["scheme"] == "soft"
-        ]
+        soft = [q for q in rows if q["threads"] == r["threads"] and q["scheme"] == "soft"]
         if r["scheme"] == "hybrid" and soft:
             r["speedup_over_soft"] = soft[0]["wall_time"] / r["wall_time"]
             rounds = _round_ratios(r, soft[0], "speedup_over_soft")
@@ -664,9 +624,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
                 f"{r['speedup_over_soft']:.2f}x (same initial state, same run){rounds}"
             )
     for r in rows:
-        one = [
-            q for q in rows if q["n"] == r["n"] and q["scheme"] == r["scheme"] and q["threads"] == 1
-        ]
+        one = [q for q in rows if q["scheme"] == r["scheme"] and q["threads"] == 1]
         if r["threads"] > 1 and one:
             r["speedup_over_one_thread"] = one[0]["wall_time"] / r["wall_time"]
             rounds = _round_ratios(r, one[0], "speedup_over_one_thread")
@@ -674,9 +632,96 @@ def cmd_bench(args: argparse.Namespace) -> int:
                 f"N={r['n']:>8}  {r['scheme']:<6} {r['threads']} threads vs 1: "
                 f"{r['speedup_over_one_thread']:.2f}x{rounds}"
             )
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    ns = _list(args.n, int)
+    schemes = _list(args.scheme, str)
+    thread_counts = _list(args.threads, int)
+    for what, values in (("--n", ns), ("--scheme", schemes), ("--threads", thread_counts)):
+        if not values:
+            raise ConfigError(f"invalid {what} = '': expected at least one value")
+    for scheme in schemes:
+        if scheme not in ("soft", "hybrid"):
+            raise ConfigError(f"invalid --scheme = {scheme!r}: expected soft and/or hybrid")
+    if not args.end_time > 0:
+        raise ConfigError(f"invalid --end-time = {args.end_time}: must be > 0 [s]")
+    if args.repeat < 1:
+        raise ConfigError(f"invalid --repeat = {args.repeat}: must be at least 1")
+    # Every combination is checked by the engine's case validation before the first run, so
+    # that a bad value late in a list does not fail a long benchmark after its first runs.
+    for n in ns:
+        for threads in thread_counts:
+            hd.validate_case(
+                {
+                    "bounding_box": {"n": n, "solids_fraction": args.solids_fraction},
+                    "run": {"end_time": args.end_time, "threads": threads},
+                },
+                origin="hybrid-dem bench",
+            )
+    rows: list[dict[str, Any]] = []
+    print(
+        f"{'N':>8} {'scheme':<7}{'threads':>7}{'steps':>8}{'wall [s]':>10}"
+        f"{'particle-steps/s':>18}{'sim s/wall s':>13}{'peak MB':>9}{'B/particle':>11}",
+        flush=True,
+    )
+    try:
+        for n in ns:
+            _bench_n(args, n, schemes, thread_counts, rows)
+    except KeyboardInterrupt:
+        kept = f"; the finished particle counts are in {args.json}" if args.json and rows else ""
+        print(f"hybrid-dem: bench interrupted{kept}", file=sys.stderr)
+        return 130
+    return 0
+
+
+def _bench_n(
+    args: argparse.Namespace,
+    n: int,
+    schemes: list[str],
+    thread_counts: list[int],
+    rows: list[dict[str, Any]],
+) -> None:
+    """The rounds of every scheme and thread count at `n` particles: appends the fastest round
+    of each to `rows` and writes them all to the JSON file."""
+    box = hd.BoundingBox(n=n, solids_fraction=args.solids_fraction)
+    best: dict[tuple[str, int], dict[str, Any]] = {}
+    combos = [(scheme, threads) for scheme in schemes for threads in thread_counts]
+    for rnd in range(args.repeat):
+        # Every other round in the reverse order: on the shared machine measured here the
+        # first of two runs in a row was repeatably the faster (13 - 18 % in every phase of
+        # the step, with two binaries that differ in one phase only), which alternation
+        # cancels out of the medians of the per-round ratios.
+        for scheme, threads in combos if rnd % 2 == 0 else combos[::-1]:
+            row = _bench_run(box, n, scheme, threads, args.end_time)
+            tag = f"  (round {rnd + 1})" if args.repeat > 1 else ""
+            print(_bench_line(row) + tag, flush=True)
+            key = (scheme, threads)
+            if key not in best:
+                row["wall_times"] = [row["wall_time"]]
+                best[key] = row
+                continue
+            b = best[key]
+            walls = b["wall_times"] + [row["wall_time"]]
+            peaks = [x for x in (b["peak_rss_mb"], row["peak_rss_mb"]) if x is not None]
+            owns = [
+                x for x in (b["bytes_per_particle"], row["bytes_per_particle"]) if x is not None
+            ]
+            if row["wall_time"] < b["wall_time"]:
+                b = best[key] = row
+            # The fastest round's speed, the largest memory of any round.
+            b["wall_times"] = walls
+            b["peak_rss_mb"] = max(peaks) if peaks else None
+            b["bytes_per_particle"] = max(owns) if owns else None
+    if args.repeat > 1:
+        print(f"fastest of {args.repeat} rounds (memory: the largest of any round):")
+        for row in best.values():
+            print(_bench_line(row), flush=True)
+    _bench_ratios(list(best.values()))
+    rows.extend(best.values())
+    # Written after every N: a long benchmark stopped later keeps what it measured.
     if args.json:
         output.write_json(args.json, {"end_time": args.end_time, "rows": rows})
-    return 0
 
 
 def cmd_paper(args: argparse.Namespace) -> int:
