@@ -131,6 +131,26 @@ def test_validate_and_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str])
     assert "end_time" in capsys.readouterr().err
 
 
+def test_run_refuses_an_output_it_cannot_write_and_periods_below_the_step(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    a_file = tmp_path / "a_file"
+    a_file.write_text("")
+    base = ["run", "--n", "30", "--end-time", "0.002", "--quiet"]
+    assert main([*base, "--out", str(a_file)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--out" in err and "cannot write" in err
+    assert main([*base, "--out", str(a_file / "below")]) == 2
+    assert "--out" in capsys.readouterr().err
+    # A VTK, dump or checkpoint period below the step (9.3e-5 s here) cannot be honoured.
+    for opt in ("--vtk-every", "--dump-every", "--checkpoint-every"):
+        assert main([*base, opt, "1e-7", "--out", str(tmp_path / "o")]) == 2
+        err = capsys.readouterr().err
+        assert "1e-07: shorter than the time step" in err and opt.strip("-")[:3] in err
+    assert main([*base, "--seed", "-1", "--out", str(tmp_path / "o")]) == 2
+    assert "--seed = -1" in capsys.readouterr().err
+
+
 def test_load_case_round_trips_defaults(tmp_path: Path) -> None:
     p = tmp_path / "c.toml"
     p.write_text("")

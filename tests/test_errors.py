@@ -3,6 +3,8 @@ turns non-finite raises NumericalError naming the particle and the step."""
 
 from __future__ import annotations
 
+import re
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -41,7 +43,13 @@ def bad_sim(match: str, **changes: object) -> None:
         ({"radius": 0.0}, r"radius\[0\] = 0.*> 0"),
         ({"radius": [1e-3, -1e-3]}, r"radius\[1\] = -0.001.*> 0"),
         ({"density": 0.0}, r"density\[0\] = 0.*> 0"),
-        ({"dt_factor": 0.5}, r"dt_factor = 0.5.*>= 1"),
+        ({"dt_factor": 0.0}, r"dt_factor = 0.*> 0"),
+        # Velocity Verlet is unstable for a contact at pi / 2 or fewer steps per collision
+        # time (e = 1), and at more for damped contacts (16.8 for e = 1e-6).
+        ({"dt_factor": 1.5, "scheme": "soft", "restitution": 1.0}, r"dt_factor = 1.5.*> 1.571"),
+        ({"dt_factor": 10, "scheme": "soft", "restitution": 1e-6}, r"dt_factor = 10.*> 16.80"),
+        ({"n_sub": 1, "restitution": 1.0}, r"n_sub = 1.*>= 2"),
+        ({"n_sub": 16, "restitution": 1e-6}, r"n_sub = 16.*>= 17"),
         ({"friction": -0.1}, r"friction = -0.1.*>= 0"),
         ({"positions": [[0.01, 0.01]]}, r"positions.*shape \[1, 2\].*\(N, 3\)"),
         ({"velocities": [[0, 0, 0]]}, r"velocities.*shape \[1, 3\].*\(2, 3\)"),
@@ -163,3 +171,38 @@ def test_case_with_bad_run_parameters_is_refused_before_any_work(tmp_path: Path)
     with pytest.raises(hd.ConfigError, match="n_sub") as err:
         hd.load_case(f)
     assert err.value.parameter == "n_sub"
+
+
+def _head_on_restitution(e: float, **kwargs: object) -> tuple[float, list[str]]:
+    """Restitution of one head-on collision of two 3 mm spheres (soft sphere unless `kwargs`
+    say otherwise), and the simulation's warnings."""
+    d, box = 3e-3, 0.05
+    x = [[box / 2 - 0.6 * d, box / 2, box / 2], [box / 2 + 0.6 * d, box / 2, box / 2]]
+    v = [[0.1, 0.0, 0.0], [-0.1, 0.0, 0.0]]
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", hd.HybridDemWarning)
+        sim = hd.Simulation(x, v, d / 2, 2500.0, 2e4, e, box=(box, box, box), **kwargs)  # type: ignore[arg-type]
+    sim.run(0.02)
+    u = sim.velocities
+    return float((u[1, 0] - u[0, 0]) / 0.2), [str(w.message) for w in caught]
+
+
+def test_a_step_missing_a_strong_dashpots_restitution_is_warned_with_one_that_does_not() -> None:
+    # e = 0.01 at the default 10 steps per collision time: the collision restitutes about 0.019
+    # (the dashpot lasts a few steps and jumps at both ends); the warning names the range over
+    # start phases and the dt_factor that keeps it within 5 %, which a run at that factor meets.
+    e_coarse, said = _head_on_restitution(0.01, scheme="soft")
+    assert abs(e_coarse / 0.01 - 1) > 0.5
+    (message,) = [m for m in said if "dt_factor = 10" in m]
+    low, high, advised = re.search(
+        r"restitution of ([\d.]+) to ([\d.]+) instead of e = 0.01.*dt_factor >= (\d+)", message
+    ).groups()  # type: ignore[union-attr]
+    assert float(low) <= e_coarse <= float(high)
+    e_fine, said = _head_on_restitution(0.01, scheme="soft", dt_factor=int(advised))
+    assert abs(e_fine / 0.01 - 1) <= 0.05 and not said
+    # The hybrid's binaries are exact; its clusters' sub-steps draw the same caution.
+    _, said = _head_on_restitution(0.01, scheme="hybrid")
+    assert any("n_sub = 10" in m and "multi-body clusters" in m for m in said)
+    # The paper's e = 1 and e = 0.5 at the default step are within 5 %: no warning.
+    for e in (1.0, 0.5):
+        assert not _head_on_restitution(e, scheme="soft")[1]

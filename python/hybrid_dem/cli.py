@@ -72,7 +72,12 @@ def _parser() -> argparse.ArgumentParser:
         choices=["hybrid", "soft"],
         help="collision integration scheme (default hybrid)",
     )
-    run.add_argument("--n-sub", type=int, help="hybrid: sub-steps per step in clusters [-]")
+    run.add_argument(
+        "--n-sub",
+        type=int,
+        help="hybrid: sub-steps per step in clusters [-], >= 2 (more for strong damping; "
+        "default 10)",
+    )
     run.add_argument(
         "--sort-every",
         type=int,
@@ -96,9 +101,14 @@ def _parser() -> argparse.ArgumentParser:
         help="diameters evenly spread over [d, r d], or half d and half r d",
     )
     run.add_argument("--end-time", type=float, help="simulated time [s] (default 0.1)")
-    run.add_argument("--dt-factor", type=float, help="soft-sphere steps per collision time [-]")
+    run.add_argument(
+        "--dt-factor",
+        type=float,
+        help="soft-sphere steps per collision time [-], > pi/2 (more for strong damping; "
+        "default 10)",
+    )
     run.add_argument("--sample-every", type=float, help="diagnostics period [s]")
-    run.add_argument("--seed", type=int, help="random seed of the initial state")
+    run.add_argument("--seed", type=int, help="random seed of the initial state, >= 0")
     run.add_argument("--threads", type=int, help="worker threads (default: all cores)")
     run.add_argument("--out", type=Path, default=Path("hybrid-dem-out"), help="output folder")
     run.add_argument("--vtk-every", type=float, help="write VTU/PVD particle files every T [s]")
@@ -338,6 +348,7 @@ RESTART_OPTIONS = {
 def _start(args: argparse.Namespace) -> tuple[hd.Simulation, dict[str, Any], dict[str, Any]]:
     """A new simulation from the case and the options: (sim, case, layout)."""
     case = _case_from_args(args)
+    _prepare_out(args.out)
     run = case["run"]
     if args.lammps_data is not None:
         return _from_lammps(args.lammps_data, case)
@@ -424,6 +435,7 @@ def _restart(args: argparse.Namespace) -> tuple[hd.Simulation, dict[str, Any], d
         if value is not None:
             case["run"][opt] = value
     case = hd.validate_case(case, "command line")
+    _prepare_out(args.out)
     return sim, case, meta["layout"]
 
 
@@ -436,11 +448,45 @@ def _stops(now: float, end: float, every: float | None) -> list[float]:
     return [k * every for k in range(k0, k1 + 1)]
 
 
+def _prepare_out(out: Path) -> None:
+    """Creates the output folder and checks that a file can be written there, once the case is
+    valid and before the set-up, so that a run is refused at once rather than losing its
+    results at the end."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".hybrid-dem-write-test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        reason = e.strerror or str(e)
+        raise ConfigError(
+            f"invalid --out = {str(out)!r}: cannot write the results there ({reason}); "
+            "expected a folder that exists or can be created"
+        ) from None
+
+
+# Steps beyond which the CLI says how many a run takes before starting it.
+MANY_STEPS = 10**8
+
+
+def _check_periods(sim: hd.Simulation, periods: dict[str, float | None]) -> None:
+    """Output periods [s] shorter than the time step cannot be honoured: refused, naming the
+    option, before the first step."""
+    for name, every in periods.items():
+        if every is not None and every < sim.dt * (1.0 - 1e-12):
+            raise ConfigError(
+                f"invalid {name} = {every}: shorter than the time step dt = {sim.dt:.6g} s of "
+                f"this run ({sim.scheme}); must be >= dt [s]"
+            )
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     for opt in ("checkpoint_every", "dump_every"):
         value = getattr(args, opt)
         if value is not None and not (value > 0 and np.isfinite(value)):
             raise ConfigError(f"invalid --{opt.replace('_', '-')} = {value}: must be > 0 [s]")
+    if args.seed is not None and args.seed < 0:
+        raise ConfigError(f"invalid --seed = {args.seed}: must be an integer >= 0")
     if args.restart and args.lammps_data:
         raise ConfigError("invalid --lammps-data with --restart: the checkpoint has the particles")
     t0 = time.perf_counter()
@@ -451,6 +497,22 @@ def cmd_run(args: argparse.Namespace) -> int:
     if end < sim.time:
         raise ConfigError(
             f"invalid --end-time = {end}: the checkpoint is already at t = {sim.time:.6g} s"
+        )
+    _check_periods(
+        sim,
+        {
+            "vtk_every": run["vtk_every"],
+            "--checkpoint-every": args.checkpoint_every,
+            "--dump-every": args.dump_every,
+        },
+    )
+    steps = sim._sim.steps_until(end)
+    if steps > MANY_STEPS:
+        print(
+            f"hybrid-dem: warning: reaching t = {end:g} s takes {steps:.3g} steps of dt = "
+            f"{sim.dt:.3g} s for {sim.n} particles (the collision time of the lightest pair "
+            "sets dt: small, light or stiff particles make it short)",
+            file=sys.stderr,
         )
     sample_every = run["sample_every"] or end / 200
     ckpt = args.out / CHECKPOINT

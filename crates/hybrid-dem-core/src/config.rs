@@ -16,7 +16,7 @@
 //!
 //! [run]                   # every key optional
 //! scheme = "hybrid"      # or "soft"
-//! dt_factor = 10.0        # soft-sphere steps per collision time [-], >= 1
+//! dt_factor = 10.0        # soft-sphere steps per collision time [-], > pi/2 (more for e < 1)
 //! end_time = 0.1          # [s]
 //! sample_every = 5e-4     # [s]; default end_time / 200
 //! gravity = [0.0, 0.0, 0.0]  # [m/s^2]
@@ -39,7 +39,8 @@ use serde::{Deserialize, Serialize};
 #[serde(deny_unknown_fields, default)]
 pub struct RunConfig {
     pub scheme: Scheme,
-    /// Soft-sphere steps per collision time [-], >= 1.
+    /// Soft-sphere steps per collision time [-]; the soft sphere needs more than
+    /// `accuracy::min_steps_per_collision` (pi / 2 at e = 1, more for damped contacts).
     pub dt_factor: f64,
     /// Simulated time to reach [s].
     pub end_time: f64,
@@ -53,7 +54,8 @@ pub struct RunConfig {
     pub skin: Option<f64>,
     /// Period of VTK particle output [s]; `None` = none.
     pub vtk_every: Option<f64>,
-    /// Hybrid: soft-sphere sub-steps per step in multi-body clusters [-], >= 1.
+    /// Hybrid: soft-sphere sub-steps per step in multi-body clusters [-], >= 2 (more for
+    /// strongly damped contacts, see `accuracy::min_steps_per_collision`).
     pub n_sub: usize,
     /// Neighbour-list builds between spatial re-sorts of the particle storage (0 = never);
     /// `None` = every 10 builds from 16384 particles on (see `SimulationParams::sort_every`).
@@ -81,9 +83,6 @@ impl RunConfig {
     pub fn validate(&self) -> Result<()> {
         check("end_time", self.end_time).positive("s")?;
         check("dt_factor", self.dt_factor).finite()?;
-        if self.dt_factor < 1.0 {
-            return Err(Error::config("dt_factor", self.dt_factor, "must be >= 1"));
-        }
         if let Some(s) = self.sample_every {
             check("sample_every", s).positive("s")?;
         }
@@ -92,9 +91,6 @@ impl RunConfig {
         }
         if let Some(s) = self.skin {
             check("skin", s).positive("m")?;
-        }
-        if self.n_sub == 0 {
-            return Err(Error::config("n_sub", 0, "must be >= 1"));
         }
         if self.threads == Some(0) {
             return Err(Error::config("threads", 0, "must be >= 1"));

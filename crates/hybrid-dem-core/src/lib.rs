@@ -27,6 +27,7 @@
 //! ## Module map
 //! * [`vec3`] - `[f64; 3]` arithmetic;
 //! * [`contact`] - the LSD law: restitution to damping, collision time, contact force (E1-E6, E29-E31);
+//! * [`accuracy`] - the stable steps per collision time and the restitution that a step gives;
 //! * [`domain`] - box with walls or periodic axes;
 //! * [`state`] - particle arrays;
 //! * [`neighbor`] - cell list, Verlet list with skin, brute-force oracle;
@@ -37,6 +38,7 @@
 //! * [`config`] - case files (TOML) and their validation;
 //! * [`simulation`] - owns the parts and advances them.
 
+pub mod accuracy;
 pub mod checkpoint;
 pub mod collisions;
 pub mod config;

@@ -219,6 +219,36 @@ impl BoundingBox {
                 "valid range is [1, 10] (largest / smallest diameter)",
             ));
         }
+        // A closed box too small for its spheres cannot be packed: said before any work, with
+        // the box in diameters (the packing would only report that it jammed). Centres of
+        // spheres of diameter d lie in a cube of edge a = L - d; two of them at least d apart
+        // need its diagonal, a sqrt(3) >= d, and three or more need a sqrt(2) >= d (the most
+        // points of mutual distance d in a cube of edge below d / sqrt(2) is two).
+        let l = self.box_length();
+        let (d_min, d_max) = (self.diameter, self.diameter * self.size_ratio);
+        if self.periodic.iter().all(|&p| !p) {
+            let a = l - d_min;
+            let fits = match self.n {
+                1 => l >= d_max,
+                2 => a * 3f64.sqrt() >= d_min && l >= d_max,
+                _ => a * 2f64.sqrt() >= d_min && l >= d_max,
+            };
+            if !fits {
+                return Err(Error::config(
+                    "solids_fraction",
+                    self.solids_fraction,
+                    format!(
+                        "{} spheres of diameter {d_min:.3e} m (up to {d_max:.3e} m) do not fit \
+                         without overlap in the closed box of edge {l:.3e} m ({:.2} diameters) \
+                         that this fraction gives for n = {}; use a lower solids_fraction or \
+                         more particles",
+                        self.n,
+                        l / d_min,
+                        self.n
+                    ),
+                ));
+            }
+        }
         if self.periodic.iter().any(|&p| p)
             && self.box_length() < 5.0 * self.diameter * self.size_ratio
         {
@@ -1128,6 +1158,43 @@ mod tests {
             .all(|p| p.iter().all(|&c| c >= r && c <= l - r)));
         assert_eq!(one.positions, two.positions);
         assert_eq!(one.packing, two.packing);
+    }
+
+    #[test]
+    fn a_closed_box_too_small_for_its_spheres_is_refused_before_the_packing() {
+        // Two spheres at phi = 0.4: a box of 1.38 diameters, whose free region for the centres
+        // (0.38 d across, 0.65 d along its diagonal) cannot hold two centres d apart; three
+        // need 0.71 d across (1.58 d box: 0.58 d). Four fit (1.74 d: 0.74 d, tetrahedron).
+        for n in [2, 3] {
+            let b = BoundingBox {
+                n,
+                ..Default::default()
+            };
+            match b.validate() {
+                Err(Error::Config {
+                    parameter,
+                    expected,
+                    ..
+                }) => {
+                    assert_eq!(parameter, "solids_fraction");
+                    assert!(expected.contains("do not fit"), "{expected}");
+                }
+                other => panic!("n = {n}: expected a refusal, got {other:?}"),
+            }
+        }
+        let four = BoundingBox {
+            n: 4,
+            ..Default::default()
+        };
+        assert!(four.validate().is_ok());
+        // One sphere fits unless the fraction makes the box narrower than it.
+        let one = |phi: f64| BoundingBox {
+            n: 1,
+            solids_fraction: phi,
+            ..Default::default()
+        };
+        assert!(one(0.4).validate().is_ok());
+        assert!(one(0.6).validate().is_err());
     }
 
     #[test]

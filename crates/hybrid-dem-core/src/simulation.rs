@@ -1,8 +1,9 @@
 //! The simulation: owns the particles, the domain, the contact law, the neighbour list, the
 //! diagnostics and the thread pool, and advances them with the chosen scheme.
 
+use crate::accuracy;
 use crate::collisions::{CollisionStatistics, CollisionTracker, ContactChange};
-use crate::contact::{effective_mass, ContactLaw, DashpotCorrection};
+use crate::contact::{damping_ratio, effective_mass, ContactLaw, DashpotCorrection};
 use crate::diagnostics::Sample;
 use crate::domain::{Domain, Wall};
 use crate::error::{check, Error, Result};
@@ -28,13 +29,17 @@ pub struct SimulationParams {
     /// Uniform gravitational acceleration [m/s^2].
     pub gravity: Vec3,
     pub scheme: Scheme,
-    /// Soft-sphere steps per collision time [-], >= 1: `dt = t_coll / dt_factor`.
+    /// Soft-sphere steps per collision time [-]: `dt = t_coll / dt_factor`; the soft sphere
+    /// needs more than [`accuracy::min_steps_per_collision`] (pi / 2 at e = 1, 16.8 at
+    /// e = 1e-6: velocity Verlet is unstable for the contact below), and warns where a
+    /// head-on collision's restitution is off by more than 5 %.
     pub dt_factor: f64,
     /// Verlet-list skin [m]; `None` = 0.1 mean diameter (soft) or 0.2 (hybrid).
     pub skin: Option<f64>,
     /// Worker threads; `None` = all cores. Results do not depend on it.
     pub threads: Option<usize>,
-    /// Hybrid: soft-sphere sub-steps per step in multi-body clusters [-], >= 1.
+    /// Hybrid: soft-sphere sub-steps per step in multi-body clusters [-], more than
+    /// [`accuracy::min_steps_per_collision`] (so >= 2; 17 at e = 1e-6), with the same warning.
     pub n_sub: usize,
     /// Neighbour-list builds between re-sorts of the particle storage along a Morton curve
     /// (0 = never); `None` = every [`DEFAULT_SORT_EVERY`] builds from
@@ -63,10 +68,7 @@ impl SimulationParams {
     /// particle is generated.
     pub fn validate(&self) -> Result<()> {
         let params = self;
-        check("dt_factor", params.dt_factor).finite()?;
-        if params.dt_factor < 1.0 {
-            return Err(Error::config("dt_factor", params.dt_factor, "must be >= 1"));
-        }
+        check("dt_factor", params.dt_factor).positive("(dimensionless)")?;
         for (k, &g) in params.gravity.iter().enumerate() {
             check(&format!("gravity[{k}]"), g).finite()?;
         }
@@ -79,8 +81,40 @@ impl SimulationParams {
                 ));
             }
         }
-        if params.scheme == Scheme::Hybrid && params.n_sub < 1 {
-            return Err(Error::config("n_sub", params.n_sub, "must be >= 1"));
+        // The contacts' explicit integration must be stable: a bound on the steps per collision
+        // time that depends on e alone (`accuracy`; the law itself refuses a bad e).
+        let e = params.restitution;
+        let zeta = if e > 0.0 && e <= 1.0 {
+            damping_ratio(e)
+        } else {
+            0.0
+        };
+        let f_min = accuracy::min_steps_per_collision(zeta);
+        let unstable = format!(
+            "at fewer steps per collision time velocity Verlet is unstable for the contact \
+             (omega0 h >= 2 (sqrt(1 + zeta^2) - zeta), damping ratio zeta = {zeta:.4} for \
+             restitution e = {e}; see docs/schemes.md)"
+        );
+        match params.scheme {
+            Scheme::Soft if params.dt_factor <= f_min => {
+                return Err(Error::config(
+                    "dt_factor",
+                    params.dt_factor,
+                    format!("must be > {f_min:.3} [-]: {unstable}"),
+                ));
+            }
+            Scheme::Hybrid if params.n_sub as f64 <= f_min => {
+                return Err(Error::config(
+                    "n_sub",
+                    params.n_sub,
+                    format!(
+                        "must be >= {} [-]: the multi-body clusters take sub-steps of dt / n_sub, \
+                         and {unstable}",
+                        f_min.floor() as u64 + 1
+                    ),
+                ));
+            }
+            _ => {}
         }
         Ok(())
     }
@@ -399,7 +433,9 @@ impl Simulation {
             // The step is one contact duration (spec A10): the shortest pair type.
             Scheme::Hybrid => collision_time,
         };
-        let (skin, warnings) = speed_checks(&particles, &law, params, dt, default_skin * mean_d)?;
+        let (skin, mut warnings) =
+            speed_checks(&particles, &law, params, dt, default_skin * mean_d)?;
+        warnings.extend(restitution_warning(params, &law));
         check("skin", skin).positive("m")?;
         let mut particles = particles;
         validate_geometry(&mut particles, &domain, skin)?;
@@ -921,6 +957,7 @@ impl Simulation {
             gravity: self.gravity,
             planes: self.wall_planes(),
             v_max,
+            dashpot: &self.dashpot,
         };
         let mut events = std::mem::take(&mut self.events);
         events.clear();
@@ -1610,6 +1647,46 @@ fn speed_checks(
         None => default_skin.max(4.0 * reach),
     };
     Ok((skin, warnings))
+}
+
+/// A caution when the soft steps of the run (the soft sphere's dt, the hybrid's cluster
+/// sub-steps dt / n_sub) integrate a head-on contact with a restitution off e by more than
+/// [`accuracy::RESTITUTION_TOLERANCE`] at some phase of its start (strongly damped contacts at
+/// a coarse step; see [`accuracy`]).
+fn restitution_warning(params: &SimulationParams, law: &ContactLaw) -> Option<String> {
+    let e = law.restitution;
+    let (name, f, what) = match params.scheme {
+        Scheme::Soft => (
+            "dt_factor",
+            params.dt_factor,
+            "integrates head-on collisions",
+        ),
+        Scheme::Hybrid => (
+            "n_sub",
+            params.n_sub as f64,
+            "integrates head-on contacts in multi-body clusters (binary collisions are exact)",
+        ),
+    };
+    let tolerance = accuracy::RESTITUTION_TOLERANCE;
+    let error = accuracy::restitution_error(e, f);
+    if error <= tolerance {
+        return None;
+    }
+    let zeta = law.zeta;
+    let x = std::f64::consts::PI / ((1.0 - zeta * zeta).sqrt() * f);
+    let range = match accuracy::restitution_range(zeta, x) {
+        Some((lo, hi)) => format!(
+            "with a restitution of {lo:.4} to {hi:.4} instead of e = {e} ({:.0} % off at the \
+             worst phase of a contact's start within a step)",
+            100.0 * error
+        ),
+        None => format!("with e = {e} at a step where some contacts do not end"),
+    };
+    let advice = match accuracy::steps_for_error(e, f, tolerance) {
+        Some(n) => format!("; {name} >= {n} keeps it within {:.0} %", 100.0 * tolerance),
+        None => String::new(),
+    };
+    Some(format!("{name} = {f} {what} {range}{advice}"))
 }
 
 fn shortest_collision_time(p: &Particles, law: &ContactLaw) -> f64 {

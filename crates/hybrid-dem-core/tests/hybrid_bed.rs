@@ -7,9 +7,10 @@
 //! t_coll / 10, the soft scheme's step); it must leave the same bed.
 //!
 //! Tolerances, from measurements: the bed's mean height agrees within 2 % (measured: 0.005 %
-//! to 1.2 %); the time-averaged contact count of one frictionless realisation within 10 %,
-//! because soft-sphere realisations of different seeds differ by up to 10 % (2436 to 2842
-//! contacts over 12 seeds); `benchmarks/settling_bed.py` compares seed averages (within 2.2 %).
+//! to 1.2 %); the time-averaged contact count of the frictionless bed, averaged over three
+//! seeds, within 10 %, because soft-sphere realisations of different seeds differ by up to
+//! 10 % (2436 to 2842 contacts over 12 seeds; see the test); `benchmarks/settling_bed.py`
+//! compares the averages of 12 seeds.
 //! Energy: kinetic + elastic + potential + dissipated stays within 3e-2 of M g L through every
 //! hand-over between the hybrid and its fallback. That is the soft integrator's own error in
 //! enduring dissipative contacts at t_coll/10 (its booking of the dashpot's and the tangential
@@ -58,12 +59,16 @@ fn mean_contacts(sim: &Simulation, from: f64) -> f64 {
         / tail.len() as f64
 }
 
-/// Settles the bed with both schemes; returns (height, contacts) of soft and hybrid.
-fn settle_both(friction: f64) -> [(f64, f64); 2] {
+/// Settles the bed with both schemes from the same initial states, one per seed; returns
+/// (height, contacts) of soft and hybrid, each averaged over the seeds.
+fn settle_both(friction: f64, seeds: &[u64]) -> [(f64, f64); 2] {
     let (settle, hold) = (0.45, 0.15);
     let mut runs = Vec::new();
-    for scheme in [Scheme::Soft, Scheme::Hybrid] {
-        let mut sim = bed(scheme, 1, friction);
+    for (scheme, &seed) in [Scheme::Soft, Scheme::Hybrid]
+        .iter()
+        .flat_map(|&s| seeds.iter().map(move |seed| (s, seed)))
+    {
+        let mut sim = bed(scheme, seed, friction);
         let l = sim.domain.lengths.unwrap()[2];
         let scale = sim.particles().masses.iter().sum::<f64>() * G * l;
         let e0 = sim.sample().total();
@@ -78,7 +83,7 @@ fn settle_both(friction: f64) -> [(f64, f64); 2] {
         let (z, c) = (mean_height(&sim), mean_contacts(&sim, settle + 1e-9));
         let st = sim.collision_statistics();
         println!(
-            "mu = {friction} {scheme:?}: mean height {z:.5e} m, contacts {c:.1}, max |E + D - E0| / (M g L) {drift:.2e}, fallback entries {}, steps {}",
+            "mu = {friction} seed {seed} {scheme:?}: mean height {z:.5e} m, contacts {c:.1}, max |E + D - E0| / (M g L) {drift:.2e}, fallback entries {}, steps {}",
             st.fallback_entries, st.fallback_steps
         );
         assert!(drift < 3e-2, "{scheme:?}: energy drift {drift:e}");
@@ -87,12 +92,23 @@ fn settle_both(friction: f64) -> [(f64, f64); 2] {
         }
         runs.push((z, c));
     }
-    [runs[0], runs[1]]
+    let k = seeds.len() as f64;
+    let mean = |rs: &[(f64, f64)]| {
+        let (z, c) = rs.iter().fold((0.0, 0.0), |a, r| (a.0 + r.0, a.1 + r.1));
+        (z / k, c / k)
+    };
+    let (soft, hybrid) = runs.split_at(seeds.len());
+    [mean(soft), mean(hybrid)]
 }
 
 #[test]
 fn settling_bed_matches_the_soft_sphere() {
-    let [(zs, cs), (zh, ch)] = settle_both(0.0);
+    // Averaged over three seeds: single frictionless realisations scatter by 5.5 % in their
+    // contact count (standard deviations of 149 and 143 contacts over seeds 1 - 12, soft and
+    // hybrid), so the mean of three by 3.2 % per scheme and the ratio of two such means by
+    // 4.5 %: the 10 % tolerance is 2.2 standard deviations. (With seed 1 alone the two
+    // schemes' realisations were 11 % apart, with seed 2 13 % the other way.)
+    let [(zs, cs), (zh, ch)] = settle_both(0.0, &[1, 2, 3]);
     assert!((zh / zs - 1.0).abs() < 0.02, "height {zh} vs {zs}");
     assert!((ch / cs - 1.0).abs() < 0.10, "contacts {ch} vs {cs}");
 }
@@ -102,7 +118,7 @@ fn frictional_settling_bed_matches_the_soft_sphere() {
     // A frictional bed (mu = 0.3) comes to rest: four seeds gave height ratios 0.998..1.003 and
     // contact ratios 0.977..0.999 (benchmarks/settling_bed.py --friction 0.3); held to 2 % and
     // 3 % (the seeds' own spread).
-    let [(zs, cs), (zh, ch)] = settle_both(0.3);
+    let [(zs, cs), (zh, ch)] = settle_both(0.3, &[1]);
     assert!((zh / zs - 1.0).abs() < 0.02, "height {zh} vs {zs}");
     assert!((ch / cs - 1.0).abs() < 0.03, "contacts {ch} vs {cs}");
 }

@@ -53,7 +53,9 @@
 //! Cundall-Strack springs and torques across steps.
 
 use crate::collisions::{Body, ContactChange};
-use crate::contact::{effective_mass, soft_contact, ContactLaw};
+use crate::contact::{
+    dashpot_weight, effective_mass, gap_dashpot, soft_contact, ContactLaw, DashpotCorrection,
+};
 use crate::domain::{Domain, Wall};
 use crate::neighbor::NeighborList;
 use crate::par;
@@ -941,6 +943,9 @@ pub struct StepContext<'a> {
     pub planes: (Vec3, Vec3),
     /// Bound on the speed of every particle's stored velocity at t_n [m/s].
     pub v_max: f64,
+    /// The soft sphere's correction of the dashpot for the clusters' sub-steps dt / n_sub
+    /// (see [`DashpotCorrection`]).
+    pub dashpot: &'a DashpotCorrection,
 }
 
 impl HybridState {
@@ -2945,6 +2950,23 @@ impl HybridState {
                 a
             }),
         );
+        // The dashpot as in the soft sphere (`soft::particle_forces`): weighted by the share of
+        // the sub-step's kick interval in contact, also on a gap that closes or opened within
+        // it, and corrected to the discrete map. With the plain law a cluster's head-on
+        // restitution at n_sub = 10 was off by up to 9 % at e = 0.5 and 62 % at e = 0.1 (see
+        // `accuracy`). A gap closes by at most twice the members' largest speed per sub-step
+        // (their own collisions can speed some up; the outside ones do not touch them).
+        let damped = law.zeta > 0.0;
+        let v_members = v.iter().map(|&vk| vec3::norm(vk)).fold(0.0, f64::max);
+        let band = if damped { 2.0 * h * v_members } else { 0.0 };
+        let (dashpot, k_n) = (ctx.dashpot, law.stiffness);
+        let eta_scale = |delta: f64, g_n: f64, m_eff: f64| {
+            if damped {
+                dashpot_weight(delta, g_n, h) * dashpot.factor_for(m_eff, h, k_n)
+            } else {
+                1.0
+            }
+        };
         let mut forces = |x: &[Vec3],
                           v: &[Vec3],
                           w: &[Vec3],
@@ -2960,15 +2982,31 @@ impl HybridState {
                 let sigma = radii[la] + radii[lb];
                 let dist2 = vec3::norm2(d);
                 let touching = dist2 < sigma * sigma;
-                if touching {
+                let reach = sigma + band;
+                if touching || (damped && dist2 < reach * reach) {
                     let dist = dist2.sqrt();
                     let n = vec3::scale(d, 1.0 / dist);
                     let m_eff = effective_mass(masses[la], masses[lb]);
                     let spin =
                         vec3::add(vec3::scale(w[la], radii[la]), vec3::scale(w[lb], radii[lb]));
                     let g = vec3::add(vec3::sub(v[la], v[lb]), vec3::cross(spin, n));
-                    let cf =
-                        soft_contact(law, n, sigma - dist, g, m_eff, &mut pair_xi[q], hstep, 1.0);
+                    let scale = eta_scale(sigma - dist, vec3::dot(g, n), m_eff);
+                    let cf = if touching {
+                        soft_contact(
+                            law,
+                            n,
+                            sigma - dist,
+                            g,
+                            m_eff,
+                            &mut pair_xi[q],
+                            hstep,
+                            scale,
+                        )
+                    } else if scale > 0.0 {
+                        gap_dashpot(law, n, vec3::dot(g, n), m_eff, hstep, scale)
+                    } else {
+                        Default::default()
+                    };
                     f[la] = vec3::add(f[la], cf.force);
                     f[lb] = vec3::sub(f[lb], cf.force);
                     if friction {
@@ -2978,7 +3016,8 @@ impl HybridState {
                     }
                     dissipated += cf.dissipated_normal;
                     dissipated_t += cf.dissipated_tangential;
-                } else {
+                }
+                if !touching {
                     pair_xi[q] = vec3::ZERO;
                 }
                 if touching != pair_touch[q] {
@@ -2997,7 +3036,8 @@ impl HybridState {
                 if wall_touch[k] == 0
                     && (0..3).all(|a| {
                         !walled[a]
-                            || (x[k][a] - radii[k] >= 0.0 && lengths[a] - x[k][a] - radii[k] >= 0.0)
+                            || (x[k][a] - radii[k] >= band
+                                && lengths[a] - x[k][a] - radii[k] >= band)
                     })
                 {
                     continue;
@@ -3012,11 +3052,18 @@ impl HybridState {
                         let bit = 1u8 << widx;
                         let gap = wall.gap(x[k], radii[k], lengths);
                         let touching = gap < 0.0;
-                        if touching {
+                        if touching || (damped && gap < band) {
                             let n = wall.normal();
                             let g = vec3::add(v[k], vec3::cross(vec3::scale(w[k], radii[k]), n));
+                            let scale = eta_scale(-gap, vec3::dot(g, n), masses[k]);
                             let xi = &mut wall_xi[k][widx as usize];
-                            let cf = soft_contact(law, n, -gap, g, masses[k], xi, hstep, 1.0);
+                            let cf = if touching {
+                                soft_contact(law, n, -gap, g, masses[k], xi, hstep, scale)
+                            } else if scale > 0.0 {
+                                gap_dashpot(law, n, vec3::dot(g, n), masses[k], hstep, scale)
+                            } else {
+                                Default::default()
+                            };
                             f[k] = vec3::add(f[k], cf.force);
                             if friction {
                                 let arm = vec3::cross(n, cf.tangential);
@@ -3024,7 +3071,8 @@ impl HybridState {
                             }
                             dissipated += cf.dissipated_normal;
                             dissipated_t += cf.dissipated_tangential;
-                        } else {
+                        }
+                        if !touching {
                             wall_xi[k][widx as usize] = vec3::ZERO;
                         }
                         if touching != (wall_touch[k] & bit != 0) {
