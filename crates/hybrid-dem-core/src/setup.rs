@@ -238,11 +238,15 @@ impl BoundingBox {
                     "solids_fraction",
                     self.solids_fraction,
                     format!(
-                        "{} spheres of diameter {d_min:.3e} m (up to {d_max:.3e} m) do not fit \
-                         without overlap in the closed box of edge {l:.3e} m ({:.2} diameters) \
-                         that this fraction gives for n = {}; use a lower solids_fraction or \
-                         more particles",
+                        "{} spheres of diameter {d_min:.3e} m{} do not fit without overlap in \
+                         the closed box of edge {l:.3e} m ({:.2} diameters) that this fraction \
+                         gives for n = {}; use a lower solids_fraction or more particles",
                         self.n,
+                        if d_max > d_min {
+                            format!(" (up to {d_max:.3e} m)")
+                        } else {
+                            String::new()
+                        },
                         l / d_min,
                         self.n
                     ),

@@ -84,8 +84,9 @@ impl SimulationParams {
         // The contacts' explicit integration must be stable: a bound on the steps per collision
         // time that depends on e alone (`accuracy`; the law itself refuses a bad e).
         let e = params.restitution;
+        // (max: e = 1 gives -0, which would print as such.)
         let zeta = if e > 0.0 && e <= 1.0 {
-            damping_ratio(e)
+            damping_ratio(e).max(0.0)
         } else {
             0.0
         };
