@@ -123,14 +123,19 @@ class Simulation:
         (with friction, spin and gravity; a soft-sphere fallback in dense states).
         ``"soft"``: classic soft sphere, velocity Verlet with dt = t_coll / dt_factor.
     dt_factor : float
-        Soft-sphere steps per collision time [-], >= 1 (the paper's baseline: 10).
+        Soft-sphere steps per collision time [-] (the paper's baseline: 10). More than the
+        stability limit of velocity Verlet for the contact, pi / 2 at e = 1, 2.0 at e = 0.5,
+        8.6 at e = 1e-3 (``ConfigError`` below it); a ``HybridDemWarning`` where a head-on
+        collision's restitution is more than 5 % off e, naming the dt_factor that suffices
+        (docs/schemes.md, "Stability and accuracy of a step").
     threads : int, optional
         Worker threads; None = all cores. Results are bit-identical for any value.
     skin : float, optional
         Verlet-list skin [m]; None = 0.1 mean diameter (soft), 0.2 (hybrid).
     n_sub : int
-        Hybrid: soft-sphere sub-steps per step in multi-body clusters [-], >= 1 (default 10;
-        20-40 when energy accuracy matters).
+        Hybrid: soft-sphere sub-steps per step in multi-body clusters [-] (default 10; 20-40
+        when energy accuracy matters), above the same stability limit (so >= 2) and with the
+        same warning.
     angular_velocities : array (N, 3), optional
         Initial angular velocities [rad/s] (default: zero).
     sort_every : int, optional
