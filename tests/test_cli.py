@@ -151,6 +151,21 @@ def test_run_refuses_an_output_it_cannot_write_and_periods_below_the_step(
     assert "--seed = -1" in capsys.readouterr().err
 
 
+def test_validate_shows_the_restitution_caution_of_the_cases_steps(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    damped = tmp_path / "damped.toml"
+    damped.write_text('[bounding_box]\nrestitution = 0.01\n[run]\nscheme = "soft"\n')
+    assert main(["validate", str(damped)]) == 0
+    err = capsys.readouterr().err
+    assert "hybrid-dem: warning: dt_factor = 10 integrates head-on collisions" in err
+    assert "dt_factor >= 35" in err
+    paper = tmp_path / "paper.toml"
+    paper.write_text("[bounding_box]\nn = 100\n")
+    assert main(["validate", str(paper)]) == 0
+    assert "warning" not in capsys.readouterr().err
+
+
 def test_load_case_round_trips_defaults(tmp_path: Path) -> None:
     p = tmp_path / "c.toml"
     p.write_text("")

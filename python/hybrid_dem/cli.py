@@ -581,6 +581,9 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_validate(args: argparse.Namespace) -> int:
     case = hd.load_case(args.case)
+    # What a run of it would caution about, from the case alone (no particles needed).
+    for w in _core.case_warnings(Path(args.case).read_text(), str(args.case)):
+        print(f"hybrid-dem: warning: {w}", file=sys.stderr)
     bb, run = case["bounding_box"], case["run"]
     print(
         f"{args.case}: valid: bounding box N = {bb['n']}, phi = {bb['solids_fraction']}, "

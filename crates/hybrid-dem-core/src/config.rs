@@ -136,6 +136,20 @@ impl CaseFile {
         self.params().validate()
     }
 
+    /// The cautions a simulation of this case will give that the case alone decides (the
+    /// restitution its steps integrate; see `accuracy`), so that validating a case file shows
+    /// them before any run. Empty for an invalid case.
+    pub fn warnings(&self) -> Vec<String> {
+        let params = self.params();
+        match crate::contact::ContactLaw::new(params.stiffness, params.restitution, params.friction)
+        {
+            Ok(law) => crate::simulation::restitution_warning(&params, &law)
+                .into_iter()
+                .collect(),
+            Err(_) => Vec::new(),
+        }
+    }
+
     pub fn to_toml(&self) -> String {
         toml::to_string(self).expect("a case serialises")
     }
@@ -160,6 +174,21 @@ impl CaseFile {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_case_tells_the_restitution_caution_of_its_steps() {
+        assert!(CaseFile::from_toml("", "default")
+            .unwrap()
+            .warnings()
+            .is_empty());
+        let damped = "[bounding_box]\nrestitution = 0.01\n[run]\nscheme = \"soft\"\n";
+        let w = CaseFile::from_toml(damped, "damped").unwrap().warnings();
+        assert_eq!(w.len(), 1);
+        assert!(
+            w[0].starts_with("dt_factor = 10 ") && w[0].contains("dt_factor >= "),
+            "{w:?}"
+        );
+    }
 
     #[test]
     fn defaults_are_the_paper_case() {

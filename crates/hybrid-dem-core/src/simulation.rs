@@ -1654,7 +1654,7 @@ fn speed_checks(
 /// sub-steps dt / n_sub) integrate a head-on contact with a restitution off e by more than
 /// [`accuracy::RESTITUTION_TOLERANCE`] at some phase of its start (strongly damped contacts at
 /// a coarse step; see [`accuracy`]).
-fn restitution_warning(params: &SimulationParams, law: &ContactLaw) -> Option<String> {
+pub(crate) fn restitution_warning(params: &SimulationParams, law: &ContactLaw) -> Option<String> {
     let e = law.restitution;
     let (name, f, what) = match params.scheme {
         Scheme::Soft => (

@@ -467,6 +467,13 @@ fn parse_case(text: &str, origin: &str) -> PyResult<String> {
     Ok(serde_json::to_string(&case).expect("case serialises"))
 }
 
+/// The cautions of a valid TOML case that the case alone decides (see `CaseFile::warnings`).
+#[pyfunction]
+fn case_warnings(text: &str, origin: &str) -> PyResult<Vec<String>> {
+    let case = core::config::CaseFile::from_toml(text, origin).map_err(to_py_err)?;
+    Ok(case.warnings())
+}
+
 /// Collision time t_coll = pi / omega_d [s] for effective mass `m_eff` [kg] (E6).
 #[pyfunction]
 fn collision_time(stiffness: f64, restitution: f64, m_eff: f64) -> PyResult<f64> {
@@ -482,6 +489,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Simulation>()?;
     m.add_function(wrap_pyfunction!(generate_bounding_box, m)?)?;
     m.add_function(wrap_pyfunction!(parse_case, m)?)?;
+    m.add_function(wrap_pyfunction!(case_warnings, m)?)?;
     m.add_function(wrap_pyfunction!(collision_time, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
