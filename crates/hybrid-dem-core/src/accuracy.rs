@@ -40,7 +40,12 @@ pub fn stable_step_limit(zeta: f64) -> f64 {
 /// Steps per collision time [-] at and below which that integration is unstable for the contact
 /// that sets `t_coll` (module docs): `pi / (sqrt(1 - zeta^2) x_max)`.
 pub fn min_steps_per_collision(zeta: f64) -> f64 {
-    PI / ((1.0 - zeta * zeta).sqrt() * stable_step_limit(zeta))
+    step_at(zeta, stable_step_limit(zeta))
+}
+
+/// `omega0 h` [-] of the contact that sets `t_coll` at `f` steps per collision time [-] (E6).
+pub fn step_at(zeta: f64, f: f64) -> f64 {
+    PI / ((1.0 - zeta * zeta).sqrt() * f)
 }
 
 /// Phases of the contact's start within a step that [`restitution_range`] tries.
@@ -58,8 +63,8 @@ pub fn head_on_restitution(zeta: f64, x: f64, phase: f64) -> Option<f64> {
     let h = x;
     let eta = 2.0 * zeta;
     let phi = contact::discrete_dashpot_factor(zeta, x);
-    let steps_per_collision = PI / ((1.0 - zeta * zeta).sqrt() * x);
-    let max_steps = (64.0 * steps_per_collision) as usize + 64;
+    // (x = step_at(zeta, f) for f steps per collision time, so f = step_at(zeta, x).)
+    let max_steps = (64.0 * step_at(zeta, x)) as usize + 64;
     let mut r = 1.0 + (2.0 + phase) * h;
     let mut u = -1.0;
     let mut f = 0.0;
@@ -100,8 +105,12 @@ pub fn restitution_range(zeta: f64, x: f64) -> Option<(f64, f64)> {
 /// contact does not end.
 pub fn restitution_error(e: f64, f: f64) -> f64 {
     let zeta = contact::damping_ratio(e);
-    let x = PI / ((1.0 - zeta * zeta).sqrt() * f);
-    match restitution_range(zeta, x) {
+    range_error(e, restitution_range(zeta, step_at(zeta, f)))
+}
+
+/// Worst relative deviation [-] of a [`restitution_range`] from `e` (infinite for `None`).
+pub fn range_error(e: f64, range: Option<(f64, f64)>) -> f64 {
+    match range {
         Some((lo, hi)) => ((lo - e).abs().max((hi - e).abs())) / e,
         None => f64::INFINITY,
     }
@@ -131,7 +140,7 @@ mod tests {
     fn stability_limit_of_the_elastic_contact_is_two() {
         assert_eq!(stable_step_limit(0.0), 2.0);
         assert!((min_steps_per_collision(0.0) - PI / 2.0).abs() < 1e-15);
-        // The limit falls with damping: e = 1e-6 needs about 16.9 steps per collision time.
+        // The limit falls with damping: e = 1e-6 needs 16.8 steps per collision time.
         let z = contact::damping_ratio(1e-6);
         assert!((min_steps_per_collision(z) - 16.80).abs() < 0.01);
     }

@@ -1669,13 +1669,12 @@ pub(crate) fn restitution_warning(params: &SimulationParams, law: &ContactLaw) -
         ),
     };
     let tolerance = accuracy::RESTITUTION_TOLERANCE;
-    let error = accuracy::restitution_error(e, f);
+    let found = accuracy::restitution_range(law.zeta, accuracy::step_at(law.zeta, f));
+    let error = accuracy::range_error(e, found);
     if error <= tolerance {
         return None;
     }
-    let zeta = law.zeta;
-    let x = std::f64::consts::PI / ((1.0 - zeta * zeta).sqrt() * f);
-    let range = match accuracy::restitution_range(zeta, x) {
+    let range = match found {
         Some((lo, hi)) => format!(
             "with a restitution of {lo:.4} to {hi:.4} instead of e = {e} ({:.0} % off at the \
              worst phase of a contact's start within a step)",

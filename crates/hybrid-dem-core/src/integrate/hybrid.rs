@@ -2990,7 +2990,8 @@ impl HybridState {
                     let spin =
                         vec3::add(vec3::scale(w[la], radii[la]), vec3::scale(w[lb], radii[lb]));
                     let g = vec3::add(vec3::sub(v[la], v[lb]), vec3::cross(spin, n));
-                    let scale = eta_scale(sigma - dist, vec3::dot(g, n), m_eff);
+                    let g_n = vec3::dot(g, n);
+                    let scale = eta_scale(sigma - dist, g_n, m_eff);
                     let cf = if touching {
                         soft_contact(
                             law,
@@ -3003,7 +3004,7 @@ impl HybridState {
                             scale,
                         )
                     } else if scale > 0.0 {
-                        gap_dashpot(law, n, vec3::dot(g, n), m_eff, hstep, scale)
+                        gap_dashpot(law, n, g_n, m_eff, hstep, scale)
                     } else {
                         Default::default()
                     };
@@ -3055,12 +3056,13 @@ impl HybridState {
                         if touching || (damped && gap < band) {
                             let n = wall.normal();
                             let g = vec3::add(v[k], vec3::cross(vec3::scale(w[k], radii[k]), n));
-                            let scale = eta_scale(-gap, vec3::dot(g, n), masses[k]);
+                            let g_n = vec3::dot(g, n);
+                            let scale = eta_scale(-gap, g_n, masses[k]);
                             let xi = &mut wall_xi[k][widx as usize];
                             let cf = if touching {
                                 soft_contact(law, n, -gap, g, masses[k], xi, hstep, scale)
                             } else if scale > 0.0 {
-                                gap_dashpot(law, n, vec3::dot(g, n), masses[k], hstep, scale)
+                                gap_dashpot(law, n, g_n, masses[k], hstep, scale)
                             } else {
                                 Default::default()
                             };
