@@ -2020,10 +2020,7 @@ impl HybridState {
             // Each particle chunk writes the records of its special particles; the k-th special
             // particle (ascending) gets entry k of `hot_extra`.
             extra.resize(special_list.len(), HotExtra::PLAIN);
-            let list_cuts: Vec<usize> = cuts
-                .iter()
-                .map(|&c| special_list.partition_point(|&i| (i as usize) < c))
-                .collect();
+            let list_cuts = cuts_of_sorted(&special_list, |&i| i, &cuts);
             let clock = self.predictions.clock;
             let (windows, status, list) = (&self.windows, &self.status, &special_list);
             let items: Vec<_> = par::split_at_cuts(&mut special, &cuts)
@@ -2054,33 +2051,32 @@ impl HybridState {
                 }
             });
         }
-        // The wall tests of each chunk: its wall candidates and its special particles, in
-        // particle order, with the axes to test; SOFT ones always (every axis), the others on
-        // the axes where they are within reach of a wall (of those near it at the build, for
-        // a candidate that is not special).
+        // The wall tests of each chunk: its wall candidates, in particle order, with the axes to
+        // test; SOFT ones always (every axis), the other special ones on every axis where they
+        // are within reach of a wall, the rest on the axes where they are within reach (of those
+        // near it at the build). A particle that is not a candidate cannot reach a wall within
+        // the step, special or not: its gap was at least the skin at the build and has shrunk by
+        // at most its displacement since, which the list check keeps below the skin less
+        // 4 v_max dt, more than any reach (v_max dt and a window's margin, below 0.6 v_max dt by
+        // E28, see `Simulation::hybrid_step`). (Visiting the special ones as well took 11 % of
+        // the pair pass at 10^6 particles, their data being scattered.)
         let wall_due: Vec<Vec<(u32, u8)>> = {
-            let (cand, specials) = (&self.predictions.wall_candidates, &special_list);
+            let cand = &self.predictions.wall_candidates;
+            let cand_cuts = cuts_of_sorted(cand, |&(i, _)| i, &cuts);
             let (special, extra) = (&special, &extra);
             let mut lists = std::mem::take(&mut self.buffers.wall_due);
             lists.resize_with(cuts.len() - 1, Vec::new);
-            par::map(cuts.windows(2).zip(lists).collect(), |(c, mut due)| {
-                let (lo, hi) = (c[0] as u32, c[1] as u32);
-                let (a0, a1) = (
-                    cand.partition_point(|&(i, _)| i < lo),
-                    cand.partition_point(|&(i, _)| i < hi),
-                );
-                let (b0, b1) = (
-                    specials.partition_point(|&i| i < lo),
-                    specials.partition_point(|&i| i < hi),
-                );
+            let items: Vec<_> = cand_cuts.windows(2).zip(lists).collect();
+            par::map(items, |(c, mut due)| {
                 const EVERY_AXIS: u8 = 0b111;
-                let mut visit = |i: usize, mut axes: u8| {
+                for &(i, mut axes) in &cand[c[0]..c[1]] {
+                    let i = i as usize;
                     let mut lambda = 0.0;
                     if special[i] != NONE {
                         let e = &extra[special[i] as usize];
                         if e.soft {
                             due.push((i as u32, EVERY_AXIS));
-                            return;
+                            continue;
                         }
                         lambda = e.lambda.max(0.0);
                         axes = EVERY_AXIS;
@@ -2093,17 +2089,7 @@ impl HybridState {
                     if near != 0 {
                         due.push((i as u32, near));
                     }
-                };
-                // Both lists ascending: merged, each particle once.
-                let mut sp = specials[b0..b1].iter().copied().peekable();
-                for &(i, axes) in &cand[a0..a1] {
-                    while let Some(s) = sp.next_if(|&s| s < i) {
-                        visit(s as usize, EVERY_AXIS);
-                    }
-                    sp.next_if_eq(&i);
-                    visit(i as usize, axes);
                 }
-                sp.for_each(|s| visit(s as usize, EVERY_AXIS));
                 due
             })
         };
@@ -2122,9 +2108,15 @@ impl HybridState {
                 let lambda = if open { w.lambda.max(0.0) } else { 0.0 };
                 let (x, v, r) = (p.positions[i], p.velocities[i], p.radii[i]);
                 let near = (0..3).fold(false, |near, axis| near | near_wall(x, v, r, lambda, axis));
+                let soft_wall = soft
+                    && self
+                        .soft_walls
+                        .range((i as u32, 0)..=(i as u32, u8::MAX))
+                        .next()
+                        .is_some();
                 if !due.contains(&(i as u32)) {
                     audit.0 += 1;
-                    if near || soft {
+                    if near || soft_wall {
                         audit.1 += 1;
                     }
                 }
@@ -3378,6 +3370,21 @@ fn remove_keyed_by<K: Ord + Copy, V>(map: &mut BTreeMap<(u32, K), V>, g: u32, lo
 
 /// Merges the ascending `add` into the ascending `list` (no value in both), in place from the
 /// back: each element of `list` moves at most once.
+/// For each cut (ascending particle indices), the number of items of `list` (ascending by
+/// `key`) whose particle lies below it: the places where the list splits at the cuts, found in
+/// one walk (a binary search per cut took a millisecond a step at 10^6 particles, 3907 cuts).
+fn cuts_of_sorted<T>(list: &[T], key: impl Fn(&T) -> u32, cuts: &[usize]) -> Vec<usize> {
+    let mut k = 0;
+    cuts.iter()
+        .map(|&c| {
+            while k < list.len() && (key(&list[k]) as usize) < c {
+                k += 1;
+            }
+            k
+        })
+        .collect()
+}
+
 fn merge_sorted_disjoint(list: &mut Vec<u32>, add: &[u32]) {
     let (mut i, mut j) = (list.len(), add.len());
     list.resize(i + j, 0);
