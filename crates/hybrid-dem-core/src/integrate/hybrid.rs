@@ -697,6 +697,22 @@ impl WindowStore {
     fn max_lambda(&self) -> f64 {
         self.pool.iter().fold(0.0, |m, w| m.max(w.lambda))
     }
+    /// For a pass over the records of `list`'s particles, at item `q`: fetches the slot of the
+    /// particle 16 items ahead and the record of the one 8 ahead (the records are scattered;
+    /// measured in the window pass, 29 % faster at 1e5 particles).
+    #[inline]
+    fn prefetch_ahead(&self, list: &[u32], q: usize) {
+        if let Some(&a) = list.get(q + 16) {
+            par::prefetch(&self.slot[a as usize]);
+        }
+        if let Some(&a) = list.get(q + 8) {
+            let k = self.slot[a as usize];
+            if k != NONE {
+                par::prefetch(&self.pool[k as usize]);
+            }
+        }
+    }
+
     /// Records open at time `t` [s] (freed records are closed).
     fn open_count(&self, t: f64) -> usize {
         self.pool.iter().filter(|w| w.open_at(t)).count()
@@ -1273,12 +1289,14 @@ impl HybridState {
             }
             let mut joined = Vec::new();
             for &i in &involved {
-                let w = self.windows[i as usize];
-                if !w.open_at(t_n) || w.partner == NONE {
+                // Binaries first (most components, and their record is at hand): the window
+                // records are scattered.
+                let k = self.slot[i as usize];
+                if is_binary(&comps[k as usize]) {
                     continue;
                 }
-                let k = self.slot[i as usize];
-                if !is_binary(&comps[k as usize]) && self.slot[w.partner as usize] != k {
+                let w = self.windows[i as usize];
+                if w.open_at(t_n) && w.partner != NONE && self.slot[w.partner as usize] != k {
                     joined.push((i, w.partner));
                 }
             }
@@ -2004,18 +2022,32 @@ impl HybridState {
             let windows = &self.windows;
             let pieces: Vec<&[u32]> = self.opened.chunks(par::CHUNK).collect();
             let open = par::map(pieces, |piece| {
-                piece
-                    .iter()
-                    .copied()
-                    .filter(|&i| windows[i as usize].open_at(t_n))
+                (0..piece.len())
+                    .filter(|&q| {
+                        windows.prefetch_ahead(piece, q);
+                        windows[piece[q] as usize].open_at(t_n)
+                    })
+                    .map(|q| piece[q])
                     .collect::<Vec<u32>>()
             });
             special_list.extend(open.into_iter().flatten());
         }
-        special_list.extend(self.soft_pairs.keys().flat_map(|&(a, b)| [a, b]));
-        special_list.extend(self.soft_walls.keys().map(|&(a, _)| a));
-        par::sort_unstable_by(&mut special_list, |a, b| a.cmp(b));
-        special_list.dedup();
+        // `opened` is ascending after a step (its window pass leaves it so), hence the open ones
+        // too: then only the SOFT particles are sorted, and the two lists merged. (A sort of
+        // the whole list, in parallel, took 1.2 ms a step at 1e6 particles on two threads.) A
+        // re-sort of the storage renames the list out of order: sorted here.
+        if !special_list.windows(2).all(|w| w[0] < w[1]) {
+            special_list.sort_unstable();
+            special_list.dedup();
+        }
+        let mut soft = std::mem::take(&mut self.buffers.soft_specials);
+        soft.clear();
+        soft.extend(self.soft_pairs.keys().flat_map(|&(a, b)| [a, b]));
+        soft.extend(self.soft_walls.keys().map(|&(a, _)| a));
+        soft.sort_unstable();
+        soft.dedup();
+        merge_sorted_union(&mut special_list, &soft);
+        self.buffers.soft_specials = soft;
         {
             // Each particle chunk writes the records of its special particles; the k-th special
             // particle (ascending) gets entry k of `hot_extra`.
@@ -2030,7 +2062,9 @@ impl HybridState {
                 .zip(cuts.windows(2).zip(list_cuts.windows(2)))
                 .collect();
             par::for_each(items, |(((sp, changed), ex), (c, l))| {
-                for (q, &i) in list[l[0]..l[1]].iter().enumerate() {
+                let mine = &list[l[0]..l[1]];
+                for (q, &i) in mine.iter().enumerate() {
+                    windows.prefetch_ahead(mine, q);
                     let (i, k) = (i as usize, i as usize - c[0]);
                     let w = &windows[i];
                     let mut e = HotExtra {
@@ -3298,6 +3332,8 @@ struct StepBuffers {
     graph_chunks: Vec<GraphChunk>,
     /// The wall tests of each particle chunk (as `graph_chunks`).
     wall_due: Vec<Vec<(u32, u8)>>,
+    /// The SOFT particles of the pair pass, ascending.
+    soft_specials: Vec<u32>,
 }
 
 impl Clone for StepBuffers {
@@ -3385,6 +3421,32 @@ fn cuts_of_sorted<T>(list: &[T], key: impl Fn(&T) -> u32, cuts: &[usize]) -> Vec
         .collect()
 }
 
+/// Makes the ascending `list` the ascending union of itself and the ascending `add` (each value
+/// once; neither may repeat one), in place: merged from the back into the room at the end, then
+/// moved down over the room the shared values left.
+fn merge_sorted_union(list: &mut Vec<u32>, add: &[u32]) {
+    let (mut i, mut j) = (list.len(), add.len());
+    list.resize(i + j, 0);
+    let mut w = list.len();
+    // The merged values are list[w..]; list[..i] still waits, and w - i >= j throughout.
+    while j > 0 {
+        w -= 1;
+        if i > 0 && list[i - 1] > add[j - 1] {
+            i -= 1;
+            list[w] = list[i];
+        } else {
+            if i > 0 && list[i - 1] == add[j - 1] {
+                i -= 1;
+            }
+            j -= 1;
+            list[w] = add[j];
+        }
+    }
+    let end = list.len();
+    list.copy_within(w..end, i);
+    list.truncate(i + end - w);
+}
+
 fn merge_sorted_disjoint(list: &mut Vec<u32>, add: &[u32]) {
     let (mut i, mut j) = (list.len(), add.len());
     list.resize(i + j, 0);
@@ -3440,6 +3502,21 @@ mod tests {
                 inserted.insert(pos, q);
             }
             prop_assert_eq!(merged, inserted);
+        }
+
+        /// The union merge gives the sorted union of two ascending lists that may share values.
+        #[test]
+        fn union_merge_is_the_sorted_union(
+            list in proptest::collection::btree_set(0u32..200, 0..40),
+            add in proptest::collection::btree_set(0u32..200, 0..40),
+        ) {
+            let mut merged: Vec<u32> = list.iter().copied().collect();
+            let add: Vec<u32> = add.iter().copied().collect();
+            merge_sorted_union(&mut merged, &add);
+            let mut expected: Vec<u32> = list.iter().copied().chain(add.iter().copied()).collect();
+            expected.sort_unstable();
+            expected.dedup();
+            prop_assert_eq!(merged, expected);
         }
     }
 }
