@@ -1808,8 +1808,20 @@ impl HybridState {
         // return to the pool in particle order.
         let t_end = t_n + dt;
         let mut opened = std::mem::take(&mut self.opened);
-        par::sort_unstable_by(&mut opened, |a, b| a.cmp(b));
-        opened.dedup();
+        // The list is the last step's ascending one followed by this step's openings: only those
+        // are sorted, and merged in. (A sort of the whole list, in parallel, took about 1 ms a
+        // step at 1e6 particles on two threads.)
+        let ascending = 1 + opened.windows(2).take_while(|w| w[0] < w[1]).count();
+        if ascending < opened.len() {
+            let mut added = std::mem::take(&mut self.buffers.added_windows);
+            added.clear();
+            added.extend_from_slice(&opened[ascending..]);
+            opened.truncate(ascending);
+            added.sort_unstable();
+            added.dedup();
+            merge_sorted_union(&mut opened, &added);
+            self.buffers.added_windows = added;
+        }
         let closed = {
             let slot = par::Shared::new(&mut self.windows.slot);
             let pool = par::Shared::new(&mut self.windows.pool);
@@ -3334,6 +3346,8 @@ struct StepBuffers {
     wall_due: Vec<Vec<(u32, u8)>>,
     /// The SOFT particles of the pair pass, ascending.
     soft_specials: Vec<u32>,
+    /// The windows opened in a step, for their merge into the list of open ones.
+    added_windows: Vec<u32>,
 }
 
 impl Clone for StepBuffers {
