@@ -1264,7 +1264,14 @@ impl HybridState {
             // a set's root is its smallest index, so it comes first in the sorted list and
             // numbers the component before its other particles read it. Every particle of a
             // set is involved, so a particle outside the list has no number (NONE).
-            for &i in &involved {
+            for (q, &i) in involved.iter().enumerate() {
+                // The involved particles are sparse over arrays larger than the caches from
+                // about 1e5 particles on: their entries are fetched some particles ahead.
+                if let Some(&a) = involved.get(q + 16) {
+                    par::prefetch(&self.uf.parent[a as usize]);
+                    par::prefetch(&self.slot[a as usize]);
+                    par::prefetch(&self.forced[a as usize]);
+                }
                 let root = self.uf.find(i) as usize;
                 if self.slot[root] == NONE {
                     assert_eq!(root, i as usize, "a set's root comes first");
@@ -1277,7 +1284,10 @@ impl HybridState {
                 c.particles += 1;
                 c.forced |= self.forced[i as usize];
             }
-            for &(a, b, t_c, image) in &pp_edges {
+            for (q, &(a, b, t_c, image)) in pp_edges.iter().enumerate() {
+                if let Some(e) = pp_edges.get(q + 16) {
+                    par::prefetch(&self.slot[e.0 as usize]);
+                }
                 let c = &mut comps[self.slot[a as usize] as usize];
                 c.predicted_pp += 1;
                 c.pair = (a, b, t_c, image);
