@@ -2432,9 +2432,16 @@ impl HybridState {
                 v.0 += c.audit.0;
                 v.1 += c.audit.1;
             }
-            for (a, b) in c.unions.drain(..) {
+            for q in 0..c.unions.len() {
+                // Scattered particles: their union-find entries fetched some unions ahead.
+                if let Some(&(a, b)) = c.unions.get(q + 16) {
+                    par::prefetch(&self.uf.parent[a as usize]);
+                    par::prefetch(&self.uf.parent[b as usize]);
+                }
+                let (a, b) = c.unions[q];
                 self.uf.union(a, b);
             }
+            c.unions.clear();
             for i in c.forced.drain(..) {
                 if !self.forced[i as usize] {
                     self.forced[i as usize] = true;
@@ -2466,6 +2473,13 @@ impl HybridState {
         }
         self.binary_marked.clear();
         for (k, b) in binaries.iter().enumerate() {
+            // Scattered particles: their entries fetched some binaries ahead.
+            if let Some(ahead) = binaries.get(k + 16) {
+                par::prefetch(&self.binary_of[ahead.a as usize]);
+                if ahead.b != NONE {
+                    par::prefetch(&self.binary_of[ahead.b as usize]);
+                }
+            }
             self.binary_of[b.a as usize] = k as u32 + 1;
             self.binary_marked.push(b.a);
             if b.b != NONE {
@@ -2668,7 +2682,16 @@ impl HybridState {
     ) {
         // Records first, serially in binary order, so the pool hands them out in a fixed order
         // (a particle that has one keeps it: closing and reopening it returns the same one).
-        for bin in binaries.iter().filter(|b| b.a != NONE) {
+        for (k, bin) in binaries.iter().enumerate() {
+            // Scattered particles: their slots fetched some binaries ahead.
+            if let Some(ahead) = binaries.get(k + 16) {
+                for i in [ahead.a, ahead.b].into_iter().filter(|&i| i != NONE) {
+                    par::prefetch(&self.windows.slot[i as usize]);
+                }
+            }
+            if bin.a == NONE {
+                continue;
+            }
             self.windows.reserve(bin.a as usize);
             if bin.b != NONE {
                 self.windows.reserve(bin.b as usize);
