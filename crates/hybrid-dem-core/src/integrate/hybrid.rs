@@ -1330,7 +1330,7 @@ impl HybridState {
                 .collect();
             add.sort_unstable();
             add.dedup();
-            merge_sorted_disjoint(&mut involved, &add);
+            merge_sorted_union(&mut involved, &add);
         }
 
         // 3. Tentative binaries; every other component is a cluster. Their outcomes are pure
@@ -3489,24 +3489,10 @@ fn merge_sorted_union(list: &mut Vec<u32>, add: &[u32]) {
             list[w] = add[j];
         }
     }
-    let end = list.len();
-    list.copy_within(w..end, i);
-    list.truncate(i + end - w);
-}
-
-fn merge_sorted_disjoint(list: &mut Vec<u32>, add: &[u32]) {
-    let (mut i, mut j) = (list.len(), add.len());
-    list.resize(i + j, 0);
-    let mut w = list.len();
-    while j > 0 {
-        w -= 1;
-        if i > 0 && list[i - 1] > add[j - 1] {
-            i -= 1;
-            list[w] = list[i];
-        } else {
-            j -= 1;
-            list[w] = add[j];
-        }
+    if w > i {
+        let end = list.len();
+        list.copy_within(w..end, i);
+        list.truncate(i + end - w);
     }
 }
 
@@ -3542,7 +3528,7 @@ mod tests {
         ) {
             let add: Vec<u32> = add.difference(&list).copied().collect();
             let mut merged: Vec<u32> = list.iter().copied().collect();
-            merge_sorted_disjoint(&mut merged, &add);
+            merge_sorted_union(&mut merged, &add);
             let mut inserted: Vec<u32> = list.iter().copied().collect();
             for &q in &add {
                 let pos = inserted.partition_point(|&x| x < q);
