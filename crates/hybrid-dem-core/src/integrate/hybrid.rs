@@ -698,8 +698,9 @@ impl WindowStore {
         self.pool.iter().fold(0.0, |m, w| m.max(w.lambda))
     }
     /// For a pass over the records of `list`'s particles, at item `q`: fetches the slot of the
-    /// particle 16 items ahead and the record of the one 8 ahead (the records are scattered;
-    /// measured in the window pass, 29 % faster at 1e5 particles).
+    /// particle 16 items ahead and the record of the one 8 ahead, as the window pass does (the
+    /// records are scattered; the pair pass's filter of the open windows took 0.054 s instead
+    /// of 0.065 s over 60 steps at 1e6 particles).
     #[inline]
     fn prefetch_ahead(&self, list: &[u32], q: usize) {
         if let Some(&a) = list.get(q + 16) {
@@ -1819,8 +1820,8 @@ impl HybridState {
         let t_end = t_n + dt;
         let mut opened = std::mem::take(&mut self.opened);
         // The list is the last step's ascending one followed by this step's openings: only those
-        // are sorted, and merged in. (A sort of the whole list, in parallel, took about 1 ms a
-        // step at 1e6 particles on two threads.)
+        // are sorted, and merged in. (With a parallel sort of the whole list the commit phase
+        // took 3 - 15 % longer at 1e6 particles on two threads.)
         let ascending = 1 + opened.windows(2).take_while(|w| w[0] < w[1]).count();
         if ascending < opened.len() {
             let mut added = std::mem::take(&mut self.buffers.added_windows);
@@ -2114,8 +2115,8 @@ impl HybridState {
         // the step, special or not: its gap was at least the skin at the build and has shrunk by
         // at most its displacement since, which the list check keeps below the skin less
         // 4 v_max dt, more than any reach (v_max dt and a window's margin, below 0.6 v_max dt by
-        // E28, see `Simulation::hybrid_step`). (Visiting the special ones as well took 11 % of
-        // the pair pass at 10^6 particles, their data being scattered.)
+        // E28, see `Simulation::hybrid_step`). (When they visited every special particle as
+        // well, the wall tests took 11 - 14 % of the pair pass at 10^6 particles.)
         let wall_due: Vec<Vec<(u32, u8)>> = {
             let cand = &self.predictions.wall_candidates;
             let cand_cuts = cuts_of_sorted(cand, |&(i, _)| i, &cuts);
@@ -3451,8 +3452,6 @@ fn remove_keyed_by<K: Ord + Copy, V>(map: &mut BTreeMap<(u32, K), V>, g: u32, lo
     }
 }
 
-/// Merges the ascending `add` into the ascending `list` (no value in both), in place from the
-/// back: each element of `list` moves at most once.
 /// For each cut (ascending particle indices), the number of items of `list` (ascending by
 /// `key`) whose particle lies below it: the places where the list splits at the cuts, found in
 /// one walk (a binary search per cut took a millisecond a step at 10^6 particles, 3907 cuts).
