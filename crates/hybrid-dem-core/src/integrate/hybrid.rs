@@ -1266,8 +1266,8 @@ impl HybridState {
             // numbers the component before its other particles read it. Every particle of a
             // set is involved, so a particle outside the list has no number (NONE).
             for (q, &i) in involved.iter().enumerate() {
-                // The involved particles are sparse over arrays larger than the caches from
-                // about 1e5 particles on: their entries are fetched some particles ahead.
+                // The involved particles are sparse over arrays that leave the caches at large N:
+                // their entries are fetched some particles ahead (measured at 1e6 particles).
                 if let Some(&a) = involved.get(q + 16) {
                     par::prefetch(&self.uf.parent[a as usize]);
                     par::prefetch(&self.slot[a as usize]);
@@ -3454,7 +3454,7 @@ fn remove_keyed_by<K: Ord + Copy, V>(map: &mut BTreeMap<(u32, K), V>, g: u32, lo
 
 /// For each cut (ascending particle indices), the number of items of `list` (ascending by
 /// `key`) whose particle lies below it: the places where the list splits at the cuts, found in
-/// one walk (a binary search per cut took a millisecond a step at 10^6 particles, 3907 cuts).
+/// one walk instead of a binary search per cut (3907 cuts at 10^6 particles).
 fn cuts_of_sorted<T>(list: &[T], key: impl Fn(&T) -> u32, cuts: &[usize]) -> Vec<usize> {
     let mut k = 0;
     cuts.iter()
