@@ -81,6 +81,43 @@ pub struct CollisionTracker {
     open_pp: u64,
     open_pw: u64,
     multibody_contacts: u64,
+    /// Scratch of [`CollisionTracker::apply_timed`]: the changes as sort keys.
+    #[serde(skip)]
+    keys: Vec<u128>,
+}
+
+/// Particles (storage indices below 2^31) for which [`change_key`] encodes every change.
+const MAX_KEYED_PARTICLES: usize = 1 << 31;
+
+/// A timed change as one integer whose order is that of (time by `f64::total_cmp`, started,
+/// particle, other): the time's bits made monotonic in the high half, then `started`, the
+/// particle (31 bits) and the other body (a wall flag, then the wall or the particle, 31 bits)
+/// in the low half (`Body`'s order: every particle before every wall).
+fn change_key(t: f64, c: ContactChange) -> u128 {
+    let bits = t.to_bits();
+    // total_cmp's map to a signed integer, then its sign bit flipped: the same order unsigned.
+    let time = (bits ^ ((((bits as i64) >> 63) as u64) >> 1)) ^ (1 << 63);
+    let other = match c.other {
+        Body::Particle(b) => b as u64,
+        Body::Wall(w) => 1 << 31 | w as u64,
+    };
+    let low = (c.started as u64) << 63 | (c.particle as u64) << 32 | other;
+    (time as u128) << 64 | low as u128
+}
+
+/// The change of a [`change_key`] (its time is not needed once sorted).
+fn key_change(key: u128) -> ContactChange {
+    let low = key as u64;
+    let other = low as u32;
+    ContactChange {
+        particle: (low >> 32) as u32 & 0x7fff_ffff,
+        other: if other >> 31 == 1 {
+            Body::Wall(other as u8)
+        } else {
+            Body::Particle(other)
+        },
+        started: low >> 63 == 1,
+    }
 }
 
 /// Summary of the collision events so far.
@@ -285,6 +322,61 @@ impl CollisionTracker {
         }
     }
 
+    /// Applies timed contact changes in the order of (time, started, particle, other): the
+    /// order in which they happened, with ties (which a step can make: contacts of one time)
+    /// ordered by the changes themselves, so that the result does not depend on the order given.
+    pub fn apply_timed(&mut self, events: &[(f64, ContactChange)]) {
+        let n = self.open_of.len();
+        if n > MAX_KEYED_PARTICLES {
+            let mut sorted = events.to_vec();
+            sorted.sort_unstable_by(|a, b| {
+                a.0.total_cmp(&b.0)
+                    .then(a.1.started.cmp(&b.1.started))
+                    .then(a.1.particle.cmp(&b.1.particle))
+                    .then(a.1.other.cmp(&b.1.other))
+            });
+            return self.apply_ordered(sorted.iter().map(|e| e.1));
+        }
+        // Each change is one integer that sorts as the tuple does: a sort of primitive keys.
+        // (With the comparison sort of the tuples and no prefetching, the statistics feed took
+        // 0.011 - 0.012 s of 1071 steps at 4000 particles and 0.29 s of 40 steps at 1e6, one
+        // thread; with both, 0.0075 - 0.0080 s and 0.14 s.)
+        let mut keys = std::mem::take(&mut self.keys);
+        keys.clear();
+        keys.extend(events.iter().map(|&(t, c)| change_key(t, c)));
+        keys.sort_unstable();
+        // The bodies' entries are scattered over arrays larger than the caches at large N:
+        // fetched some changes ahead (sorted by time, the particles are in no spatial order).
+        const AHEAD: usize = 16;
+        for k in 0..keys.len() {
+            if let Some(&ahead) = keys.get(k + AHEAD) {
+                let c = key_change(ahead);
+                for q in std::iter::once(c.particle).chain(match c.other {
+                    Body::Particle(b) => Some(b),
+                    Body::Wall(_) => None,
+                }) {
+                    crate::par::prefetch(&self.open_of[q as usize]);
+                    crate::par::prefetch(&self.event_of[q as usize]);
+                }
+            }
+            // Then the event record of the particle (its index read from the entry fetched
+            // above; a stale one only fetches a record in vain).
+            if let Some(&ahead) = keys.get(k + AHEAD / 2) {
+                let ev = self.event_of[key_change(ahead).particle as usize];
+                if let Some(e) = self.events.get(ev as usize) {
+                    crate::par::prefetch(e);
+                }
+            }
+            let c = key_change(keys[k]);
+            if c.started {
+                self.contact_started(c.particle, c.other);
+            } else {
+                self.contact_ended(c.particle, c.other);
+            }
+        }
+        self.keys = keys;
+    }
+
     /// Applies contact changes in the given order (the caller sorts them by time).
     pub fn apply_ordered(&mut self, changes: impl IntoIterator<Item = ContactChange>) {
         for c in changes {
@@ -355,6 +447,7 @@ impl CollisionTracker {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use proptest::prelude::*;
 
     fn start(a: u32, b: Body) -> ContactChange {
         ContactChange {
@@ -414,5 +507,51 @@ mod tests {
         let s = t.statistics();
         assert_eq!(s.open_events, 1);
         assert_eq!(s.order_histogram, vec![0, 0, 0, 1, 1]);
+    }
+
+    /// A timed change drawn over every kind of field value: times of both signs, zeros, equal
+    /// times, particles up to 2^31 - 1, every wall.
+    fn timed_change() -> impl Strategy<Value = (f64, ContactChange)> {
+        let time = prop_oneof![
+            any::<f64>().prop_filter("not NaN", |t| !t.is_nan()),
+            Just(0.0),
+            Just(-0.0),
+            (0u32..4).prop_map(|k| 1e-3 * k as f64),
+        ];
+        let particle = prop_oneof![0u32..8, Just((1 << 31) - 1)];
+        let other = prop_oneof![
+            particle.clone().prop_map(Body::Particle),
+            any::<u8>().prop_map(Body::Wall)
+        ];
+        (time, particle, other, any::<bool>()).prop_map(|(t, particle, other, started)| {
+            (
+                t,
+                ContactChange {
+                    particle,
+                    other,
+                    started,
+                },
+            )
+        })
+    }
+
+    proptest! {
+        /// The keys sort as (time by total_cmp, started, particle, other) and give the change
+        /// back.
+        #[test]
+        fn change_keys_sort_as_the_tuples(events in proptest::collection::vec(timed_change(), 0..60)) {
+            let mut by_tuple = events.clone();
+            by_tuple.sort_by(|a, b| {
+                a.0.total_cmp(&b.0)
+                    .then(a.1.started.cmp(&b.1.started))
+                    .then(a.1.particle.cmp(&b.1.particle))
+                    .then(a.1.other.cmp(&b.1.other))
+            });
+            let mut keys: Vec<u128> = events.iter().map(|&(t, c)| change_key(t, c)).collect();
+            keys.sort_unstable();
+            let by_key: Vec<ContactChange> = keys.into_iter().map(key_change).collect();
+            let expected: Vec<ContactChange> = by_tuple.iter().map(|e| e.1).collect();
+            prop_assert_eq!(by_key, expected);
+        }
     }
 }

@@ -725,7 +725,7 @@ impl Simulation {
     /// `pending_events`).
     fn flush_events(&mut self) {
         if !self.pending_events.is_empty() {
-            apply_events(&mut self.tracker, &mut self.pending_events);
+            apply_events(&mut self.tracker, &self.pending_events);
             self.pending_events.clear();
         }
     }
@@ -962,7 +962,7 @@ impl Simulation {
         };
         let mut events = std::mem::take(&mut self.events);
         events.clear();
-        let mut pending = std::mem::take(&mut self.pending_events);
+        let pending = std::mem::take(&mut self.pending_events);
         let state = self.hybrid.as_mut().expect("hybrid state");
         let tracker = &mut self.tracker;
         let particles = &mut self.particles;
@@ -975,7 +975,7 @@ impl Simulation {
             || state.step(particles, neighbors, &ctx, &mut events),
             || {
                 let t = Instant::now();
-                apply_events(tracker, &mut pending);
+                apply_events(tracker, &pending);
                 t.elapsed().as_secs_f64()
             },
         );
@@ -1574,14 +1574,8 @@ fn apply_reactions(
 /// Feeds contact events to the statistics in time order; at equal times ends first (they never
 /// coexisted). The key orders every field of an event, so the order does not depend on the
 /// order the events came in.
-fn apply_events(tracker: &mut CollisionTracker, events: &mut [(f64, ContactChange)]) {
-    events.sort_unstable_by(|a, b| {
-        a.0.total_cmp(&b.0)
-            .then(a.1.started.cmp(&b.1.started))
-            .then(a.1.particle.cmp(&b.1.particle))
-            .then(a.1.other.cmp(&b.1.other))
-    });
-    tracker.apply_ordered(events.iter().map(|e| e.1));
+fn apply_events(tracker: &mut CollisionTracker, events: &[(f64, ContactChange)]) {
+    tracker.apply_timed(events);
 }
 
 /// The skin to use and the cautions for the speeds present; refuses a stiffness so low that a
