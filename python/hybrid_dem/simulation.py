@@ -25,6 +25,8 @@ from hybrid_dem.errors import HybridDemWarning
 
 #: Samples per run when ``sample_every`` is not given.
 DEFAULT_SAMPLES = 200
+#: Wall time [s] that ``run`` aims for between two returns from the engine (Ctrl-C, progress).
+CHUNK_SECONDS = 1.0
 
 
 @dataclass(frozen=True)
@@ -341,7 +343,7 @@ class Simulation:
         always taken at the start and at the end. ``progress`` = True shows a tqdm progress bar
         with ETA; an object with an ``update(steps)`` method (a tqdm bar) is fed instead. The GIL
         is released while the engine runs, in
-        chunks of about a quarter of a second, so Ctrl-C interrupts within one chunk (the state
+        chunks of about a second, so Ctrl-C interrupts within one chunk (the state
         and the trace stay consistent at the last completed step).
         """
         end_time = to_float("end_time", end_time)
@@ -367,8 +369,10 @@ class Simulation:
                 done += k
                 if bar is not None:
                     bar.update(k)
-                # Aim for chunks of ~0.25 s of wall time.
-                chunk = int(max(1, min(chunk * 4, k * 0.25 / max(elapsed, 1e-6))))
+                # Aim for chunks of ~1 s of wall time: each call ends by feeding its last
+                # step's contact events to the statistics on one thread (about 9 ms at 10^6
+                # particles, a step's feed), which 0.25 s chunks paid every three or four steps.
+                chunk = int(max(1, min(chunk * 4, k * CHUNK_SECONDS / max(elapsed, 1e-6))))
             self._sim.sample_now()
         finally:
             self.wall_time += _time.perf_counter() - start
