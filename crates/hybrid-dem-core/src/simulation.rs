@@ -971,18 +971,19 @@ impl Simulation {
         // does not read them): the statistics do not depend on when, only on the order of the
         // events. (Sorted after the step instead, they were a serial 3 % of a step on two
         // threads at 1e5 particles.)
-        let (scan, fed) = par::join(
-            || state.step(particles, neighbors, &ctx, &mut events),
-            || {
-                let t = Instant::now();
-                apply_events(tracker, &pending);
-                t.elapsed().as_secs_f64()
-            },
-        );
-        // On one thread the feed ran after the step, outside its phases.
-        if self.threads.count() == 1 {
-            self.timings.bookkeeping += fed;
-        }
+        // On two or more threads the step feeds them on a second thread alongside its serial
+        // classification (at the start of the step, the feed took that thread from the step's
+        // first parallel passes); on one thread the feed runs after the step, outside its phases.
+        let scan = if self.threads.count() > 1 {
+            let feed = || apply_events(tracker, &pending);
+            state.step(particles, neighbors, &ctx, &mut events, Some(feed))
+        } else {
+            let scan = state.step(particles, neighbors, &ctx, &mut events, None::<fn()>);
+            let t = Instant::now();
+            apply_events(tracker, &pending);
+            self.timings.bookkeeping += t.elapsed().as_secs_f64();
+            scan
+        };
         let mut t = Instant::now();
         self.pending_events = events;
         self.events = pending;

@@ -1225,12 +1225,13 @@ impl HybridState {
 
     /// One hybrid step of length `ctx.dt` from `ctx.t_n` (module docs). Contact starts and ends
     /// are appended to `events` with their times, in no particular order.
-    pub(crate) fn step(
+    pub(crate) fn step<F: FnOnce() + Send>(
         &mut self,
         p: &mut Particles,
         nl: &NeighborList,
         ctx: &StepContext,
         events: &mut Vec<(f64, ContactChange)>,
+        beside: Option<F>,
     ) -> StepScan {
         let n = p.len();
         let dt = ctx.dt;
@@ -1259,79 +1260,14 @@ impl HybridState {
         involved.sort_unstable();
         involved.dedup();
         let mut comps = std::mem::take(&mut self.buffers.comps);
-        loop {
-            comps.clear();
-            // Every involved particle gets its component's number in `slot` (one find each):
-            // a set's root is its smallest index, so it comes first in the sorted list and
-            // numbers the component before its other particles read it. Every particle of a
-            // set is involved, so a particle outside the list has no number (NONE).
-            for (q, &i) in involved.iter().enumerate() {
-                // The involved particles are sparse over arrays that leave the caches at large N:
-                // their entries are fetched some particles ahead (measured at 1e6 particles).
-                if let Some(&a) = involved.get(q + 16) {
-                    par::prefetch(&self.uf.parent[a as usize]);
-                    par::prefetch(&self.slot[a as usize]);
-                    par::prefetch(&self.forced[a as usize]);
-                }
-                let root = self.uf.find(i) as usize;
-                if self.slot[root] == NONE {
-                    assert_eq!(root, i as usize, "a set's root comes first");
-                    self.slot[root] = comps.len() as u32;
-                    comps.push(Component::default());
-                }
-                let k = self.slot[root];
-                self.slot[i as usize] = k;
-                let c = &mut comps[k as usize];
-                c.particles += 1;
-                c.forced |= self.forced[i as usize];
-            }
-            for (q, &(a, b, t_c, image)) in pp_edges.iter().enumerate() {
-                if let Some(e) = pp_edges.get(q + 16) {
-                    par::prefetch(&self.slot[e.0 as usize]);
-                }
-                let c = &mut comps[self.slot[a as usize] as usize];
-                c.predicted_pp += 1;
-                c.pair = (a, b, t_c, image);
-            }
-            for &(a, w, t_c) in &wall_edges {
-                let c = &mut comps[self.slot[a as usize] as usize];
-                c.walls += 1;
-                c.wall = (a, w, t_c);
-            }
-            let mut joined = Vec::new();
-            for &i in &involved {
-                // Binaries first (most components, and their record is at hand): the window
-                // records are scattered.
-                let k = self.slot[i as usize];
-                if is_binary(&comps[k as usize]) {
-                    continue;
-                }
-                let w = self.windows[i as usize];
-                if w.open_at(t_n) && w.partner != NONE && self.slot[w.partner as usize] != k {
-                    joined.push((i, w.partner));
-                }
-            }
-            for &i in &involved {
-                self.slot[i as usize] = NONE;
-            }
-            if joined.is_empty() {
-                break;
-            }
-            // The partner's own component (if any) merges into the cluster; partners not yet
-            // involved join the sorted list in one merge. (Inserted one by one, each shifted the
-            // rest of the list, a cost quadratic in N: at 1e5 particles about 80 partners a step
-            // into a list of about 5000, some 0.8 MB moved.)
-            for &(i, q) in &joined {
-                self.uf.union(i, q);
-            }
-            let mut add: Vec<u32> = joined
-                .iter()
-                .map(|&(_, q)| q)
-                .filter(|q| involved.binary_search(q).is_err())
-                .collect();
-            add.sort_unstable();
-            add.dedup();
-            merge_sorted_union(&mut involved, &add);
+        // `beside` (work of the caller that does not touch this state) runs on a second thread
+        // alongside this serial stretch, where that thread would otherwise wait.
+        let mut components = || {
+            self.components(&mut involved, &mut comps, &pp_edges, &wall_edges, t_n);
+        };
+        match beside {
+            Some(f) => _ = par::join(components, f),
+            None => components(),
         }
 
         // 3. Tentative binaries; every other component is a cluster. Their outcomes are pure
@@ -1904,6 +1840,94 @@ impl HybridState {
         (b.binaries, b.outcomes) = (binaries, outcomes);
         self.timings.commit += lap(&mut clock);
         scan
+    }
+
+    /// Spec 5.2-5: the components of the involved particles (`involved`, ascending) over the
+    /// step's edges, each numbered in the order of its root (its smallest particle), with its
+    /// counts; window partners of particles outside binaries join their components, so
+    /// `involved` grows by the partners not yet in it.
+    fn components(
+        &mut self,
+        involved: &mut Vec<u32>,
+        comps: &mut Vec<Component>,
+        pp_edges: &[(u32, u32, f64, u8)],
+        wall_edges: &[(u32, u8, f64)],
+        t_n: f64,
+    ) {
+        loop {
+            comps.clear();
+            // Every involved particle gets its component's number in `slot` (one find each):
+            // a set's root is its smallest index, so it comes first in the sorted list and
+            // numbers the component before its other particles read it. Every particle of a
+            // set is involved, so a particle outside the list has no number (NONE).
+            for (q, &i) in involved.iter().enumerate() {
+                // The involved particles are sparse over arrays that leave the caches at large N:
+                // their entries are fetched some particles ahead (measured at 1e6 particles).
+                if let Some(&a) = involved.get(q + 16) {
+                    par::prefetch(&self.uf.parent[a as usize]);
+                    par::prefetch(&self.slot[a as usize]);
+                    par::prefetch(&self.forced[a as usize]);
+                }
+                let root = self.uf.find(i) as usize;
+                if self.slot[root] == NONE {
+                    assert_eq!(root, i as usize, "a set's root comes first");
+                    self.slot[root] = comps.len() as u32;
+                    comps.push(Component::default());
+                }
+                let k = self.slot[root];
+                self.slot[i as usize] = k;
+                let c = &mut comps[k as usize];
+                c.particles += 1;
+                c.forced |= self.forced[i as usize];
+            }
+            for (q, &(a, b, t_c, image)) in pp_edges.iter().enumerate() {
+                if let Some(e) = pp_edges.get(q + 16) {
+                    par::prefetch(&self.slot[e.0 as usize]);
+                }
+                let c = &mut comps[self.slot[a as usize] as usize];
+                c.predicted_pp += 1;
+                c.pair = (a, b, t_c, image);
+            }
+            for &(a, w, t_c) in wall_edges {
+                let c = &mut comps[self.slot[a as usize] as usize];
+                c.walls += 1;
+                c.wall = (a, w, t_c);
+            }
+            let mut joined = Vec::new();
+            for &i in involved.iter() {
+                // Binaries first (most components, and their record is at hand): the window
+                // records are scattered.
+                let k = self.slot[i as usize];
+                if is_binary(&comps[k as usize]) {
+                    continue;
+                }
+                let w = self.windows[i as usize];
+                if w.open_at(t_n) && w.partner != NONE && self.slot[w.partner as usize] != k {
+                    joined.push((i, w.partner));
+                }
+            }
+            for &i in involved.iter() {
+                self.slot[i as usize] = NONE;
+            }
+            if joined.is_empty() {
+                break;
+            }
+            // The partner's own component (if any) merges into the cluster; partners not yet
+            // involved join the sorted list in one merge. (Inserted one by one, each shifted the
+            // rest of the list, a cost quadratic in N: at 1e5 particles about 80 partners a step
+            // into a list of about 5000, some 0.8 MB moved.)
+            for &(i, q) in &joined {
+                self.uf.union(i, q);
+            }
+            let mut add: Vec<u32> = joined
+                .iter()
+                .map(|&(_, q)| q)
+                .filter(|q| involved.binary_search(q).is_err())
+                .collect();
+            add.sort_unstable();
+            add.dedup();
+            merge_sorted_union(involved, &add);
+        }
     }
 
     /// The edges of the step's contact graph (spec 5.2-1, 5.2-2, 5.2-4) and the union-find over
