@@ -118,8 +118,14 @@ impl Particles {
                     ));
                 }
             }
-            check(&format!("radius[{i}]"), radii[i]).positive("m")?;
-            check(&format!("density[{i}]"), densities[i]).positive("kg/m^3")?;
+            // The names are formatted only for a value that fails (formatted for every
+            // particle, they were 0.5 % of a 300-step run at 4000 particles).
+            if !(radii[i].is_finite() && radii[i] > 0.0) {
+                check(&format!("radius[{i}]"), radii[i]).positive("m")?;
+            }
+            if !(densities[i].is_finite() && densities[i] > 0.0) {
+                check(&format!("density[{i}]"), densities[i]).positive("kg/m^3")?;
+            }
         }
         let masses: Vec<f64> = radii
             .iter()
