@@ -28,8 +28,8 @@ pub struct Timings {
     pub commit: f64,
     /// Hybrid: the per-step state checks (largest speed and displacement, non-finite values,
     /// particles outside the walls), and on one thread the contact events sorted and fed to
-    /// the collision statistics (on more, that runs beside the next step, within its phases'
-    /// time) [s].
+    /// the collision statistics (on more, that runs beside the next step's classification,
+    /// within its phases' time) [s].
     pub bookkeeping: f64,
     /// Energy samples [s].
     pub sampling: f64,

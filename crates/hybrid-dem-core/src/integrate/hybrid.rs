@@ -3315,15 +3315,19 @@ impl HybridState {
         events: &mut Vec<(f64, ContactChange)>,
     ) {
         let now = self.predictions.clock + 1;
-        let freed = {
+        // Per group of clusters: the window records freed and the members that were SOFT (whose
+        // soft contacts end below). The members' statuses are written here too: FREE, then
+        // SOFT for the bodies of the contacts open at the end (the cluster's own members).
+        let done = {
             let xs = par::Shared::new(&mut p.positions);
             let vs = par::Shared::new(&mut p.velocities);
             let ws = par::Shared::new(&mut p.angular_velocities);
             let changed = par::Shared::new(&mut self.predictions.changed);
             let slot = par::Shared::new(&mut self.windows.slot);
             let pool = par::Shared::new(&mut self.windows.pool);
+            let status = par::Shared::new(&mut self.status);
             par::map(outcomes.chunks(CLUSTER_GROUP).collect(), |group| {
-                let mut freed = Vec::new();
+                let (mut freed, mut was_soft) = (Vec::new(), Vec::new());
                 for o in group.iter().flatten() {
                     for (k, &g) in o.members.iter().enumerate() {
                         let gi = g as usize;
@@ -3340,15 +3344,36 @@ impl HybridState {
                                 slot.set(gi, NONE);
                                 freed.push(r);
                             }
+                            if status.get(gi) == Status::Soft {
+                                was_soft.push(g);
+                            }
+                            status.set(gi, Status::Free);
                         }
                     }
+                    // SAFETY: as above (both bodies of a contact are members of its cluster).
+                    for &(a, b) in o.touching_pairs.keys() {
+                        unsafe {
+                            status.set(a as usize, Status::Soft);
+                            status.set(b as usize, Status::Soft);
+                        }
+                    }
+                    for &(a, _) in o.touching_walls.keys() {
+                        unsafe { status.set(a as usize, Status::Soft) };
+                    }
                 }
-                freed
+                (freed, was_soft)
             })
         };
-        for f in freed {
-            self.windows.free.extend(f);
+        let mut ended = std::mem::take(&mut self.buffers.ended_soft);
+        ended.clear();
+        for (freed, was_soft) in done {
+            self.windows.free.extend(freed);
+            ended.extend(was_soft);
         }
+        let mut pairs = std::mem::take(&mut self.buffers.touching_pairs);
+        let mut walls = std::mem::take(&mut self.buffers.touching_walls);
+        pairs.clear();
+        walls.clear();
         for o in outcomes.drain(..).flatten() {
             self.dissipated += o.dissipated;
             self.dissipated_t += o.dissipated_t;
@@ -3356,26 +3381,20 @@ impl HybridState {
             self.counters.clusters += 1;
             self.counters.cluster_particle_steps += o.members.len() as u64;
             self.counters.sub_steps += (o.members.len() * self.n_sub) as u64;
-            for &g in &o.members {
-                // Only a SOFT particle has soft contacts (every insertion below marks both
-                // bodies, and only this loop and the hand-overs unmark them, with the contacts).
-                if std::mem::replace(&mut self.status[g as usize], Status::Free) != Status::Soft {
-                    continue;
-                }
-                remove_keyed_by(&mut self.soft_pairs, g, 0, u32::MAX);
-                remove_keyed_by(&mut self.soft_walls, g, 0, u8::MAX);
-            }
-            for (key, c) in o.touching_pairs {
-                self.status[key.0 as usize] = Status::Soft;
-                self.status[key.1 as usize] = Status::Soft;
-                self.soft_pairs.insert(key, c);
-            }
-            for (key, c) in o.touching_walls {
-                self.status[key.0 as usize] = Status::Soft;
-                self.soft_walls.insert(key, c);
-            }
+            pairs.extend(o.touching_pairs);
+            walls.extend(o.touching_walls);
             events.extend(o.events);
         }
+        // The soft contacts of the members that were SOFT end (only a SOFT particle has any,
+        // keyed by its lower index: both bodies of one are in the same cluster), and the ones
+        // open at the end persist; clusters are disjoint, so this is what ending and inserting
+        // cluster by cluster gives.
+        ended.sort_unstable();
+        replace_keyed_by(&mut self.soft_pairs, &ended, &mut pairs, 0, u32::MAX);
+        replace_keyed_by(&mut self.soft_walls, &ended, &mut walls, 0, u8::MAX);
+        self.buffers.ended_soft = ended;
+        self.buffers.touching_pairs = pairs;
+        self.buffers.touching_walls = walls;
     }
 }
 
@@ -3406,6 +3425,11 @@ struct StepBuffers {
     soft_specials: Vec<u32>,
     /// The windows opened in a step, for their merge into the list of open ones.
     added_windows: Vec<u32>,
+    /// The cluster members that were SOFT, and the soft contacts open at the end of the
+    /// clusters, for the update of the soft contacts.
+    ended_soft: Vec<u32>,
+    touching_pairs: Vec<((u32, u32), SoftContact)>,
+    touching_walls: Vec<((u32, u8), SoftContact)>,
 }
 
 impl Clone for StepBuffers {
@@ -3474,6 +3498,47 @@ fn remove_keyed_by<K: Ord + Copy, V>(map: &mut BTreeMap<(u32, K), V>, g: u32, lo
     while let Some(key) = map.range((g, lo)..=(g, hi)).next().map(|(k, _)| *k) {
         map.remove(&key);
     }
+}
+
+/// Removes the soft contacts keyed by the particles of `ended` (ascending) first (`lo..=hi`:
+/// every second key), then inserts `add` (drained), as removing them particle by particle and
+/// inserting them one by one would. When the change is a good part of the map, the map is
+/// rebuilt in one pass (at 10^6 particles the one-by-one updates were about 2 ms of a 60 ms
+/// step on two threads).
+fn replace_keyed_by<K: Ord + Copy, V>(
+    map: &mut BTreeMap<(u32, K), V>,
+    ended: &[u32],
+    add: &mut Vec<((u32, K), V)>,
+    lo: K,
+    hi: K,
+) {
+    let rebuild = 8 * (ended.len() + add.len()) >= map.len();
+    replace_keyed_by_with(map, ended, add, lo, hi, rebuild);
+}
+
+/// [`replace_keyed_by`], one by one or (`rebuild`) in one pass.
+fn replace_keyed_by_with<K: Ord + Copy, V>(
+    map: &mut BTreeMap<(u32, K), V>,
+    ended: &[u32],
+    add: &mut Vec<((u32, K), V)>,
+    lo: K,
+    hi: K,
+    rebuild: bool,
+) {
+    if !rebuild {
+        for &g in ended {
+            remove_keyed_by(map, g, lo, hi);
+        }
+        map.extend(add.drain(..));
+        return;
+    }
+    // Two ascending runs, the kept contacts then the added ones: `collect` sorts them stably
+    // (a merge of the runs) and of equal keys keeps the last, as an insertion would.
+    let kept = std::mem::take(map)
+        .into_iter()
+        .filter(|(k, _)| ended.binary_search(&k.0).is_err());
+    add.sort_unstable_by_key(|a| a.0);
+    *map = kept.chain(add.drain(..)).collect();
 }
 
 /// For each cut (ascending particle indices), the number of items of `list` (ascending by
@@ -3558,6 +3623,28 @@ mod tests {
                 inserted.insert(pos, q);
             }
             prop_assert_eq!(merged, inserted);
+        }
+
+        /// The soft-contact update gives, one by one and rebuilt, what removing every contact
+        /// keyed by an ended particle and then inserting the added ones gives.
+        #[test]
+        fn soft_contact_update_is_removal_then_insertion(
+            map in proptest::collection::btree_map((0u32..30, 0u32..30), 0u32..1000, 0..60),
+            ended in proptest::collection::btree_set(0u32..30, 0..10),
+            add in proptest::collection::btree_map((0u32..30, 0u32..30), 1000u32..2000, 0..20),
+        ) {
+            let ended: Vec<u32> = ended.into_iter().collect();
+            let mut expected = map.clone();
+            expected.retain(|k, _| !ended.contains(&k.0));
+            expected.extend(add.iter().map(|(&k, &v)| (k, v)));
+            for rebuild in [false, true] {
+                let mut got = map.clone();
+                // In the order the clusters give them: not sorted.
+                let mut add: Vec<((u32, u32), u32)> = add.iter().rev().map(|(&k, &v)| (k, v)).collect();
+                replace_keyed_by_with(&mut got, &ended, &mut add, 0, u32::MAX, rebuild);
+                prop_assert_eq!(&got, &expected);
+                prop_assert!(add.is_empty());
+            }
         }
 
         /// The union merge gives the sorted union of two ascending lists that may share values.
