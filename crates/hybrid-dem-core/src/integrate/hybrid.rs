@@ -1242,33 +1242,41 @@ impl HybridState {
         self.gravity = ctx.gravity;
         let g = ctx.gravity;
 
-        // 1. Contact graph of the step.
+        // 1. Contact graph of the step: the tests, then (below) their outcomes replayed.
         let mut clock = Instant::now();
-        let (forced, pp_edges, wall_edges) = self.contact_graph(p, nl, ctx);
+        self.contact_graph(p, nl, ctx);
         self.timings.contact_graph += lap(&mut clock);
 
         // 2. Components of the particles that have any edge; window partners of particles in
         // clusters join them (5.2-5). Only involved particles are visited.
         let mut involved = std::mem::take(&mut self.buffers.involved);
-        involved.clear();
-        for &(a, b, _, _) in &pp_edges {
-            involved.push(a);
-            involved.push(b);
-        }
-        involved.extend(wall_edges.iter().map(|e| e.0));
-        involved.extend(&forced);
-        involved.sort_unstable();
-        involved.dedup();
         let mut comps = std::mem::take(&mut self.buffers.comps);
-        // `beside` (work of the caller that does not touch this state) runs on a second thread
-        // alongside this serial stretch, where that thread would otherwise wait.
-        let mut components = || {
+        let mut serial = || {
+            let t = Instant::now();
+            let (forced, pp_edges, wall_edges) = self.replay_graph();
+            let replay = t.elapsed().as_secs_f64();
+            involved.clear();
+            for &(a, b, _, _) in &pp_edges {
+                involved.push(a);
+                involved.push(b);
+            }
+            involved.extend(wall_edges.iter().map(|e| e.0));
+            involved.extend(&forced);
+            involved.sort_unstable();
+            involved.dedup();
             self.components(&mut involved, &mut comps, &pp_edges, &wall_edges, t_n);
+            ((forced, pp_edges, wall_edges), replay)
         };
-        match beside {
-            Some(f) => _ = par::join(components, f),
-            None => components(),
-        }
+        // `beside` (work of the caller that does not touch this state) runs on a second thread
+        // alongside this serial stretch (the replay, the involved particles and their
+        // components), where that thread would otherwise wait.
+        let ((forced, pp_edges, wall_edges), replay) = match beside {
+            Some(f) => par::join(serial, f).0,
+            None => serial(),
+        };
+        let stretch = lap(&mut clock);
+        self.timings.contact_graph += replay;
+        self.timings.classify += stretch - replay;
 
         // 3. Tentative binaries; every other component is a cluster. Their outcomes are pure
         // functions of the state: computed in parallel over fixed chunks, kept in order.
@@ -1930,17 +1938,12 @@ impl HybridState {
         }
     }
 
-    /// The edges of the step's contact graph (spec 5.2-1, 5.2-2, 5.2-4) and the union-find over
-    /// them: particles that must be in a cluster, predicted pair contacts (a, b, t_c, image) and
-    /// wall contacts (a, wall, t_c).
+    /// The tests for the edges of the step's contact graph (spec 5.2-1, 5.2-2, 5.2-4), whose
+    /// outcomes per particle chunk wait in `buffers.graph_chunks` for [`HybridState::replay_graph`]:
+    /// particles that must be in a cluster, predicted pair contacts (a, b, t_c, image) and wall
+    /// contacts (a, wall, t_c).
     #[inline(never)]
-    #[allow(clippy::type_complexity)]
-    fn contact_graph(
-        &mut self,
-        p: &Particles,
-        nl: &NeighborList,
-        ctx: &StepContext,
-    ) -> (Vec<u32>, Vec<(u32, u32, f64, u8)>, Vec<(u32, u8, f64)>) {
+    fn contact_graph(&mut self, p: &Particles, nl: &NeighborList, ctx: &StepContext) {
         let n = p.len();
         let dt = ctx.dt;
         let t_n = ctx.t_n;
@@ -1962,12 +1965,6 @@ impl HybridState {
                 "union-find not reset"
             );
         }
-        let mut forced = std::mem::take(&mut self.buffers.forced);
-        let mut pp_edges = std::mem::take(&mut self.buffers.pp_edges);
-        let mut wall_edges = std::mem::take(&mut self.buffers.wall_edges);
-        forced.clear();
-        pp_edges.clear();
-        wall_edges.clear();
         let cuts = par::chunk_cuts(n);
         let pr = &mut self.predictions;
         if pr.builds != Some(nl.builds) || pr.firsts.len() != n + 1 {
@@ -2221,7 +2218,7 @@ impl HybridState {
             .zip(&wall_due)
             .zip(outs)
             .collect();
-        let mut chunks = par::map(items, |((recs, wall_due), mut out)| {
+        let chunks = par::map(items, |((recs, wall_due), mut out)| {
             // A particle's record, read where it is needed (most pairs never are).
             let hot = |i: usize| {
                 debug_assert!(i < n && special_ref.len() == n);
@@ -2452,6 +2449,30 @@ impl HybridState {
             DUE_SCRATCH.set(due_buf);
             out
         });
+        self.buffers.graph_chunks = chunks;
+        self.buffers.wall_due = wall_due;
+        self.buffers.wall_due.iter_mut().for_each(Vec::clear);
+        // All plain again between steps (so that a re-sort need not move them).
+        for &i in &special_list {
+            special[i as usize] = NONE;
+        }
+        self.special = special;
+        self.hot_extra = extra;
+        self.special_list = special_list;
+    }
+
+    /// The second half of [`HybridState::contact_graph`]: the outcomes of its tests, replayed in
+    /// particle order into the union-find and the step's lists of forced particles and of pair
+    /// and wall edges.
+    #[allow(clippy::type_complexity)]
+    fn replay_graph(&mut self) -> (Vec<u32>, Vec<(u32, u32, f64, u8)>, Vec<(u32, u8, f64)>) {
+        let mut forced = std::mem::take(&mut self.buffers.forced);
+        let mut pp_edges = std::mem::take(&mut self.buffers.pp_edges);
+        let mut wall_edges = std::mem::take(&mut self.buffers.wall_edges);
+        forced.clear();
+        pp_edges.clear();
+        wall_edges.clear();
+        let mut chunks = std::mem::take(&mut self.buffers.graph_chunks);
         for c in &mut chunks {
             if let Some(v) = self.predictions.audit.as_mut() {
                 v.0 += c.audit.0;
@@ -2478,15 +2499,6 @@ impl HybridState {
             c.audit = (0, 0);
         }
         self.buffers.graph_chunks = chunks;
-        self.buffers.wall_due = wall_due;
-        self.buffers.wall_due.iter_mut().for_each(Vec::clear);
-        // All plain again between steps (so that a re-sort need not move them).
-        for &i in &special_list {
-            special[i as usize] = NONE;
-        }
-        self.special = special;
-        self.hot_extra = extra;
-        self.special_list = special_list;
         (forced, pp_edges, wall_edges)
     }
 
