@@ -105,6 +105,14 @@ fn change_key(t: f64, c: ContactChange) -> u128 {
     (time as u128) << 64 | low as u128
 }
 
+/// The order of timed changes: by time (`f64::total_cmp`), then started, particle, other.
+fn timed_order(a: &(f64, ContactChange), b: &(f64, ContactChange)) -> std::cmp::Ordering {
+    a.0.total_cmp(&b.0)
+        .then(a.1.started.cmp(&b.1.started))
+        .then(a.1.particle.cmp(&b.1.particle))
+        .then(a.1.other.cmp(&b.1.other))
+}
+
 /// The change of a [`change_key`] (its time is not needed once sorted).
 fn key_change(key: u128) -> ContactChange {
     let low = key as u64;
@@ -329,12 +337,7 @@ impl CollisionTracker {
         let n = self.open_of.len();
         if n > MAX_KEYED_PARTICLES {
             let mut sorted = events.to_vec();
-            sorted.sort_unstable_by(|a, b| {
-                a.0.total_cmp(&b.0)
-                    .then(a.1.started.cmp(&b.1.started))
-                    .then(a.1.particle.cmp(&b.1.particle))
-                    .then(a.1.other.cmp(&b.1.other))
-            });
+            sorted.sort_unstable_by(timed_order);
             return self.apply_ordered(sorted.iter().map(|e| e.1));
         }
         // Each change is one integer that sorts as the tuple does: a sort of primitive keys.
@@ -541,12 +544,7 @@ mod tests {
         #[test]
         fn change_keys_sort_as_the_tuples(events in proptest::collection::vec(timed_change(), 0..60)) {
             let mut by_tuple = events.clone();
-            by_tuple.sort_by(|a, b| {
-                a.0.total_cmp(&b.0)
-                    .then(a.1.started.cmp(&b.1.started))
-                    .then(a.1.particle.cmp(&b.1.particle))
-                    .then(a.1.other.cmp(&b.1.other))
-            });
+            by_tuple.sort_by(timed_order);
             let mut keys: Vec<u128> = events.iter().map(|&(t, c)| change_key(t, c)).collect();
             keys.sort_unstable();
             let by_key: Vec<ContactChange> = keys.into_iter().map(key_change).collect();
