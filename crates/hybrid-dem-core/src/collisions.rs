@@ -370,24 +370,23 @@ impl CollisionTracker {
                     crate::par::prefetch(e);
                 }
             }
-            let c = key_change(keys[k]);
-            if c.started {
-                self.contact_started(c.particle, c.other);
-            } else {
-                self.contact_ended(c.particle, c.other);
-            }
+            self.apply_change(key_change(keys[k]));
         }
         self.keys = keys;
+    }
+
+    fn apply_change(&mut self, c: ContactChange) {
+        if c.started {
+            self.contact_started(c.particle, c.other);
+        } else {
+            self.contact_ended(c.particle, c.other);
+        }
     }
 
     /// Applies contact changes in the given order (the caller sorts them by time).
     pub fn apply_ordered(&mut self, changes: impl IntoIterator<Item = ContactChange>) {
         for c in changes {
-            if c.started {
-                self.contact_started(c.particle, c.other);
-            } else {
-                self.contact_ended(c.particle, c.other);
-            }
+            self.apply_change(c);
         }
     }
 
