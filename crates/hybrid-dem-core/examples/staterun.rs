@@ -55,7 +55,13 @@ fn main() {
             let mut sim = Simulation::new(p, domain, &params).expect("a valid simulation");
             let t = std::time::Instant::now();
             sim.run_steps(steps, u64::MAX).expect("a healthy run");
-            println!("{steps} steps {:.3}s", t.elapsed().as_secs_f64());
+            println!(
+                "{steps} steps {:.3}s, {} list builds, {} sorts, {} near checks",
+                t.elapsed().as_secs_f64(),
+                sim.neighbor_builds(),
+                sim.sorts(),
+                sim.near_checks()
+            );
             println!("{:?}", sim.timings());
         }
         _ => panic!("{usage}"),

@@ -33,6 +33,78 @@ pub struct Entry {
 /// holds a count per cell: 4 bytes per cell and piece while the grid is built).
 const SORT_PIECES: usize = 4;
 
+/// Lower and upper bounds of a set of positions on each axis [m].
+type Bounds = ([f64; 3], [f64; 3]);
+
+/// The bounds of `positions`, per fixed chunk in parallel (min and max do not depend on the
+/// order).
+fn bounds(positions: &[Vec3]) -> Bounds {
+    let cuts = par::chunk_cuts(positions.len());
+    let ranges: Vec<(usize, usize)> = cuts.windows(2).map(|w| (w[0], w[1])).collect();
+    let widen = |(mut lo, mut hi): Bounds, (l, h): Bounds| {
+        for k in 0..3 {
+            lo[k] = lo[k].min(l[k]);
+            hi[k] = hi[k].max(h[k]);
+        }
+        (lo, hi)
+    };
+    let none: Bounds = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+    let parts = par::map(ranges, |(a, b)| {
+        positions[a..b]
+            .iter()
+            .fold(none, |acc, &x| widen(acc, (x, x)))
+    });
+    parts.into_iter().fold(none, widen)
+}
+
+/// `max` as one instruction: a select, without `f64::max`'s NaN handling (the scans that use
+/// it report non-finite values by their own test).
+#[inline(always)]
+pub(crate) fn larger(a: f64, b: f64) -> f64 {
+    if b > a {
+        b
+    } else {
+        a
+    }
+}
+
+#[inline(always)]
+fn smaller(a: f64, b: f64) -> f64 {
+    if b < a {
+        b
+    } else {
+        a
+    }
+}
+
+/// The two largest of a set of non-negative values (squared displacements [m^2]): a pair that
+/// was not in the Verlet list has closed its gap by at most the sum of its two particles'
+/// displacements, so the list stays valid while the two largest displacements sum to less than
+/// the skin (twice the largest would be the cruder bound).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub(crate) struct Top2(pub(crate) f64, pub(crate) f64);
+
+impl Top2 {
+    /// Branch-free (the per-particle scans of both schemes run it for every particle): the
+    /// largest of the old pair and x, and the larger of the old second and the smaller of the
+    /// old first and x, which is the same pair as the obvious branches give.
+    #[inline]
+    pub(crate) fn push(&mut self, x: f64) {
+        let first = self.0;
+        self.0 = larger(first, x);
+        self.1 = larger(self.1, smaller(first, x));
+    }
+    pub(crate) fn merge(mut self, o: Top2) -> Top2 {
+        self.push(o.0);
+        self.push(o.1);
+        self
+    }
+    /// Sum of the square roots [m].
+    pub(crate) fn pair_reach(self) -> f64 {
+        self.0.sqrt() + self.1.sqrt()
+    }
+}
+
 /// A uniform grid of cells, each at least `cell` wide, with particles bucketed by counting sort.
 #[derive(Debug, Clone)]
 pub struct CellGrid {
@@ -65,28 +137,22 @@ impl CellGrid {
     /// Buckets `positions` into cells no narrower than `cell` [m]. Positions on periodic axes
     /// must lie in `[0, L)` up to the drift allowed by the skin.
     pub fn new(positions: &[Vec3], domain: &Domain, cell: f64) -> Self {
-        let n = positions.len();
+        CellGrid::new_within(bounds(positions), positions, domain, cell)
+    }
+
+    /// As [`CellGrid::new`], with the bounds of `positions` known.
+    fn new_within(b: Bounds, positions: &[Vec3], domain: &Domain, cell: f64) -> Self {
+        let mut grid = CellGrid::frame_within(b, positions.len(), domain, cell);
+        grid.bucket(positions);
+        grid
+    }
+
+    /// The grid's frame alone (origin, widths, cell counts) for `n` positions within `(lo,
+    /// hi)` [m] and cells no narrower than `cell` [m]: no particle is bucketed (the arrays are
+    /// empty).
+    fn frame_within((lo, hi): Bounds, n: usize, domain: &Domain, cell: f64) -> Self {
         let mut origin = [0.0; 3];
         let mut extent = [0.0; 3];
-        // The bounds of the positions, per fixed chunk in parallel (min and max do not depend
-        // on the order).
-        let cuts = par::chunk_cuts(n);
-        let ranges: Vec<(usize, usize)> = cuts.windows(2).map(|w| (w[0], w[1])).collect();
-        type Bounds = ([f64; 3], [f64; 3]);
-        let widen = |(mut lo, mut hi): Bounds, (l, h): Bounds| {
-            for k in 0..3 {
-                lo[k] = lo[k].min(l[k]);
-                hi[k] = hi[k].max(h[k]);
-            }
-            (lo, hi)
-        };
-        let none: Bounds = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
-        let bounds = par::map(ranges.clone(), |(a, b)| {
-            positions[a..b]
-                .iter()
-                .fold(none, |acc, &x| widen(acc, (x, x)))
-        });
-        let (lo, hi) = bounds.into_iter().fold(none, widen);
         for k in 0..3 {
             if domain.periodic[k] {
                 extent[k] = domain.lengths.expect("periodic axis has a length")[k];
@@ -117,19 +183,31 @@ impl CellGrid {
                 extent[k].max(cell)
             };
         }
-        let mut grid = CellGrid {
+        CellGrid {
             origin,
             width,
             dims,
             periodic: domain.periodic,
-            cell_start: vec![0; dims[0] * dims[1] * dims[2] + 1],
-            particles: vec![0; n],
-            cell_of: Vec::with_capacity(n),
-            rank: vec![0; n],
-        };
+            cell_start: Vec::new(),
+            particles: Vec::new(),
+            cell_of: Vec::new(),
+            rank: Vec::new(),
+        }
+    }
+
+    /// Buckets `positions` (those the frame was made for) by counting sort.
+    fn bucket(&mut self, positions: &[Vec3]) {
+        let n = positions.len();
+        let cuts = par::chunk_cuts(n);
+        let ranges: Vec<(usize, usize)> = cuts.windows(2).map(|w| (w[0], w[1])).collect();
+        let dims = self.dims;
+        let grid = self;
+        grid.cell_start = vec![0; dims[0] * dims[1] * dims[2] + 1];
+        grid.particles = vec![0; n];
+        grid.rank = vec![0; n];
         let mut cell_of = vec![0u32; n];
         {
-            let g = &grid;
+            let g = &*grid;
             let parts = par::split_at_cuts(&mut cell_of, &cuts);
             par::for_each(parts.into_iter().zip(ranges).collect(), |(out, (a, b))| {
                 for (o, &x) in out.iter_mut().zip(&positions[a..b]) {
@@ -187,7 +265,6 @@ impl CellGrid {
                 }
             });
         }
-        grid
     }
 
     #[inline]
@@ -386,6 +463,13 @@ pub struct NeighborList {
     pub reference: Vec<Vec3>,
     /// Number of builds so far.
     pub builds: u64,
+    /// Largest radius at the last build [m] (0 before the first, or after a restart: then
+    /// [`NeighborList::holds_near`] asks for a rebuild).
+    #[serde(skip)]
+    r_max: f64,
+    /// Bounds of the positions at the last build [m].
+    #[serde(skip)]
+    reference_bounds: Bounds,
     /// The half stencil of the last grid shape.
     #[serde(skip)]
     stencil: Stencil,
@@ -431,6 +515,122 @@ impl NeighborList {
         &self.entries[self.start[i] as usize..self.upper_end[i] as usize]
     }
 
+    /// Whether the list still holds every pair whose surface gap can be below `need` [m] at
+    /// `positions`, judged pair by pair among near particles, for when the two largest
+    /// displacements since the build (which sum to `reach` [m]) do not show it: `Some(slack)`
+    /// when it holds, with `slack` [m] the least margin found (skin - need - d_i - d_j over the
+    /// pairs it checked, and a bound on it for the others), `None` when a rebuild is due.
+    ///
+    /// A pair that is not in the list had a gap of at least the skin at the build and has
+    /// closed it by at most d_i + d_j, its particles' displacements since; so the list holds
+    /// while d_i + d_j + need <= skin for every pair. The two largest displacements bound every
+    /// sum, but at large N they belong to the tail of the speed distribution, two particles
+    /// that are almost never near each other (the bound then asks for a rebuild before one is
+    /// due, the more often the larger N). A pair that can matter had its centres within
+    /// 2 R_max + reach + need of each other at the build: in the same or neighbouring cells at
+    /// least that wide over the build's positions. So: the two largest displacements of each
+    /// cell, and for every particle with d_i >= (skin - need) / 2 (one of any pair at risk
+    /// has it) the largest d_j (j != i) of the 27 cells around it. Maxima only: the answer does
+    /// not depend on the thread count.
+    pub fn holds_near(
+        &self,
+        positions: &[Vec3],
+        domain: &Domain,
+        reach: f64,
+        need: f64,
+    ) -> Option<f64> {
+        let n = positions.len();
+        let budget = self.skin - need;
+        if !(budget > 0.0 && self.r_max > 0.0) || self.reference.len() != n {
+            return None;
+        }
+        let refs = &self.reference;
+        // Cells twice as wide as they need be: an eighth of the cells to clear and merge, and
+        // the largest displacements of 27 cells of about ten particles each instead of about
+        // two, hardly larger. (A relative margin on the width: the coordinates are rounded.)
+        let width = 2.0 * (2.0 * self.r_max + reach + need) * (1.0 + 1e-9);
+        let grid = CellGrid::frame_within(self.reference_bounds, n, domain, width);
+        let dims = grid.dims;
+        let cells = dims.iter().product();
+        let (origin, inv) = (grid.origin, grid.width.map(|w| 1.0 / w));
+        // The build's positions lie within the frame (periodic ones in [0, L)): a coordinate
+        // is the truncation, clamped against the rounding at the upper end.
+        let cell_of = |x: Vec3| {
+            let c = |k: usize| (((x[k] - origin[k]) * inv[k]) as usize).min(dims[k] - 1);
+            c(0) + dims[0] * (c(1) + dims[1] * c(2))
+        };
+        let half2 = 0.25 * budget * budget;
+        // Per piece of the particles (one per thread): the two largest squared displacements of
+        // each cell, the particles at risk (cell, squared displacement) and the largest squared
+        // displacement of the others.
+        type Found = (Vec<Top2>, Vec<(u32, f64)>, f64);
+        let pieces = par::threads().clamp(1, SORT_PIECES).min(n.max(1));
+        let piece_cuts: Vec<usize> = (0..=pieces).map(|p| p * n / pieces).collect();
+        let found: Vec<Found> = par::map(piece_cuts.windows(2).collect(), |r| {
+            let mut top = vec![Top2::default(); cells];
+            let mut risk = Vec::new();
+            let mut calm = 0.0f64;
+            for i in r[0]..r[1] {
+                let d2 = vec3::norm2(vec3::sub(positions[i], refs[i]));
+                let c = cell_of(refs[i]);
+                top[c].push(d2);
+                if d2 >= half2 {
+                    risk.push((c as u32, d2));
+                } else {
+                    calm = calm.max(d2);
+                }
+            }
+            (top, risk, calm)
+        });
+        let mut parts = found.into_iter();
+        let (mut top, mut risk, mut calm) = parts.next().unwrap_or_default();
+        for (t, r, m) in parts {
+            for (a, b) in top.iter_mut().zip(t) {
+                *a = a.merge(b);
+            }
+            risk.extend(r);
+            calm = calm.max(m);
+        }
+        // Two particles below the risk both: their sum is below twice the larger.
+        let mut worst = 2.0 * calm.sqrt();
+        for (c, d2) in risk {
+            let c = c as usize;
+            let at = [
+                c % dims[0],
+                (c / dims[0]) % dims[1],
+                c / (dims[0] * dims[1]),
+            ];
+            let d = d2.sqrt();
+            for dz in -1..=1 {
+                for dy in -1..=1 {
+                    for dx in -1..=1 {
+                        let mut q = [0usize; 3];
+                        let mut inside = true;
+                        for (k, o) in [dx, dy, dz].into_iter().enumerate() {
+                            match grid.wrap(k, at[k] as i32 + o) {
+                                Some((v, _)) => q[k] = v,
+                                None => inside = false,
+                            }
+                        }
+                        if !inside {
+                            continue;
+                        }
+                        let cq = grid.cell_index(q);
+                        let t = top[cq];
+                        // In its own cell the particle is the largest or not: the other's is
+                        // the second or the first.
+                        let other = if cq == c && d2 == t.0 { t.1 } else { t.0 };
+                        worst = worst.max(d + other.sqrt());
+                    }
+                }
+            }
+            if worst > budget {
+                return None;
+            }
+        }
+        Some(budget - worst)
+    }
+
     /// Rebuilds the list from scratch and carries over `touching` and `xi` of existing pairs.
     pub fn build(
         &mut self,
@@ -462,6 +662,7 @@ impl NeighborList {
     ) {
         let n = positions.len();
         let r_max = radii.iter().cloned().fold(0.0, f64::max);
+        self.r_max = r_max;
         let mut spare = std::mem::take(&mut self.spare);
         if !carry_history {
             // Nothing is carried over: the new list goes into the old one's array, so that
@@ -469,7 +670,13 @@ impl NeighborList {
             spare.entries = std::mem::take(&mut self.entries);
             spare.xi = std::mem::take(&mut self.xi);
         }
-        let grid = CellGrid::new(positions, domain, 2.0 * r_max + self.skin);
+        self.reference_bounds = bounds(positions);
+        let grid = CellGrid::new_within(
+            self.reference_bounds,
+            positions,
+            domain,
+            2.0 * r_max + self.skin,
+        );
         if self.stencil.dims != grid.dims || self.stencil.periodic != grid.periodic {
             let (start, runs) = grid.half_stencil();
             self.stencil = Stencil {

@@ -10,7 +10,7 @@ use crate::error::{check, Error, Result};
 use crate::integrate::hybrid::{self, HybridState, StepContext};
 use crate::integrate::soft::{self, ForceInputs, ForceOutputs, Load, Reaction};
 use crate::integrate::Scheme;
-use crate::neighbor::NeighborList;
+use crate::neighbor::{larger, NeighborList, Top2};
 use crate::par::{self, split_at_cuts};
 use crate::state::{permute_in_place, Particles};
 use crate::timing::{lap, Timings};
@@ -148,54 +148,6 @@ pub const FALLBACK_ENTER_SHARE: f64 = 0.15;
 /// `FALLBACK_MAX_STRETCH`, each time the hybrid falls back again soon after returning.
 pub const FALLBACK_MIN_STRETCH: u64 = 16;
 pub const FALLBACK_MAX_STRETCH: u64 = 1024;
-
-/// `max` as one instruction: a select, without `f64::max`'s NaN handling (the scans that use
-/// it report non-finite values by their own test).
-#[inline(always)]
-fn larger(a: f64, b: f64) -> f64 {
-    if b > a {
-        b
-    } else {
-        a
-    }
-}
-
-#[inline(always)]
-fn smaller(a: f64, b: f64) -> f64 {
-    if b < a {
-        b
-    } else {
-        a
-    }
-}
-
-/// The two largest of a set of non-negative values (squared displacements [m^2]): a pair that
-/// was not in the Verlet list has closed its gap by at most the sum of its two particles'
-/// displacements, so the list stays valid while the two largest displacements sum to less than
-/// the skin (twice the largest would be the cruder bound).
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
-pub(crate) struct Top2(f64, f64);
-
-impl Top2 {
-    /// Branch-free (the per-particle scans of both schemes run it for every particle): the
-    /// largest of the old pair and x, and the larger of the old second and the smaller of the
-    /// old first and x, which is the same pair as the obvious branches give.
-    #[inline]
-    pub(crate) fn push(&mut self, x: f64) {
-        let first = self.0;
-        self.0 = larger(first, x);
-        self.1 = larger(self.1, smaller(first, x));
-    }
-    pub(crate) fn merge(mut self, o: Top2) -> Top2 {
-        self.push(o.0);
-        self.push(o.1);
-        self
-    }
-    /// Sum of the square roots [m].
-    pub(crate) fn pair_reach(self) -> f64 {
-        self.0.sqrt() + self.1.sqrt()
-    }
-}
 
 /// One chunk of the soft scheme's kick-drift pass (see `Simulation::kick_drift`).
 struct KickDriftChunk<'a> {
@@ -403,6 +355,11 @@ pub struct Simulation {
     /// Neighbour-list builds between spatial re-sorts (0 = never), and re-sorts so far.
     sort_every: u64,
     sorts: u64,
+    /// Checks of the list pair by pair among near particles (see `list_holds_near`).
+    near_checks: u64,
+    /// The least margin [m] of the last such check that passed since the list's build, and
+    /// the sum of the two largest displacements [m] then.
+    near_slack: Option<(f64, f64)>,
     /// Not part of a checkpoint: results do not depend on it, and a restart picks its own.
     #[serde(skip)]
     threads: std::sync::Arc<par::Threads>,
@@ -472,6 +429,8 @@ impl Simulation {
                 0
             }),
             sorts: 0,
+            near_checks: 0,
+            near_slack: None,
             threads: std::sync::Arc::new(par::Threads::new(params.threads)?),
             neighbors: NeighborList::new(skin),
             dashpot: DashpotCorrection::default(),
@@ -764,6 +723,10 @@ impl Simulation {
         self.timings.soft += lap(&mut t);
         // Pairs within the band of contact must be in the list: a pair outside it has come
         // closer by at most the sum of the two largest displacements since the build (`Top2`).
+        // (The finer check of the hybrid's list, `list_holds_near`, does not pay here: a soft
+        // step moves the particles a tenth as far, so the check would run at every step for
+        // tens of steps before each build, at the cost of half a step each time at 1e6
+        // particles.)
         if reach > self.neighbors.skin - band {
             self.rebuild_neighbors_sorted();
             t = Instant::now();
@@ -946,7 +909,7 @@ impl Simulation {
         if need > 0.5 * self.neighbors.skin {
             self.neighbors.skin = 2.0 * need;
             self.rebuild_neighbors_sorted();
-        } else if d + need > self.neighbors.skin {
+        } else if d + need > self.neighbors.skin && !self.list_holds_near(d, need) {
             self.rebuild_neighbors_sorted();
         }
         let ctx = StepContext {
@@ -1166,6 +1129,14 @@ impl Simulation {
         self.sorts
     }
 
+    /// Number of finer checks of the Verlet list so far: steps at which the two largest
+    /// displacements since its build asked for a rebuild and the list was checked pair by pair
+    /// among near particles (see [`NeighborList::holds_near`]); those that found it holding
+    /// saved a build.
+    pub fn near_checks(&self) -> u64 {
+        self.near_checks
+    }
+
     /// Moves the particles into Morton order of the neighbour cells (ties keep the present
     /// order, so the result is deterministic), and relabels every record that holds a storage
     /// index. Nothing is done if the order is already right.
@@ -1244,9 +1215,35 @@ impl Simulation {
         }
     }
 
+    /// Whether the Verlet list still holds every pair whose gap can be below `need` [m], when
+    /// the two largest displacements since its build (which sum to `reach` [m]) do not show it:
+    /// pair by pair among near particles (see [`NeighborList::holds_near`]). Timed with the
+    /// list builds it saves.
+    ///
+    /// A check that passed leaves its least margin: once the two largest displacements have
+    /// grown by as much since, the sums of the pairs it checked have most likely grown past it
+    /// too (those of the fastest particles grow as fast), and the list is rebuilt without
+    /// another check (which would most likely fail; a rebuild is never wrong).
+    fn list_holds_near(&mut self, reach: f64, need: f64) -> bool {
+        if let Some((slack, then)) = self.near_slack {
+            if reach - then >= slack {
+                return false;
+            }
+        }
+        let start = Instant::now();
+        let found = self
+            .neighbors
+            .holds_near(&self.particles.positions, &self.domain, reach, need);
+        self.timings.neighbor += start.elapsed().as_secs_f64();
+        self.near_checks += 1;
+        self.near_slack = found.map(|slack| (slack, reach));
+        found.is_some()
+    }
+
     /// Wraps periodic coordinates into `[0, L)` and rebuilds the Verlet list.
     fn rebuild_neighbors(&mut self) {
         let start = Instant::now();
+        self.near_slack = None;
         self.wrap_periodic();
         let friction = self.law.friction > 0.0;
         // The soft scheme keeps its contact history in the list; the hybrid keeps its soft

@@ -115,3 +115,159 @@ proptest! {
         }
     }
 }
+
+/// The displacements of `n` particles since a build: each at most `slow` [m] long, but those of
+/// `fast` particles (some may be drawn twice) `far` / 2 to `far` [m], in random directions.
+fn displacements(
+    rand: &mut impl FnMut() -> f64,
+    n: usize,
+    fast: usize,
+    slow: f64,
+    far: f64,
+) -> Vec<[f64; 3]> {
+    let mut d: Vec<[f64; 3]> = (0..n)
+        .map(|_| {
+            let v = [0, 1, 2].map(|_| rand() - 0.5);
+            let len = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt().max(1e-12);
+            let s = slow * rand() / len;
+            v.map(|c| c * s)
+        })
+        .collect();
+    for _ in 0..fast.min(n) {
+        let i = ((rand() * n as f64) as usize).min(n - 1);
+        let v = [0, 1, 2].map(|_| rand() - 0.5);
+        let len = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt().max(1e-12);
+        let s = far * (0.5 + 0.5 * rand()) / len;
+        d[i] = v.map(|c| c * s);
+    }
+    d
+}
+
+/// The sum of the two largest lengths of `d` [m], as the list check of every step takes it.
+fn two_largest(d: &[[f64; 3]]) -> f64 {
+    let mut len: Vec<f64> = d
+        .iter()
+        .map(|v| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt())
+        .collect();
+    len.sort_unstable_by(|a, b| b.total_cmp(a));
+    len.iter().take(2).sum()
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(256))]
+    /// The finer list check (`NeighborList::holds_near`, pair by pair among near particles,
+    /// which spares the hybrid a rebuild when the two largest displacements belong to particles
+    /// far apart) never passes a list that misses a pair whose gap can now be below `need`
+    /// (whatever the directions of the displacements, which it does not see); its margin
+    /// bounds the displacement sum of every pair within reach of another; and it passes
+    /// whenever the two largest displacements alone show that the list holds. Most particles
+    /// move a little, a few (the fast ones) up to a skin; the list is from the positions before.
+    /// (About one case in six passes where the two largest displacements ask for a rebuild.)
+    #[test]
+    fn near_check_never_passes_a_list_that_misses_a_pair(
+        n in 2usize..600,
+        seed in 0u64..1_000_000,
+        periodic in proptest::array::uniform3(any::<bool>()),
+        bounded in any::<bool>(),
+        skin_rel in 0.05f64..0.5,
+        need_rel in 0.0f64..0.4,
+        slow_rel in 0.0f64..0.3,
+        fast in 0usize..8,
+        far_rel in 0.2f64..1.0,
+        dilute in 1.0f64..4.0,
+    ) {
+        let mut rand = uniform(seed);
+        let r0 = 1e-3;
+        let radii: Vec<f64> = (0..n).map(|_| r0 * (0.75 + 0.5 * rand())).collect();
+        let skin = skin_rel * r0;
+        // Dense enough for near pairs, long enough for one image of each within the cut-off.
+        // (Dilute enough, in some cases, for cells that are not all neighbours.)
+        let l = dilute * (2.0 * r0 * (n as f64 / 0.3).cbrt()).max(12.0 * r0);
+        let domain = if bounded {
+            Domain::new(Some([l, 0.9 * l, 1.1 * l]), periodic).unwrap()
+        } else {
+            Domain::unbounded()
+        };
+        let lengths = domain.lengths.unwrap_or([l; 3]);
+        let x: Vec<[f64; 3]> = (0..n).map(|_| [0, 1, 2].map(|k| rand() * lengths[k])).collect();
+        let mut list = NeighborList::new(skin);
+        list.build(&x, &radii, &domain, &domain.image_shifts(), false);
+        let d = displacements(&mut rand, n, fast, slow_rel * skin, far_rel * skin);
+        let y: Vec<[f64; 3]> = x.iter().zip(&d).map(|(p, v)| [0, 1, 2].map(|k| p[k] + v[k])).collect();
+        let reach = two_largest(&d);
+        let need = need_rel * skin;
+        let got = list.holds_near(&y, &domain, reach, need);
+        if reach + need <= skin {
+            prop_assert!(got.is_some(), "the two largest displacements show that the list holds");
+        }
+        if let Some(slack) = got {
+            prop_assert!(slack >= 0.0);
+            // Only the lengths of the displacements count, so the worst case of each pair is
+            // the one where the two moved straight at each other: every pair outside the list
+            // (a gap of at least the skin at the build) must still be `need` apart then.
+            let len = |v: &[f64; 3]| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+            let shifts = domain.image_shifts();
+            let gap = |i: u32, j: u32, image: u8| {
+                let s = shifts[image as usize];
+                let (a, b) = (x[i as usize], x[j as usize]);
+                len(&[0, 1, 2].map(|k| b[k] + s[k] - a[k])) - radii[i as usize] - radii[j as usize]
+            };
+            let kept: std::collections::BTreeSet<(u32, u32, u8)> = list.pairs().into_iter().collect();
+            for (i, j, image) in brute_force_pairs(&x, &radii, &domain, skin + reach + need) {
+                let moved = len(&d[i as usize]) + len(&d[j as usize]);
+                if !kept.contains(&(i, j, image)) {
+                    prop_assert!(
+                        gap(i, j, image) - moved >= need - 1e-12 * skin,
+                        "pair ({}, {}) outside the list can close to {} (need = {})",
+                        i, j, gap(i, j, image) - moved, need
+                    );
+                }
+                // The margin bounds the sum of every pair near enough to be checked.
+                if gap(i, j, image) < reach + need {
+                    prop_assert!(
+                        moved <= (skin - need - slack) * (1.0 + 1e-12),
+                        "pair ({}, {}) moved {} together, beyond the margin", i, j, moved
+                    );
+                }
+            }
+        }
+    }
+}
+
+/// The finer check spares a rebuild that the two largest displacements ask for when their two
+/// particles are far apart, and asks for it when the same two are neighbours.
+#[test]
+fn near_check_tells_distant_from_neighbouring_fast_particles() {
+    let r0 = 1e-3;
+    let (side, spacing) = (10, 2.5 * r0);
+    let domain = Domain::new(Some([side as f64 * spacing; 3]), [true; 3]).unwrap();
+    let x: Vec<[f64; 3]> = (0..side * side * side)
+        .map(|k| {
+            [k % side, (k / side) % side, k / (side * side)].map(|c| (c as f64 + 0.5) * spacing)
+        })
+        .collect();
+    let n = x.len();
+    let radii = vec![r0; n];
+    let skin = 0.2 * r0;
+    let mut list = NeighborList::new(skin);
+    list.build(&x, &radii, &domain, &domain.image_shifts(), false);
+    // Two particles moved by 0.45 skin each, towards their neighbours in x; need = 0.2 skin:
+    // 0.9 + 0.2 > 1, so the two largest displacements ask for a rebuild.
+    let moved = |a: usize, b: usize| {
+        let mut y = x.clone();
+        y[a][0] += 0.45 * skin;
+        y[b][0] += 0.45 * skin;
+        y
+    };
+    let (reach, need) = (0.9 * skin, 0.2 * skin);
+    // Opposite corners of the box (4.5 spacings apart through the periodic faces at least).
+    let far = moved(0, n / 2 + side / 2 + side * side / 2);
+    let slack = list.holds_near(&far, &domain, reach, need);
+    // Its margin: 0.8 skin less 0.45 skin, and the others did not move.
+    assert!(slack.is_some_and(|s| (s - 0.35 * skin).abs() <= 1e-9 * skin));
+    // Neighbours in x, in the same cell and through the periodic faces: their sum is 0.9 skin.
+    for other in [1, side - 1] {
+        let near = moved(0, other);
+        assert_eq!(list.holds_near(&near, &domain, reach, need), None);
+    }
+}
