@@ -1,9 +1,9 @@
 //! Runs from a stored initial state, so that binaries can be alternated at 10⁶ particles without
 //! generating the box (minutes) for every run:
 //! `staterun gen FILE N` stores the paper's box (phi 0.4, e 1, seed 1) with N particles;
-//! `staterun run FILE STEPS THREADS SCHEME [SORT_EVERY]` builds a simulation from it (arrays
-//! sized exactly, as the Python layer passes them; SORT_EVERY in list builds, the default when
-//! left out) and prints the wall time of STEPS steps and the time by phase. The fourteenth
+//! `staterun run FILE STEPS THREADS SCHEME [SORT_EVERY [SKIN]]` builds a simulation from it
+//! (arrays sized exactly, as the Python layer passes them; SORT_EVERY in list builds, `-` or the
+//! default when left out; SKIN in mean diameters) and prints the wall time of STEPS steps and the time by phase. The fourteenth
 //! session's alternated figures were taken with glibc's mmap threshold at 1 MiB, as the CLI
 //! sets it (`MALLOC_MMAP_THRESHOLD_=1048576` in the environment does the same).
 use hybrid_dem_core::*;
@@ -13,7 +13,8 @@ type Stored = (Vec<vec3::Vec3>, Vec<vec3::Vec3>, Vec<f64>, Vec<f64>, Domain);
 
 fn main() {
     let a: Vec<String> = std::env::args().collect();
-    let usage = "usage: staterun gen FILE N | staterun run FILE STEPS THREADS SCHEME [SORT_EVERY]";
+    let usage =
+        "usage: staterun gen FILE N | staterun run FILE STEPS THREADS SCHEME [SORT_EVERY [SKIN]]";
     let arg = |k: usize| a.get(k).map(String::as_str).expect(usage);
     let path = std::path::Path::new(arg(2));
     match arg(1) {
@@ -36,7 +37,10 @@ fn main() {
             let scheme = Scheme::parse(arg(5)).expect("SCHEME: soft or hybrid");
             let sort_every = a
                 .get(6)
+                .filter(|s| s.as_str() != "-")
                 .map(|s| s.parse().expect("SORT_EVERY: a build count"));
+            // SKIN in mean diameters (the default when left out).
+            let skin_d: Option<f64> = a.get(7).map(|s| s.parse().expect("SKIN: diameters"));
             let bytes = std::fs::read(path).expect("a readable FILE");
             let (x, v, r, rho, domain): Stored =
                 postcard::from_bytes(&bytes).expect("a FILE written by `staterun gen`");
@@ -44,12 +48,14 @@ fn main() {
             // Copies sized exactly (decoding grows its vectors step by step).
             let p = Particles::new(x.to_vec(), v.to_vec(), r.to_vec(), rho.to_vec())
                 .expect("valid particles");
+            let mean_d = 2.0 * p.radii.iter().sum::<f64>() / p.len() as f64;
             drop((x, v, r, rho));
             let params = SimulationParams {
                 threads: Some(threads),
                 scheme,
                 restitution: 1.0,
                 sort_every,
+                skin: skin_d.map(|k| k * mean_d),
                 ..Default::default()
             };
             let mut sim = Simulation::new(p, domain, &params).expect("a valid simulation");
