@@ -244,6 +244,7 @@ def _summary(
         "particle_steps_per_second": sim.n * steps / sim.wall_time if sim.wall_time > 0 else None,
         "neighbor_builds": sim.neighbor_builds,
         "sorts": sim.sorts,
+        "near_checks": sim.near_checks,
         "kinetic_energy_initial": float(trace.kinetic_energy[0]),
         "kinetic_energy_final": float(trace.kinetic_energy[-1]),
         "total_energy_initial": e0,

@@ -464,6 +464,13 @@ class Simulation:
         return int(self._sim.sorts)
 
     @property
+    def near_checks(self) -> int:
+        """Steps at which the hybrid checked its neighbour list pair by pair among near
+        particles, because the two largest displacements since its build asked for a rebuild;
+        those that found it still holding saved a build (the soft sphere makes none)."""
+        return int(self._sim.near_checks)
+
+    @property
     def positions(self) -> np.ndarray:
         """Centre positions (N, 3) [m] (wrapped into the box on periodic axes)."""
         return self._sim.positions

@@ -7,7 +7,9 @@
 //! particle that found it (`upper`, each pair once: the soft scheme's force pass and the hybrid
 //! walk these), then transposed into the partner's (for the hybrid's per-particle tests). The
 //! list stays valid while the two largest displacements since the build sum to less than `skin`
-//! (then no pair can have closed the gap unseen).
+//! (then no pair can have closed the gap unseen); when they do not, the hybrid checks the sums
+//! of near pairs only ([`NeighborList::holds_near`]) before it rebuilds, since at large N the
+//! two largest displacements are those of two particles far apart.
 //!
 //! Per-entry contact state (`touching`, the tangential spring `xi`) lives beside the entry of the
 //! particle that found the pair (its `upper` entries; the transposes carry none) and is carried

@@ -315,6 +315,11 @@ impl Simulation {
     fn sorts(&self) -> u64 {
         self.inner.sorts()
     }
+    /// Finer checks of the hybrid's neighbour list (pair by pair among near particles) so far.
+    #[getter]
+    fn near_checks(&self) -> u64 {
+        self.inner.near_checks()
+    }
     #[getter]
     fn skin(&self) -> f64 {
         self.inner.skin()
