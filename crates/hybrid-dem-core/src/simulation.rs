@@ -1137,17 +1137,17 @@ impl Simulation {
         self.near_checks
     }
 
-    /// Moves the particles into Morton order of the neighbour cells (ties keep the present
-    /// order, so the result is deterministic), and relabels every record that holds a storage
-    /// index. Nothing is done if the order is already right.
+    /// Moves the particles into Morton order of cells one largest diameter wide (ties keep the
+    /// present order, so the result is deterministic), and relabels every record that holds a
+    /// storage index. Nothing is done if the order is already right.
     pub fn sort_particles(&mut self) {
         // The pending events name particles by their present storage index.
         self.flush_events();
+        // The cells of `BoundingBox::generate`'s order, so that a generated box is in order at
+        // the first build. (With the list's cells, 2 R_max + skin, the first sort moved every
+        // particle: 0.2 s at 1e6 particles on one thread, 2 % of a 0.01 s run.)
         let r_max = self.particles.max_radius();
-        let perm = crate::setup::spatial_order(
-            &self.particles.positions,
-            2.0 * r_max + self.neighbors.skin,
-        );
+        let perm = crate::setup::spatial_order(&self.particles.positions, 2.0 * r_max);
         if perm.iter().enumerate().all(|(k, &i)| k == i as usize) {
             return;
         }
