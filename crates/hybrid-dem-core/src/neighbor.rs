@@ -827,21 +827,57 @@ impl NeighborList {
         for (_, x) in outboxes.iter().flatten() {
             lower[x.j as usize] += 1;
         }
+        // The rows' offsets: each chunk's total first, then every chunk's rows from its first
+        // place, in parallel (integers: the same for any split).
+        let totals = par::map(
+            per_chunk.iter().zip(cuts.windows(2)).collect(),
+            |(pc, c)| {
+                let (counts, _) = pc;
+                counts.iter().map(|&k| k as u64).sum::<u64>()
+                    + lower[c[0]..c[1]].iter().map(|&k| k as u64).sum::<u64>()
+            },
+        );
+        let mut firsts = Vec::with_capacity(totals.len());
+        let mut run = 0u64;
+        for t in totals {
+            firsts.push(run as u32);
+            run += t;
+        }
+        assert!(
+            run <= u32::MAX as u64,
+            "a list of {run} entries overflows its u32 offsets"
+        );
         let mut start = std::mem::take(&mut spare.start);
         let mut upper_end = std::mem::take(&mut spare.upper_end);
         start.clear();
         upper_end.clear();
+        fit(&mut start, n + 1);
+        fit(&mut upper_end, n);
         start.push(0u32);
         {
-            let mut i = 0;
-            for (counts, _) in &per_chunk {
-                for &c in counts {
-                    let s0 = *start.last().unwrap();
-                    upper_end.push(s0 + c);
-                    start.push(s0 + c + lower[i]);
-                    i += 1;
+            let starts = par::split_at_cuts(&mut start.spare_capacity_mut()[..n], &cuts);
+            let ends = par::split_at_cuts(&mut upper_end.spare_capacity_mut()[..n], &cuts);
+            let items: Vec<_> = starts
+                .into_iter()
+                .zip(ends)
+                .zip(per_chunk.iter().zip(cuts.windows(2)).zip(&firsts))
+                .collect();
+            let lower = &lower;
+            par::for_each(items, |((st, en), ((pc, c), &first))| {
+                let mut s0 = first;
+                for (k, &cnt) in pc.0.iter().enumerate() {
+                    en[k].write(s0 + cnt);
+                    s0 += cnt + lower[c[0] + k];
+                    st[k].write(s0);
                 }
-            }
+            });
+        }
+        // SAFETY: the chunks cover the n places after the first of `start` and the n of
+        // `upper_end`, and each chunk wrote every one of its places (one per count, and a
+        // chunk has a count per particle).
+        unsafe {
+            start.set_len(n + 1);
+            upper_end.set_len(n);
         }
         drop(lower);
         let total = *start.last().unwrap() as usize;
@@ -990,8 +1026,23 @@ impl NeighborList {
         spare.entries = std::mem::replace(&mut self.entries, entries);
         spare.xi = std::mem::replace(&mut self.xi, xi);
         self.spare = spare;
+        // The positions of this build, copied in parallel (24 MB at 1e6 particles: 8 ms a
+        // build on one thread).
         self.reference.clear();
-        self.reference.extend_from_slice(positions);
+        fit(&mut self.reference, n);
+        {
+            let parts = par::split_at_cuts(&mut self.reference.spare_capacity_mut()[..n], &cuts);
+            par::for_each(
+                parts.into_iter().zip(cuts.windows(2)).collect(),
+                |(out, c)| {
+                    for (o, &x) in out.iter_mut().zip(&positions[c[0]..c[1]]) {
+                        o.write(x);
+                    }
+                },
+            );
+        }
+        // SAFETY: the chunks cover the n places and each wrote every one of its places.
+        unsafe { self.reference.set_len(n) };
         self.builds += 1;
     }
 
