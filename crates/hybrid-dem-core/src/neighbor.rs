@@ -465,12 +465,10 @@ pub struct NeighborList {
     pub reference: Vec<Vec3>,
     /// Number of builds so far.
     pub builds: u64,
-    /// Largest radius at the last build [m] (0 before the first, or after a restart: then
+    /// Largest radius at the last build [m] (0 before the first: then
     /// [`NeighborList::holds_near`] asks for a rebuild).
-    #[serde(skip)]
     r_max: f64,
     /// Bounds of the positions at the last build [m].
-    #[serde(skip)]
     reference_bounds: Bounds,
     /// The half stencil of the last grid shape.
     #[serde(skip)]
@@ -864,6 +862,7 @@ impl NeighborList {
                 .collect();
             let lower = &lower;
             par::for_each(items, |((st, en), ((pc, c), &first))| {
+                assert_eq!(pc.0.len(), st.len(), "a chunk's counts, one per particle");
                 let mut s0 = first;
                 for (k, &cnt) in pc.0.iter().enumerate() {
                     en[k].write(s0 + cnt);
@@ -874,7 +873,7 @@ impl NeighborList {
         }
         // SAFETY: the chunks cover the n places after the first of `start` and the n of
         // `upper_end`, and each chunk wrote every one of its places (one per count, and a
-        // chunk has a count per particle).
+        // chunk has a count per particle: asserted above; a panic there leaves the lengths).
         unsafe {
             start.set_len(n + 1);
             upper_end.set_len(n);

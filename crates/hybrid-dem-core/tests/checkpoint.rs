@@ -36,8 +36,9 @@ fn sim(scheme: Scheme, friction: f64, threads: usize) -> Simulation {
     sim_in(scheme, friction, threads, false)
 }
 
-/// Everything a user can observe of a state, bit for bit.
-fn fingerprint(s: &Simulation) -> (Vec<u64>, String, u64) {
+/// Everything a user can observe of a state, bit for bit, with the step count, the list
+/// builds, re-sorts and finer list checks (the same object continues the same way).
+fn fingerprint(s: &Simulation) -> (Vec<u64>, String, [u64; 4]) {
     let sample = s.sample();
     let p = s.particles();
     let bits = p
@@ -49,7 +50,8 @@ fn fingerprint(s: &Simulation) -> (Vec<u64>, String, u64) {
         .map(|x| x.to_bits())
         .collect();
     let stats = serde_json::to_string(&s.collision_statistics()).unwrap();
-    (bits, format!("{sample:?} {stats}"), s.steps())
+    let counts = [s.steps(), s.neighbor_builds(), s.sorts(), s.near_checks()];
+    (bits, format!("{sample:?} {stats}"), counts)
 }
 
 fn restart_is_bit_identical(scheme: Scheme, friction: f64, first: u64, second: u64, dense: bool) {

@@ -21,6 +21,28 @@ fn uniform(seed: u64) -> impl FnMut() -> f64 {
     }
 }
 
+/// A box of edges `l` times `aspect` [m], each axis walled or periodic, or unbounded space, and
+/// `n` positions uniform in it (in the box's extent when unbounded).
+fn random_box(
+    rand: &mut impl FnMut() -> f64,
+    n: usize,
+    l: f64,
+    aspect: [f64; 3],
+    bounded: bool,
+    periodic: [bool; 3],
+) -> (Domain, Vec<[f64; 3]>) {
+    let domain = if bounded {
+        Domain::new(Some(aspect.map(|a| a * l)), periodic).unwrap()
+    } else {
+        Domain::unbounded()
+    };
+    let lengths = domain.lengths.unwrap_or([l; 3]);
+    let x = (0..n)
+        .map(|_| [0, 1, 2].map(|k| rand() * lengths[k]))
+        .collect();
+    (domain, x)
+}
+
 proptest! {
     #![proptest_config(ProptestConfig::with_cases(64))]
     #[test]
@@ -36,14 +58,7 @@ proptest! {
         let r0 = 1e-3;
         let radii: Vec<f64> = (0..n).map(|_| r0 * (1.0 + spread * (rand() - 0.5))).collect();
         let skin = skin_rel * r0;
-        let l = 30.0 * r0;
-        let domain = if bounded {
-            Domain::new(Some([l, 0.8 * l, 1.2 * l]), periodic).unwrap()
-        } else {
-            Domain::unbounded()
-        };
-        let lengths = domain.lengths.unwrap_or([l; 3]);
-        let x: Vec<[f64; 3]> = (0..n).map(|_| [0, 1, 2].map(|k| rand() * lengths[k])).collect();
+        let (domain, x) = random_box(&mut rand, n, 30.0 * r0, [1.0, 0.8, 1.2], bounded, periodic);
         let mut list = NeighborList::new(skin);
         list.build(&x, &radii, &domain, &domain.image_shifts(), false);
         let oracle = brute_force_pairs(&x, &radii, &domain, skin);
@@ -183,13 +198,7 @@ proptest! {
         // Dense enough for near pairs, long enough for one image of each within the cut-off.
         // (Dilute enough, in some cases, for cells that are not all neighbours.)
         let l = dilute * (2.0 * r0 * (n as f64 / 0.3).cbrt()).max(12.0 * r0);
-        let domain = if bounded {
-            Domain::new(Some([l, 0.9 * l, 1.1 * l]), periodic).unwrap()
-        } else {
-            Domain::unbounded()
-        };
-        let lengths = domain.lengths.unwrap_or([l; 3]);
-        let x: Vec<[f64; 3]> = (0..n).map(|_| [0, 1, 2].map(|k| rand() * lengths[k])).collect();
+        let (domain, x) = random_box(&mut rand, n, l, [1.0, 0.9, 1.1], bounded, periodic);
         let mut list = NeighborList::new(skin);
         list.build(&x, &radii, &domain, &domain.image_shifts(), false);
         let d = displacements(&mut rand, n, fast, slow_rel * skin, far_rel * skin);
