@@ -95,6 +95,18 @@ fn hybrid_restart_mid_run() {
 }
 
 #[test]
+fn hybrid_restart_after_finer_list_checks() {
+    // The checkpoint falls after the hybrid has checked its list pair by pair among near
+    // particles (past the box's initial fallback): the restarted run must go on with the same
+    // list, the same margin of its last check and the same counts.
+    let first = 150;
+    let mut probe = sim(Scheme::Hybrid, 0.0, 1);
+    probe.run_steps(first, 7).unwrap();
+    assert!(probe.near_checks() > 0, "no finer list check in {first} steps");
+    restart_is_bit_identical(Scheme::Hybrid, 0.0, first, 60, false);
+}
+
+#[test]
 fn hybrid_restart_in_and_out_of_the_soft_fallback() {
     // The dense box falls back to the global soft-sphere integration; the checkpoint falls
     // inside a fallback stretch, and the run returns to the hybrid and falls back again after it;
