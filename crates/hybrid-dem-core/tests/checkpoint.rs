@@ -102,7 +102,10 @@ fn hybrid_restart_after_finer_list_checks() {
     let first = 150;
     let mut probe = sim(Scheme::Hybrid, 0.0, 1);
     probe.run_steps(first, 7).unwrap();
-    assert!(probe.near_checks() > 0, "no finer list check in {first} steps");
+    assert!(
+        probe.near_checks() > 0,
+        "no finer list check in {first} steps"
+    );
     restart_is_bit_identical(Scheme::Hybrid, 0.0, first, 60, false);
 }
 
