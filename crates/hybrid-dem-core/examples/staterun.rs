@@ -3,9 +3,10 @@
 //! `staterun gen FILE N` stores the paper's box (phi 0.4, e 1, seed 1) with N particles;
 //! `staterun run FILE STEPS THREADS SCHEME [SORT_EVERY [SKIN]]` builds a simulation from it
 //! (arrays sized exactly, as the Python layer passes them; SORT_EVERY in list builds, `-` or the
-//! default when left out; SKIN in mean diameters) and prints the wall time of STEPS steps and the time by phase. The fourteenth
-//! session's alternated figures were taken with glibc's mmap threshold at 1 MiB, as the CLI
-//! sets it (`MALLOC_MMAP_THRESHOLD_=1048576` in the environment does the same).
+//! default when left out; SKIN in mean diameters) and prints the wall time of STEPS steps, the
+//! list builds, re-sorts and finer list checks, and the time by phase. The fourteenth session's
+//! alternated figures were taken with glibc's mmap threshold at 1 MiB, as the CLI sets it
+//! (`MALLOC_MMAP_THRESHOLD_=1048576` in the environment does the same).
 use hybrid_dem_core::*;
 
 /// Positions [m], velocities [m/s], radii [m], densities [kg/m^3] and the box.
