@@ -8,7 +8,7 @@ use crate::diagnostics::Sample;
 use crate::domain::{Domain, Wall};
 use crate::error::{check, Error, Result};
 use crate::integrate::hybrid::{self, HybridState, StepContext};
-use crate::integrate::soft::{self, ForceInputs, ForceOutputs, Load, Reaction};
+use crate::integrate::soft::{self, ForceInputs, ForceOutputs, Load, Reaction, Sphere};
 use crate::integrate::Scheme;
 use crate::neighbor::{larger, NeighborList, Top2};
 use crate::par::{self, split_at_cuts};
@@ -152,6 +152,7 @@ pub const FALLBACK_MAX_STRETCH: u64 = 1024;
 /// One chunk of the soft scheme's kick-drift pass (see `Simulation::kick_drift`).
 struct KickDriftChunk<'a> {
     x: &'a mut [Vec3],
+    spheres: &'a mut [Sphere],
     v: &'a mut [Vec3],
     w: &'a mut [Vec3],
     loads: &'a [Load],
@@ -179,6 +180,7 @@ impl KickDriftChunk<'_> {
         let mut first_bad = usize::MAX;
         let n = self.x.len();
         let (v, w, loads) = (&mut self.v[..n], &mut self.w[..n], &self.loads[..n]);
+        let spheres = &mut self.spheres[..n];
         let (im, ii, radii, refs) = (
             &self.inv_m[..n],
             &self.inv_i[..n],
@@ -201,6 +203,7 @@ impl KickDriftChunk<'_> {
             self.x[k] = p;
             speed2 = larger(speed2, vec3::norm2(vk));
             let r = radii[k];
+            spheres[k] = Sphere { x: p, r };
             // A centre beyond a wall by more than its radius has left the box; the open bounds
             // of other axes are infinite, and NaN fails every comparison, so one test covers
             // both.
@@ -334,6 +337,14 @@ pub struct Simulation {
     /// scratch, empty between steps, sized by `restore_derived`).
     #[serde(skip)]
     reaction_buffers: Vec<Vec<Reaction>>,
+    /// The soft scheme's positions and radii packed for its force pass (see [`Sphere`]):
+    /// written by the kick-drift pass; `spheres_fresh` while they are the present positions
+    /// (a list build, which may wrap or re-sort them, or a force pass ends that). Scratch,
+    /// allocated by the first soft step (the hybrid does not pay for it).
+    #[serde(skip)]
+    spheres: Vec<Sphere>,
+    #[serde(skip)]
+    spheres_fresh: bool,
     tracker: CollisionTracker,
     /// State of the hybrid scheme (`None` for the soft scheme).
     hybrid: Option<HybridState>,
@@ -416,6 +427,8 @@ impl Simulation {
             },
             change_buffers: Vec::new(),
             reaction_buffers: Vec::new(),
+            spheres: Vec::new(),
+            spheres_fresh: false,
             tracker: CollisionTracker::new(n),
             hybrid: (params.scheme == Scheme::Hybrid).then(|| HybridState::new(n, params.n_sub)),
             events: Vec::new(),
@@ -1043,12 +1056,15 @@ impl Simulation {
     fn kick_drift(&mut self, h: f64) -> Result<(f64, f64)> {
         let (lo, hi) = self.wall_planes();
         let p = &mut self.particles;
+        self.spheres.resize(p.len(), Sphere::default());
         let g = self.gravity;
         let x = split_at_cuts(&mut p.positions, &self.cuts);
+        let spheres = split_at_cuts(&mut self.spheres, &self.cuts);
         let v = split_at_cuts(&mut p.velocities, &self.cuts);
         let w = split_at_cuts(&mut p.angular_velocities, &self.cuts);
         let items: Vec<_> = x
             .into_iter()
+            .zip(spheres)
             .zip(v)
             .zip(w)
             .zip(self.cuts.windows(2))
@@ -1057,10 +1073,11 @@ impl Simulation {
         let rotate = self.law.friction > 0.0;
         let (refs, radii) = (&self.neighbors.reference, &p.radii);
         let pending = self.pending_kick;
-        let results = par::map(items, |(((x, v), w), c)| {
+        let results = par::map(items, |((((x, spheres), v), w), c)| {
             let (i0, i1) = (c[0], c[1]);
             let chunk = KickDriftChunk {
                 x,
+                spheres,
                 v,
                 w,
                 loads: &loads[i0..i1],
@@ -1079,6 +1096,7 @@ impl Simulation {
             (scan.0, scan.1, scan.2.map(|k| i0 + k))
         });
         self.pending_kick = false;
+        self.spheres_fresh = true;
         if let Some(i) = results.iter().find_map(|r| r.2) {
             let x = self.particles.positions[i];
             let what = if vec3::is_finite(x) && vec3::is_finite(self.particles.velocities[i]) {
@@ -1244,6 +1262,7 @@ impl Simulation {
     fn rebuild_neighbors(&mut self) {
         let start = Instant::now();
         self.near_slack = None;
+        self.spheres_fresh = false;
         self.wrap_periodic();
         let friction = self.law.friction > 0.0;
         // The soft scheme keeps its contact history in the list; the hybrid keeps its soft
@@ -1265,13 +1284,17 @@ impl Simulation {
     /// `h` [s]: the step over which springs grow and dissipation accrues (0 at the start);
     /// `kick` [s]: the step these forces act over; `band` [m]: see `ForceInputs::band`.
     fn compute_forces(&mut self, h: f64, kick: f64, band: f64) {
+        if !self.spheres_fresh {
+            self.pack_spheres();
+        }
+        // Consumed: the next pass needs the next kick-drift's positions.
+        self.spheres_fresh = false;
         let (wall_lo, wall_hi) = self.wall_planes();
         let p = &self.particles;
         let inp = ForceInputs {
-            positions: &p.positions,
+            spheres: &self.spheres,
             velocities: &p.velocities,
             angular_velocities: &p.angular_velocities,
-            radii: &p.radii,
             masses: &p.masses,
             law: &self.law,
             shifts: &self.shifts,
@@ -1346,8 +1369,7 @@ impl Simulation {
                     let a = i + SOFT_PREFETCH_AHEAD;
                     let (lo, hi) = (starts[a] as usize - base, upper_end[a] as usize - base);
                     for ea in &e[lo..hi] {
-                        par::prefetch(&inp.positions[ea.j as usize]);
-                        par::prefetch(&inp.radii[ea.j as usize]);
+                        par::prefetch(&inp.spheres[ea.j as usize]);
                     }
                 }
                 // The pairs that i found itself: each pair once (see `soft`).
@@ -1376,6 +1398,24 @@ impl Simulation {
         // All ends of this evaluation before any start, whatever chunk reported them: a
         // contact that ended and one that started here never coexisted.
         self.tracker.apply_batches(&self.change_buffers);
+    }
+
+    /// Packs the present positions and radii for the force pass (after a list build, or
+    /// before the first pass).
+    fn pack_spheres(&mut self) {
+        let p = &self.particles;
+        self.spheres.resize(p.len(), Sphere::default());
+        let parts = split_at_cuts(&mut self.spheres, &self.cuts);
+        let items: Vec<_> = parts.into_iter().zip(self.cuts.windows(2)).collect();
+        par::for_each(items, |(s, c)| {
+            for (k, s) in s.iter_mut().enumerate() {
+                let i = c[0] + k;
+                *s = Sphere {
+                    x: p.positions[i],
+                    r: p.radii[i],
+                };
+            }
+        });
     }
 
     /// Adds the partners' shares of the pair contacts queued by the force pass (see

@@ -40,12 +40,22 @@ pub struct Load {
     pub torque: Vec3,
 }
 
+/// A particle's position [m] and radius [m] side by side, 32-byte aligned: the force pass reads
+/// them for every list partner, and at large N most partners' data is not in cache; packed, a
+/// partner costs one cache line instead of two or three (position and radius apart).
+#[repr(C, align(32))]
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Sphere {
+    pub x: Vec3,
+    pub r: f64,
+}
+
 /// Read-only inputs of the force kernel.
 pub struct ForceInputs<'a> {
-    pub positions: &'a [Vec3],
+    /// Positions [m] and radii [m], packed (see [`Sphere`]).
+    pub spheres: &'a [Sphere],
     pub velocities: &'a [Vec3],
     pub angular_velocities: &'a [Vec3],
-    pub radii: &'a [f64],
     pub masses: &'a [f64],
     pub law: &'a ContactLaw,
     pub shifts: &'a [Vec3; 27],
@@ -137,18 +147,17 @@ struct Sums {
 
 #[inline(always)]
 fn forces_of<const BAND: bool>(i: usize, inp: &ForceInputs, mut out: ForceOutputs) {
-    let xi_pos = inp.positions[i];
-    let r_i = inp.radii[i];
+    let Sphere { x: xi_pos, r: r_i } = inp.spheres[i];
     let mut sums = Sums::default();
     // Most entries neither touch nor come within the gap band: the loop only measures them, and
     // the rare others take `pair_entry` (out of line, so that this loop keeps its few values in
     // registers). The sums are taken in entry order either way.
-    let (positions, radii, shifts) = (inp.positions, inp.radii, inp.shifts);
+    let (spheres, shifts) = (inp.spheres, inp.shifts);
     let band = if BAND { inp.band } else { 0.0 };
     let periodic = inp.periodic;
     for k in 0..out.entries.len() {
         let e = out.entries[k];
-        let x_j = positions[e.j as usize];
+        let Sphere { x: x_j, r: r_j } = spheres[e.j as usize];
         // Without periodic axes every image is the identity, whose shift is zero.
         let x_j = if periodic {
             vec3::add(x_j, shifts[e.image as usize])
@@ -156,7 +165,7 @@ fn forces_of<const BAND: bool>(i: usize, inp: &ForceInputs, mut out: ForceOutput
             x_j
         };
         let d = vec3::sub(x_j, xi_pos);
-        let reach = r_i + radii[e.j as usize] + band;
+        let reach = r_i + r_j + band;
         if (vec3::norm2(d) < reach * reach) | e.touching {
             pair_entry::<BAND>(i, k, inp, &mut out, &mut sums);
         }
@@ -194,14 +203,12 @@ fn pair_entry<const BAND: bool>(
 ) {
     let e = &mut out.entries[k];
     let j = e.j as usize;
-    let d = vec3::sub(
-        vec3::add(inp.positions[j], inp.shifts[e.image as usize]),
-        inp.positions[i],
-    );
-    let sigma = inp.radii[i] + inp.radii[j];
+    let (s_i, s_j) = (inp.spheres[i], inp.spheres[j]);
+    let d = vec3::sub(vec3::add(s_j.x, inp.shifts[e.image as usize]), s_i.x);
+    let (r_i, r_j) = (s_i.r, s_j.r);
+    let sigma = r_i + r_j;
     let dist2 = vec3::norm2(d);
     let v_i = inp.velocities[i];
-    let r_i = inp.radii[i];
     let m_i = inp.masses[i];
     let friction = inp.law.friction > 0.0;
     let reach = if BAND { sigma + inp.band } else { sigma };
@@ -213,7 +220,7 @@ fn pair_entry<const BAND: bool>(
         let delta = sigma - dist;
         let spin = vec3::add(
             vec3::scale(w_i, r_i),
-            vec3::scale(inp.angular_velocities[j], inp.radii[j]),
+            vec3::scale(inp.angular_velocities[j], r_j),
         );
         let g = vec3::add(vec3::sub(v_i, inp.velocities[j]), vec3::cross(spin, n));
         let m_eff = effective_mass(m_i, inp.masses[j]);
@@ -241,7 +248,7 @@ fn pair_entry<const BAND: bool>(
             load: Load {
                 force: vec3::neg(cf.force),
                 torque: if friction {
-                    vec3::scale(t_n, inp.radii[j])
+                    vec3::scale(t_n, r_j)
                 } else {
                     vec3::ZERO
                 },
@@ -302,10 +309,9 @@ fn wall_contacts<const BAND: bool>(
     out: &mut ForceOutputs,
     sums: &mut Sums,
 ) {
-    let xi_pos = inp.positions[i];
+    let Sphere { x: xi_pos, r: r_i } = inp.spheres[i];
     let v_i = inp.velocities[i];
     let w_i = inp.angular_velocities[i];
-    let r_i = inp.radii[i];
     let m_i = inp.masses[i];
     let friction = inp.law.friction > 0.0;
     let load = &mut sums.load;
