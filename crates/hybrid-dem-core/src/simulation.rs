@@ -8,7 +8,7 @@ use crate::diagnostics::Sample;
 use crate::domain::{Domain, Wall};
 use crate::error::{check, Error, Result};
 use crate::integrate::hybrid::{self, HybridState, StepContext};
-use crate::integrate::soft::{self, ForceInputs, ForceOutputs, Load, Reaction, Sphere};
+use crate::integrate::soft::{self, ForceInputs, ForceOutputs, Reaction, Sphere};
 use crate::integrate::Scheme;
 use crate::neighbor::{larger, NeighborList, Top2};
 use crate::par::{self, split_at_cuts};
@@ -155,7 +155,9 @@ struct KickDriftChunk<'a> {
     spheres: &'a mut [Sphere],
     v: &'a mut [Vec3],
     w: &'a mut [Vec3],
-    loads: &'a [Load],
+    forces: &'a [Vec3],
+    /// Empty unless `ROTATE`.
+    torques: &'a [Vec3],
     inv_m: &'a [f64],
     inv_i: &'a [f64],
     radii: &'a [f64],
@@ -179,7 +181,8 @@ impl KickDriftChunk<'_> {
         let mut speed2 = 0.0f64;
         let mut first_bad = usize::MAX;
         let n = self.x.len();
-        let (v, w, loads) = (&mut self.v[..n], &mut self.w[..n], &self.loads[..n]);
+        let (v, w, forces) = (&mut self.v[..n], &mut self.w[..n], &self.forces[..n]);
+        let torques = if ROTATE { &self.torques[..n] } else { &[][..] };
         let spheres = &mut self.spheres[..n];
         let (im, ii, radii, refs) = (
             &self.inv_m[..n],
@@ -191,10 +194,11 @@ impl KickDriftChunk<'_> {
             // On copies: the scans below would otherwise reload the vectors just stored in
             // pieces, a store-forwarding stall per particle.
             let (mut vk, mut wk) = (v[k], w[k]);
+            let t = if ROTATE { torques[k] } else { vec3::ZERO };
             if PENDING {
-                soft::half_kick(&mut vk, &mut wk, &loads[k], im[k], ii[k], g, h, ROTATE);
+                soft::half_kick(&mut vk, &mut wk, &forces[k], &t, im[k], ii[k], g, h, ROTATE);
             }
-            soft::half_kick(&mut vk, &mut wk, &loads[k], im[k], ii[k], g, h, ROTATE);
+            soft::half_kick(&mut vk, &mut wk, &forces[k], &t, im[k], ii[k], g, h, ROTATE);
             let p = vec3::axpy(self.x[k], h, vk);
             v[k] = vk;
             if ROTATE {
@@ -328,7 +332,10 @@ pub struct Simulation {
     neighbors: NeighborList,
     shifts: [Vec3; 27],
     cuts: Vec<usize>,
-    loads: Vec<Load>,
+    /// The soft scheme's force [N] and torque [N m] on each particle from the last force
+    /// pass (torques only with friction: without, every torque is zero).
+    forces: Vec<Vec3>,
+    torques: Vec<Vec3>,
     dissipated: Vec<[f64; 2]>,
     wall_touching: Vec<u8>,
     wall_xi: Vec<[Vec3; 3]>,
@@ -417,7 +424,8 @@ impl Simulation {
             cuts: par::chunk_cuts(n),
             // Per-particle force, dissipation and wall-contact records of the soft scheme; the
             // hybrid keeps its own (smaller) records, so it does not pay for these.
-            loads: vec![Load::default(); if soft { n } else { 0 }],
+            forces: vec![vec3::ZERO; if soft { n } else { 0 }],
+            torques: vec![vec3::ZERO; if soft && friction { n } else { 0 }],
             dissipated: vec![[0.0; 2]; if soft { n } else { 0 }],
             wall_touching: vec![0; if soft { n } else { 0 }],
             wall_xi: if friction {
@@ -798,8 +806,11 @@ impl Simulation {
         fb.active = true;
         fb.entries += 1;
         let n = self.particles.len();
-        if self.loads.len() != n {
-            self.loads = vec![Load::default(); n];
+        if self.forces.len() != n {
+            self.forces = vec![vec3::ZERO; n];
+            if self.law.friction > 0.0 {
+                self.torques = vec![vec3::ZERO; n];
+            }
             self.dissipated = vec![[0.0; 2]; n];
             self.wall_touching = vec![0; n];
         }
@@ -1038,12 +1049,16 @@ impl Simulation {
         let v = split_at_cuts(&mut p.velocities, &self.cuts);
         let w = split_at_cuts(&mut p.angular_velocities, &self.cuts);
         let items: Vec<_> = v.into_iter().zip(w).zip(self.cuts.windows(2)).collect();
-        let (loads, im, ii) = (&self.loads, &p.inv_masses, &p.inv_inertias);
+        let (forces, torques) = (&self.forces, &self.torques);
+        let (im, ii) = (&p.inv_masses, &p.inv_inertias);
         let rotate = self.law.friction > 0.0;
         par::for_each(items, |((v, w), c)| {
             for k in 0..v.len() {
                 let i = c[0] + k;
-                soft::half_kick(&mut v[k], &mut w[k], &loads[i], im[i], ii[i], g, h, rotate);
+                let t = if rotate { torques[i] } else { vec3::ZERO };
+                soft::half_kick(
+                    &mut v[k], &mut w[k], &forces[i], &t, im[i], ii[i], g, h, rotate,
+                );
             }
         });
     }
@@ -1069,7 +1084,8 @@ impl Simulation {
             .zip(w)
             .zip(self.cuts.windows(2))
             .collect();
-        let (loads, im, ii) = (&self.loads, &p.inv_masses, &p.inv_inertias);
+        let (forces, torques) = (&self.forces, &self.torques);
+        let (im, ii) = (&p.inv_masses, &p.inv_inertias);
         let rotate = self.law.friction > 0.0;
         let (refs, radii) = (&self.neighbors.reference, &p.radii);
         let pending = self.pending_kick;
@@ -1080,7 +1096,8 @@ impl Simulation {
                 spheres,
                 v,
                 w,
-                loads: &loads[i0..i1],
+                forces: &forces[i0..i1],
+                torques: if rotate { &torques[i0..i1] } else { &[] },
                 inv_m: &im[i0..i1],
                 inv_i: &ii[i0..i1],
                 radii: &radii[i0..i1],
@@ -1181,7 +1198,8 @@ impl Simulation {
         let (perm, inv) = (&perm, &inv);
         let (particles, neighbors) = (&mut self.particles, &mut self.neighbors);
         let (tracker, hybrid) = (&mut self.tracker, self.hybrid.as_mut());
-        let (loads, dissipated) = (&mut self.loads, &mut self.dissipated);
+        let (forces, torques) = (&mut self.forces, &mut self.torques);
+        let dissipated = &mut self.dissipated;
         let (wall_touching, wall_xi) = (&mut self.wall_touching, &mut self.wall_xi);
         par::join(
             || neighbors.permute(perm, inv),
@@ -1191,7 +1209,8 @@ impl Simulation {
                     || {
                         let mut done = Vec::new();
                         tracker.permute(perm, inv);
-                        permute_in_place(loads, perm, &mut done);
+                        permute_in_place(forces, perm, &mut done);
+                        permute_in_place(torques, perm, &mut done);
                         permute_in_place(dissipated, perm, &mut done);
                         permute_in_place(wall_touching, perm, &mut done);
                         permute_in_place(wall_xi, perm, &mut done);
@@ -1290,6 +1309,7 @@ impl Simulation {
         // Consumed: the next pass needs the next kick-drift's positions.
         self.spheres_fresh = false;
         let (wall_lo, wall_hi) = self.wall_planes();
+        let friction = self.law.friction > 0.0;
         let p = &self.particles;
         let inp = ForceInputs {
             spheres: &self.spheres,
@@ -1311,10 +1331,14 @@ impl Simulation {
         let cuts = &self.cuts;
         let nl = &mut self.neighbors;
         let entry_cuts: Vec<usize> = cuts.iter().map(|&i| nl.start[i] as usize).collect();
-        let loads = split_at_cuts(&mut self.loads, cuts);
+        let forces = split_at_cuts(&mut self.forces, cuts);
+        let mut torques = if friction {
+            split_at_cuts(&mut self.torques, cuts)
+        } else {
+            Vec::new()
+        };
         let diss = split_at_cuts(&mut self.dissipated, cuts);
         let entries = split_at_cuts(&mut nl.entries, &entry_cuts);
-        let friction = self.law.friction > 0.0;
         let mut xi = if friction {
             split_at_cuts(&mut nl.xi, &entry_cuts)
         } else {
@@ -1327,7 +1351,7 @@ impl Simulation {
         };
         let touching = split_at_cuts(&mut self.wall_touching, cuts);
         let (starts, upper_end) = (&nl.start, &nl.upper_end);
-        let items: Vec<_> = loads
+        let items: Vec<_> = forces
             .into_iter()
             .zip(diss)
             .zip(entries)
@@ -1338,7 +1362,12 @@ impl Simulation {
                     .zip(self.reaction_buffers.iter_mut()),
             )
             .enumerate()
-            .map(|(c, ((((l, d), e), t), ch))| {
+            .map(|(c, ((((f, d), e), t), ch))| {
+                let tq = if friction {
+                    Some(std::mem::take(&mut torques[c]))
+                } else {
+                    None
+                };
                 let x = if friction {
                     Some(std::mem::take(&mut xi[c]))
                 } else {
@@ -1349,7 +1378,7 @@ impl Simulation {
                 } else {
                     None
                 };
-                (c, l, d, e, t, ch, x, wx)
+                (c, (f, tq), d, e, t, ch, x, wx)
             })
             .collect();
         // From about SOFT_PREFETCH_MIN particles on the partners' positions and radii are
@@ -1358,42 +1387,48 @@ impl Simulation {
         // 1e6 particles, 6 % at 1e5). Below that they sit in cache, where such hints cost (the
         // hybrid's stamp scan measured 10 % slower at 4000).
         let prefetch = self.particles.len() >= SOFT_PREFETCH_MIN;
-        par::for_each(items, |(c, l, d, e, t, (ch, re), mut x, mut wx)| {
-            ch.clear();
-            re.clear();
-            let first = cuts[c];
-            let base = starts[first] as usize;
-            for k in 0..l.len() {
-                let i = first + k;
-                if prefetch && k + SOFT_PREFETCH_AHEAD < l.len() {
-                    let a = i + SOFT_PREFETCH_AHEAD;
-                    let (lo, hi) = (starts[a] as usize - base, upper_end[a] as usize - base);
-                    for ea in &e[lo..hi] {
-                        par::prefetch(&inp.spheres[ea.j as usize]);
+        par::for_each(
+            items,
+            |(c, (f, mut tq), d, e, t, (ch, re), mut x, mut wx)| {
+                ch.clear();
+                re.clear();
+                let first = cuts[c];
+                let base = starts[first] as usize;
+                for k in 0..f.len() {
+                    let i = first + k;
+                    if prefetch && k + SOFT_PREFETCH_AHEAD < f.len() {
+                        let a = i + SOFT_PREFETCH_AHEAD;
+                        let (lo, hi) = (starts[a] as usize - base, upper_end[a] as usize - base);
+                        for ea in &e[lo..hi] {
+                            par::prefetch(&inp.spheres[ea.j as usize]);
+                        }
+                    }
+                    // The pairs that i found itself: each pair once (see `soft`).
+                    let (lo, hi) = (starts[i] as usize - base, upper_end[i] as usize - base);
+                    let xi_i: &mut [Vec3] = match x.as_deref_mut() {
+                        Some(s) => &mut s[lo..hi],
+                        None => &mut [],
+                    };
+                    let load = soft::particle_forces(
+                        i,
+                        &inp,
+                        ForceOutputs {
+                            dissipated: &mut d[k],
+                            entries: &mut e[lo..hi],
+                            xi: xi_i,
+                            wall_touching: &mut t[k],
+                            wall_xi: wx.as_deref_mut().map(|s| &mut s[k]),
+                            changes: ch,
+                            reactions: re,
+                        },
+                    );
+                    f[k] = load.force;
+                    if let Some(tq) = tq.as_deref_mut() {
+                        tq[k] = load.torque;
                     }
                 }
-                // The pairs that i found itself: each pair once (see `soft`).
-                let (lo, hi) = (starts[i] as usize - base, upper_end[i] as usize - base);
-                let xi_i: &mut [Vec3] = match x.as_deref_mut() {
-                    Some(s) => &mut s[lo..hi],
-                    None => &mut [],
-                };
-                soft::particle_forces(
-                    i,
-                    &inp,
-                    ForceOutputs {
-                        load: &mut l[k],
-                        dissipated: &mut d[k],
-                        entries: &mut e[lo..hi],
-                        xi: xi_i,
-                        wall_touching: &mut t[k],
-                        wall_xi: wx.as_deref_mut().map(|s| &mut s[k]),
-                        changes: ch,
-                        reactions: re,
-                    },
-                );
-            }
-        });
+            },
+        );
         self.apply_reactions();
         // All ends of this evaluation before any start, whatever chunk reported them: a
         // contact that ended and one that started here never coexisted.
@@ -1423,11 +1458,12 @@ impl Simulation {
     fn apply_reactions(&mut self) {
         let total: usize = self.reaction_buffers.iter().map(Vec::len).sum();
         // Few reactions (a gas): one serial pass is cheaper than grouping them.
-        let grouped = total > self.loads.len() / 8;
+        let grouped = total > self.forces.len() / 8;
         apply_reactions(
             &self.reaction_buffers,
             &self.cuts,
-            &mut self.loads,
+            &mut self.forces,
+            &mut self.torques,
             &mut self.dissipated,
             grouped,
         );
@@ -1554,7 +1590,8 @@ impl Simulation {
 
 /// t_coll [s] of the lightest particle pair (E6), or of the wall contact for a single particle.
 /// Adds the partners' shares of the pair contacts (`bufs`, one list per particle chunk of
-/// `cuts`) to their `loads` and dissipation `diss`, in the order of the chunks and, within a
+/// `cuts`) to their `forces`, `torques` (empty without friction: every torque is zero) and
+/// dissipation `diss`, in the order of the chunks and, within a
 /// chunk, of the force pass, so that every particle's sum has the same order for any thread
 /// count. `grouped`: grouped by partner with a sort that keeps that order, and added in
 /// parallel over the particle chunks (for many reactions: dense packings); else one serial
@@ -1562,20 +1599,24 @@ impl Simulation {
 fn apply_reactions(
     bufs: &[Vec<Reaction>],
     cuts: &[usize],
-    loads: &mut [Load],
+    forces: &mut [Vec3],
+    torques: &mut [Vec3],
     diss: &mut [[f64; 2]],
     grouped: bool,
 ) {
-    let add = |load: &mut Load, d: &mut [f64; 2], r: &Reaction| {
-        load.force = vec3::add(load.force, r.load.force);
-        load.torque = vec3::add(load.torque, r.load.torque);
+    let add = |f: &mut Vec3, t: Option<&mut Vec3>, d: &mut [f64; 2], r: &Reaction| {
+        *f = vec3::add(*f, r.load.force);
+        if let Some(t) = t {
+            *t = vec3::add(*t, r.load.torque);
+        }
         d[0] += r.dissipated[0];
         d[1] += r.dissipated[1];
     };
+    let rotate = !torques.is_empty();
     if !grouped {
         for r in bufs.iter().flatten() {
             let j = r.j as usize;
-            add(&mut loads[j], &mut diss[j], r);
+            add(&mut forces[j], torques.get_mut(j), &mut diss[j], r);
         }
         return;
     }
@@ -1591,20 +1632,26 @@ fn apply_reactions(
     // The key orders every field (chunk, then place in it, break the ties of j in the pass
     // order), so the unstable sort gives the one order of a stable sort by j.
     par::sort_unstable_by(&mut order, |a, b| a.cmp(b));
-    let items: Vec<_> = split_at_cuts(loads, cuts)
+    let t = if rotate {
+        split_at_cuts(torques, cuts)
+    } else {
+        (1..cuts.len()).map(|_| &mut [][..]).collect()
+    };
+    let items: Vec<_> = split_at_cuts(forces, cuts)
         .into_iter()
+        .zip(t)
         .zip(split_at_cuts(diss, cuts))
         .zip(cuts.windows(2))
         .collect();
     let order = &order;
-    par::for_each(items, |((l, d), c)| {
+    par::for_each(items, |(((f, t), d), c)| {
         let (i0, i1) = (c[0] as u32, c[1] as u32);
         let from = order.partition_point(|o| o.0 < i0);
         let to = order.partition_point(|o| o.0 < i1);
         for &(j, chunk, k) in &order[from..to] {
             let r = &bufs[chunk as usize][k as usize];
             let jj = (j - i0) as usize;
-            add(&mut l[jj], &mut d[jj], r);
+            add(&mut f[jj], t.get_mut(jj), &mut d[jj], r);
         }
     });
 }
@@ -1806,7 +1853,8 @@ fn validate_geometry(p: &mut Particles, domain: &Domain, skin: f64) -> Result<()
 
 #[cfg(test)]
 mod tests {
-    use super::{apply_reactions, par, Load, Reaction, Top2};
+    use super::{apply_reactions, par, Reaction, Top2};
+    use crate::integrate::soft::Load;
 
     #[test]
     fn grouped_reactions_sum_as_the_serial_pass_on_any_thread_count() {
@@ -1834,21 +1882,26 @@ mod tests {
                     .collect()
             })
             .collect();
-        let start = |k: usize| (vec![Load::default(); k], vec![[0.0; 2]; k]);
-        let (mut l0, mut d0) = start(n);
-        apply_reactions(&bufs, &cuts, &mut l0, &mut d0, false);
+        let start = |k: usize| (vec![[0.0; 3]; k], vec![[0.0; 3]; k], vec![[0.0; 2]; k]);
+        let (mut f0, mut t0, mut d0) = start(n);
+        apply_reactions(&bufs, &cuts, &mut f0, &mut t0, &mut d0, false);
         for threads in [1, 2] {
             let pool = rayon::ThreadPoolBuilder::new()
                 .num_threads(threads)
                 .build()
                 .unwrap();
-            let (mut l1, mut d1) = start(n);
-            pool.install(|| apply_reactions(&bufs, &cuts, &mut l1, &mut d1, true));
-            assert_eq!(l0, l1, "{threads} threads");
+            let (mut f1, mut t1, mut d1) = start(n);
+            pool.install(|| apply_reactions(&bufs, &cuts, &mut f1, &mut t1, &mut d1, true));
+            assert_eq!(f0, f1, "{threads} threads");
+            assert_eq!(t0, t1, "{threads} threads");
             assert_eq!(d0, d1, "{threads} threads");
+            // Without friction there is no torque array: the forces are the same.
+            let (mut f2, _, mut d2) = start(n);
+            pool.install(|| apply_reactions(&bufs, &cuts, &mut f2, &mut [], &mut d2, true));
+            assert_eq!(f0, f2, "{threads} threads, no torques");
         }
         // About 2.8 reactions per particle: most particles sum several.
-        let hit = l0.iter().filter(|l| l.force != [0.0; 3]).count();
+        let hit = f0.iter().filter(|&&f| f != [0.0; 3]).count();
         assert!(hit > 9 * n / 10, "only {hit} particles got a reaction");
     }
 

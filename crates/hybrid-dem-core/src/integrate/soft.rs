@@ -106,7 +106,6 @@ pub struct Reaction {
 
 /// Mutable per-particle outputs of the force kernel.
 pub struct ForceOutputs<'a> {
-    pub load: &'a mut Load,
     /// Energy dissipated so far by this particle's contacts, (normal, tangential) [J]; a pair's
     /// loss is split half and half between its two particles.
     pub dissipated: &'a mut [f64; 2],
@@ -126,9 +125,10 @@ pub struct ForceOutputs<'a> {
     pub reactions: &'a mut Vec<Reaction>,
 }
 
-/// Sums the contact forces on particle `i` and updates its contact state (E29-E31).
+/// Sums the contact forces on particle `i` and updates its contact state (E29-E31); returns
+/// the force and torque of its own pairs (the partners' reactions are added after the pass).
 #[inline]
-pub fn particle_forces(i: usize, inp: &ForceInputs, out: ForceOutputs) {
+pub fn particle_forces(i: usize, inp: &ForceInputs, out: ForceOutputs) -> Load {
     // Without damping there is no gap band: a loop without its tests.
     if inp.band > 0.0 {
         forces_of::<true>(i, inp, out)
@@ -146,7 +146,7 @@ struct Sums {
 }
 
 #[inline(always)]
-fn forces_of<const BAND: bool>(i: usize, inp: &ForceInputs, mut out: ForceOutputs) {
+fn forces_of<const BAND: bool>(i: usize, inp: &ForceInputs, mut out: ForceOutputs) -> Load {
     let Sphere { x: xi_pos, r: r_i } = inp.spheres[i];
     let mut sums = Sums::default();
     // Most entries neither touch nor come within the gap band: the loop only measures them, and
@@ -183,12 +183,12 @@ fn forces_of<const BAND: bool>(i: usize, inp: &ForceInputs, mut out: ForceOutput
     if near | (*out.wall_touching != 0) {
         wall_contacts::<BAND>(i, inp, &mut out, &mut sums);
     }
-    *out.load = sums.load;
     // Adding zero changes no sum (none is -0): most particles dissipate nothing.
     if sums.diss != [0.0; 2] {
         out.dissipated[0] += sums.diss[0];
         out.dissipated[1] += sums.diss[1];
     }
+    sums.load
 }
 
 /// Entry `k` of particle `i` that touches, has just stopped touching, or is within the gap
@@ -390,7 +390,8 @@ fn wall_contacts<const BAND: bool>(
 pub fn half_kick(
     v: &mut Vec3,
     w: &mut Vec3,
-    load: &Load,
+    force: &Vec3,
+    torque: &Vec3,
     inv_m: f64,
     inv_i: f64,
     gravity: Vec3,
@@ -399,11 +400,11 @@ pub fn half_kick(
 ) {
     let hh = 0.5 * h;
     for k in 0..3 {
-        v[k] += (load.force[k] * inv_m + gravity[k]) * hh;
+        v[k] += (force[k] * inv_m + gravity[k]) * hh;
     }
     if rotate {
         for k in 0..3 {
-            w[k] += load.torque[k] * inv_i * hh;
+            w[k] += torque[k] * inv_i * hh;
         }
     }
 }
