@@ -5,7 +5,8 @@
 //! gap is below `skin`: `|x_j + s - x_i| < R_i + R_j + skin`. Each pair is found once (a half
 //! stencil over cell-sorted positions) and stored from both sides: first in the list of the
 //! particle that found it (`upper`, each pair once: the soft scheme's force pass and the hybrid
-//! walk these), then transposed into the partner's (for the hybrid's per-particle tests). The
+//! walk these), then transposed into the partner's (for the hybrid's per-particle tests; the
+//! soft scheme's lists, `half`, keep no transposes). The
 //! list stays valid while the two largest displacements since the build sum to less than `skin`
 //! (then no pair can have closed the gap unseen); when they do not, the hybrid checks the sums
 //! of near pairs only ([`NeighborList::holds_near`]) before it rebuilds, since at large N the
@@ -465,6 +466,10 @@ pub struct NeighborList {
     pub reference: Vec<Vec3>,
     /// Number of builds so far.
     pub builds: u64,
+    /// Whether the next builds keep only the entries each particle found (`upper`, each pair
+    /// once), without the transposes: the soft scheme reads nothing else, and its rows are
+    /// then half as long (less memory, and half the list's stream in the force pass).
+    pub half: bool,
     /// Largest radius at the last build [m] (0 before the first: then
     /// [`NeighborList::holds_near`] asks for a rebuild).
     r_max: f64,
@@ -796,8 +801,11 @@ impl NeighborList {
                 (piece_cuts[p + 1] - piece_cuts[p]) as u32,
             )
         };
+        let transposes = !self.half;
         let mut lower = vec![0u32; n];
-        let outboxes: Vec<Vec<(u32, Entry)>> = {
+        let outboxes: Vec<Vec<(u32, Entry)>> = if !transposes {
+            vec![Vec::new(); pieces]
+        } else {
             let parts = par::split_at_cuts(&mut lower, &piece_cuts);
             let per_chunk = &per_chunk;
             par::map(parts.into_iter().enumerate().collect(), |(p, part)| {
@@ -931,7 +939,7 @@ impl NeighborList {
                                 o.write(*x);
                             }
                             written += found.len();
-                            for x in found {
+                            for x in found.iter().filter(|_| transposes) {
                                 if x.j.wrapping_sub(lo) < len {
                                     transpose(out, fill, i, x);
                                     written += 1;

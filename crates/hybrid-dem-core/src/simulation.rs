@@ -1287,6 +1287,7 @@ impl Simulation {
         // The soft scheme keeps its contact history in the list; the hybrid keeps its soft
         // contacts in its own maps and walks each pair once, from the side that found it (`upper`).
         let soft = self.scheme == Scheme::Soft || self.fallback.active;
+        self.neighbors.half = soft;
         self.neighbors.build_with(
             &self.particles.positions,
             &self.particles.radii,

@@ -84,6 +84,15 @@ proptest! {
             }
         }
         prop_assert_eq!(upper, oracle);
+        // A half list (the soft scheme's) holds the same found entries, in the same order,
+        // and nothing else.
+        let mut half = NeighborList::new(skin);
+        half.half = true;
+        half.build_with(&x, &radii, &domain, &domain.image_shifts(), false, false);
+        for i in 0..n {
+            prop_assert_eq!(half.of(i), part.upper(i));
+            prop_assert_eq!(half.upper(i), part.upper(i));
+        }
         // A list keeps its stencil across builds while the grid's shape stays: a rebuild of
         // the same list on a contracted configuration (another shape, or the same) is exact too.
         let y: Vec<[f64; 3]> = x.iter().map(|p| p.map(|c| 0.7 * c)).collect();
@@ -112,21 +121,29 @@ proptest! {
         let domain = Domain::new(Some([l, l, l]), periodic).unwrap();
         let x: Vec<[f64; 3]> = (0..n).map(|_| [0, 1, 2].map(|_| rand() * l)).collect();
         let skin = 0.2 * r0;
-        let build = |threads: usize| {
+        let build = |threads: usize, half: bool| {
             let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
             pool.install(|| {
                 let mut list = NeighborList::new(skin);
+                list.half = half;
                 list.build(&x, &radii, &domain, &domain.image_shifts(), false);
                 list
             })
         };
-        let one = build(1);
+        let one = build(1, false);
         prop_assert_eq!(one.pairs(), brute_force_pairs(&x, &radii, &domain, skin));
+        // Half lists (the soft scheme's) too: their rows are the full rows' found entries.
+        let one_half = build(1, true);
+        for i in 0..n {
+            prop_assert_eq!(one_half.of(i), one.upper(i));
+        }
         for threads in [2, 3, 5] {
-            let other = build(threads);
-            prop_assert_eq!(&other.start, &one.start);
-            prop_assert_eq!(&other.upper_end, &one.upper_end);
-            prop_assert_eq!(&other.entries, &one.entries);
+            for (half, one) in [(false, &one), (true, &one_half)] {
+                let other = build(threads, half);
+                prop_assert_eq!(&other.start, &one.start);
+                prop_assert_eq!(&other.upper_end, &one.upper_end);
+                prop_assert_eq!(&other.entries, &one.entries);
+            }
         }
     }
 }
