@@ -1309,6 +1309,11 @@ impl Simulation {
         }
         // Consumed: the next pass needs the next kick-drift's positions.
         self.spheres_fresh = false;
+        debug_assert!(self
+            .spheres
+            .iter()
+            .zip(&self.particles.positions)
+            .all(|(s, x)| s.x == *x));
         let (wall_lo, wall_hi) = self.wall_planes();
         let friction = self.law.friction > 0.0;
         let p = &self.particles;
