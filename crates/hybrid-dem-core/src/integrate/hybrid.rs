@@ -1973,12 +1973,8 @@ impl HybridState {
             let carry = pr.builds.is_some() && pr.firsts.len() == n + 1;
             let old = std::mem::take(&mut pr.pairs);
             let old_firsts = std::mem::take(&mut pr.firsts);
-            let lookup = |a: usize, b: u32, image: u8| {
-                old[old_firsts[a] as usize..old_firsts[a + 1] as usize]
-                    .iter()
-                    .find(|r| r.j == b && r.image == image)
-                    .map(|r| (r.made, r.next))
-            };
+            // The pairs particle a found in the old list.
+            let own_row = |a: usize| &old[old_firsts[a] as usize..old_firsts[a + 1] as usize];
             pr.firsts.clear();
             crate::neighbor::fit(&mut pr.firsts, n + 1);
             pr.firsts.push(0);
@@ -2003,11 +1999,32 @@ impl HybridState {
                 let len = recs.len();
                 let mut out = recs.iter_mut();
                 for i in c[0]..c[1] {
+                    let row = if carry { own_row(i) } else { &[] };
+                    // Where the last pair was found in the old row.
+                    let mut at = 0;
                     for e in nl.upper(i) {
                         let (made, next) = if carry {
-                            lookup(i, e.j, e.image)
-                                .or_else(|| lookup(e.j as usize, i as u32, 26 - e.image))
-                                .unwrap_or((STALE, 0))
+                            // Two builds list the pairs they share mostly in the same order
+                            // (cells in stencil order, then storage order), so the old entry
+                            // after the last one found is tried first (the same entry as the
+                            // search finds: a row holds each pair once). (A search of the row
+                            // for every pair took 9 - 15 ns a pair, 6 % of a step at 4000
+                            // particles.)
+                            let same = |r: &PairRecord| r.j == e.j && r.image == e.image;
+                            let found = match row.get(at) {
+                                Some(r) if same(r) => Some(at),
+                                _ => row.iter().position(same),
+                            };
+                            match found {
+                                Some(k) => {
+                                    at = k + 1;
+                                    (row[k].made, row[k].next)
+                                }
+                                None => own_row(e.j as usize)
+                                    .iter()
+                                    .find(|r| r.j == i as u32 && r.image == 26 - e.image)
+                                    .map_or((STALE, 0), |r| (r.made, r.next)),
+                            }
                         } else {
                             (STALE, 0)
                         };
