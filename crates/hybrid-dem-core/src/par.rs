@@ -110,6 +110,24 @@ pub fn prefetch<T>(r: &T) {
     prefetch_ptr(r as *const T);
 }
 
+/// [`prefetch`] of every cache line that `r` spans (for records larger than a line that a pass
+/// reads or writes whole).
+#[inline(always)]
+pub fn prefetch_all<T>(r: &T) {
+    prefetch_span(r as *const T);
+}
+
+/// [`prefetch_all`] of an address (never dereferenced).
+#[inline(always)]
+fn prefetch_span<T>(p: *const T) {
+    const LINE: usize = 64;
+    let first = p as usize & !(LINE - 1);
+    let end = p as usize + std::mem::size_of::<T>();
+    for line in (first..end).step_by(LINE) {
+        prefetch_ptr(line as *const u8);
+    }
+}
+
 /// [`prefetch`] of an address (never dereferenced).
 #[inline(always)]
 fn prefetch_ptr<T>(p: *const T) {
@@ -145,6 +163,13 @@ impl<'a, T: Copy> Shared<'a, T> {
     pub fn prefetch(&self, i: usize) {
         assert!(i < self.len, "index {i} out of {}", self.len);
         prefetch_ptr(self.ptr.wrapping_add(i));
+    }
+
+    /// [`prefetch_all`] of entry i (bounds-checked).
+    #[inline(always)]
+    pub fn prefetch_all(&self, i: usize) {
+        assert!(i < self.len, "index {i} out of {}", self.len);
+        prefetch_span(self.ptr.wrapping_add(i));
     }
 
     /// Shares `slice` for the lifetime of the borrow.

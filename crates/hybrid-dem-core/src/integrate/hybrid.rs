@@ -76,7 +76,12 @@ const NONE: u32 = u32::MAX;
 const NO_WALL: u8 = u8::MAX;
 
 /// The record of an open binary collision of one particle (spec 4.4).
+///
+/// One cache line holds what the passes over many records read (partner, wall, times, margin;
+/// the records are scattered over the pool): the fields are laid out in this order, each
+/// record starting a line.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[repr(C, align(64))]
 pub struct Window {
     /// Partner particle (storage index), or `NONE` for a wall.
     pub partner: u32,
@@ -85,6 +90,10 @@ pub struct Window {
     /// Contact start and end [s] (absolute simulated time).
     pub tau_c: f64,
     pub tau_e: f64,
+    /// Bound on the deviation of the stored line from the true position [m] (E28).
+    pub lambda: f64,
+    /// Normal approach speed at contact [m/s].
+    pub u0: f64,
     /// Contact normal from this particle to the partner [-].
     pub normal: Vec3,
     /// Position of this particle at the contact start [m].
@@ -97,10 +106,6 @@ pub struct Window {
     pub w_minus: Vec3,
     pub dv_t: Vec3,
     pub dw: Vec3,
-    /// Normal approach speed at contact [m/s].
-    pub u0: f64,
-    /// Bound on the deviation of the stored line from the true position [m] (E28).
-    pub lambda: f64,
 }
 
 impl Window {
@@ -653,7 +658,7 @@ struct Component {
 static CLOSED_WINDOW: Window = Window::CLOSED;
 
 /// The window records of all particles: a slot per particle into a pool of records, so a
-/// particle without an open window (most of them) costs 4 bytes instead of a 112-byte record.
+/// particle without an open window (most of them) costs 4 bytes instead of a 192-byte record.
 /// The pool reuses freed records last-in first-out, a deterministic order.
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 struct WindowStore {
@@ -692,10 +697,6 @@ impl WindowStore {
             NONE => None,
             k => Some(&mut self.pool[k as usize]),
         }
-    }
-    /// Largest deviation margin of any record [m] (0 without records).
-    fn max_lambda(&self) -> f64 {
-        self.pool.iter().fold(0.0, |m, w| m.max(w.lambda))
     }
     /// For a pass over the records of `list`'s particles, at item `q`: fetches the slot of the
     /// particle 16 items ahead and the record of the one 8 ahead, as the window pass does (the
@@ -801,6 +802,12 @@ pub struct HybridState {
     /// Largest particle radius [m] (radii do not change; 0 until the first step).
     #[serde(skip)]
     r_max: f64,
+    /// Largest deviation margin of the windows open at the start of the step [m] (0 without
+    /// any), from the contact graph's records of the special particles: the bound that pass 2
+    /// takes for every neighbour's margin (a scan of the whole record pool for it streamed
+    /// 9 MB a step at 10^6 particles).
+    #[serde(skip)]
+    lambda_max: f64,
     /// Particles whose `binary_of` entry is set (scratch, empty between steps).
     #[serde(skip)]
     binary_marked: Vec<u32>,
@@ -995,6 +1002,7 @@ impl HybridState {
             in_cluster: vec![false; n],
             gravity: vec3::ZERO,
             r_max: 0.0,
+            lambda_max: 0.0,
             binary_marked: Vec::new(),
             timings: Timings::default(),
             predictions: Predictions::default(),
@@ -1363,9 +1371,16 @@ impl HybridState {
             self.r_max = p.max_radius();
         }
         let reach_all = ctx.v_max.max(binary_bounds.0) * dt + binary_bounds.1;
-        let margin_all = self.windows.max_lambda() + binary_bounds.2;
+        let margin_all = self.lambda_max + binary_bounds.2;
         let (r_max, half_g) = (self.r_max, vec3::scale(g, 0.5));
         let audit = self.predictions.audit.is_some();
+        if audit {
+            // Test hook: the bound holds for every particle's margin.
+            assert!(
+                (0..n).all(|i| self.lambda(i, t_n) <= self.lambda_max),
+                "a window's margin above the bound"
+            );
+        }
         // The demoted binaries (index, the neighbours they hit) and the audit's counts.
         type Demotions = Vec<(usize, Vec<u32>)>;
         let (demote, audit_pass2): (Demotions, (u64, u64)) = {
@@ -2146,6 +2161,7 @@ impl HybridState {
                 }
             });
         }
+        self.lambda_max = extra.iter().fold(0.0, |m, e| m.max(e.lambda));
         // The wall tests of each chunk: its wall candidates, in particle order, with the axes to
         // test; SOFT ones always (every axis), the other special ones on every axis where they
         // are within reach of a wall, the rest on the axes where they are within reach (of those
@@ -2766,11 +2782,19 @@ impl HybridState {
             let mut opened = Vec::with_capacity(2 * bins.len());
             for (kb, bin) in bins.iter().enumerate() {
                 // The particles' records and states are scattered: fetched a few binaries
-                // ahead (measured 13 - 17 % faster at 4000 and at 1e5 particles).
+                // ahead (measured 13 - 17 % faster at 4000 and at 1e5 particles), the slots
+                // (to know the records) and the stamps twice as far, the records whole (they
+                // are rewritten whole).
+                if let Some(ahead) = bins.get(kb + 16).filter(|b| b.a != NONE) {
+                    for i in [ahead.a, ahead.b].into_iter().filter(|&i| i != NONE) {
+                        par::prefetch(&slot[i as usize]);
+                        changed.prefetch(i as usize);
+                    }
+                }
                 if let Some(ahead) = bins.get(kb + 8).filter(|b| b.a != NONE) {
                     for i in [ahead.a, ahead.b].into_iter().filter(|&i| i != NONE) {
                         let i = i as usize;
-                        pool.prefetch(slot[i] as usize);
+                        pool.prefetch_all(slot[i] as usize);
                         xs.prefetch(i);
                         vs.prefetch(i);
                         ws.prefetch(i);
