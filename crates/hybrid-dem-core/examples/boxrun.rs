@@ -1,8 +1,8 @@
 //! The paper's box with either scheme:
-//! `boxrun N THREADS SCHEME [PHI E END N_SUB SEED SKIN_D SORT_EVERY SHUFFLE SAMPLES]` (SKIN_D in
-//! diameters, `-` for the default; SORT_EVERY in builds, `-` for the default; SHUFFLE = 1
+//! `boxrun N THREADS SCHEME [PHI E END N_SUB SEED SKIN_D SORT_EVERY SHUFFLE SAMPLES MU]` (SKIN_D
+//! in diameters, `-` for the default; SORT_EVERY in builds, `-` for the default; SHUFFLE = 1
 //! starts from a randomly ordered storage; SAMPLES energy samples over the run, default 100,
-//! 1 as `hybrid-dem bench`).
+//! 1 as `hybrid-dem bench`; MU the friction coefficient, default 0).
 use hybrid_dem_core::*;
 fn main() {
     let a: Vec<String> = std::env::args().collect();
@@ -20,6 +20,7 @@ fn main() {
     let sort_every: Option<u64> = opt(10).map(|s| s.parse().unwrap());
     let shuffle = get(11, "0") == "1";
     let samples: f64 = get(12, "100").parse().unwrap();
+    let friction: f64 = get(13, "0").parse().unwrap();
     let b = setup::BoundingBox {
         n,
         solids_fraction: phi,
@@ -48,6 +49,7 @@ fn main() {
         threads: Some(threads),
         scheme,
         restitution: e,
+        friction,
         skin,
         n_sub,
         sort_every,

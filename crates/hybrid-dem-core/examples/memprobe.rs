@@ -1,6 +1,6 @@
 //! Resident memory at each stage of a run, in bytes per particle above what was resident
 //! before the simulation was built (as `hybrid-dem bench` counts it, the input arrays
-//! included), and the cost of a spatial re-sort: `memprobe N SCHEME STEPS [SORT_EVERY or -]` (Linux, glibc).
+//! included), the allocations per step, and the cost of a spatial re-sort: `memprobe N SCHEME STEPS [SORT_EVERY or -]` (Linux, glibc).
 use hybrid_dem_core::*;
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicUsize, Ordering::Relaxed};
@@ -10,8 +10,11 @@ use std::sync::atomic::{AtomicUsize, Ordering::Relaxed};
 struct Counting;
 static LIVE: AtomicUsize = AtomicUsize::new(0);
 static PEAK: AtomicUsize = AtomicUsize::new(0);
+/// Calls to `alloc` and `realloc` (growths) so far.
+static CALLS: AtomicUsize = AtomicUsize::new(0);
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, l: Layout) -> *mut u8 {
+        CALLS.fetch_add(1, Relaxed);
         let now = LIVE.fetch_add(l.size(), Relaxed) + l.size();
         PEAK.fetch_max(now, Relaxed);
         // SAFETY: forwarded unchanged.
@@ -23,6 +26,7 @@ unsafe impl GlobalAlloc for Counting {
         unsafe { System.dealloc(p, l) }
     }
     unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
+        CALLS.fetch_add(1, Relaxed);
         let now = LIVE.fetch_add(n, Relaxed) + n;
         PEAK.fetch_max(now, Relaxed);
         LIVE.fetch_sub(l.size(), Relaxed);
@@ -98,8 +102,13 @@ fn main() {
     pr("after new", base);
     sim.run_steps(1, 1000).unwrap();
     pr("after 1 step", base);
+    let calls = CALLS.load(Relaxed);
     sim.run_steps(steps, 1000).unwrap();
     pr(&format!("after {steps} steps"), base);
+    println!(
+        "allocations per step   {:.1} (alloc and realloc calls over the {steps} steps)",
+        (CALLS.load(Relaxed) - calls) as f64 / steps as f64
+    );
     let t = std::time::Instant::now();
     sim.sort_particles();
     println!(

@@ -1614,6 +1614,7 @@ impl HybridState {
         // outcomes of clusters it absorbs), and the next round integrates the merged ones. The
         // rounds depend on the state only, so any thread count gives the same clusters.
         let mut scratches = std::mem::take(&mut self.buffers.cluster_scratches);
+        let mut pool = std::mem::take(&mut self.buffers.outcome_pool);
         loop {
             let pending: Vec<usize> = (0..clusters.len())
                 .filter(|&k| outcomes[k].is_none() && !clusters[k].is_empty())
@@ -1622,57 +1623,79 @@ impl HybridState {
                 break;
             }
             let groups: Vec<&[usize]> = pending.chunks(CLUSTER_GROUP).collect();
-            scratches.resize_with(groups.len().max(scratches.len()), ClusterScratch::default);
-            let results = {
+            let n_groups = groups.len();
+            scratches.resize_with(n_groups.max(scratches.len()), ClusterScratch::default);
+            for (scratch, ks) in scratches.iter_mut().zip(&groups) {
+                while scratch.shells.len() < ks.len() {
+                    match pool.pop() {
+                        Some(o) => scratch.shells.push(o),
+                        None => break,
+                    }
+                }
+            }
+            {
                 let (this, clusters, binaries) = (&*self, &clusters, &binaries);
                 let items: Vec<_> = groups.into_iter().zip(scratches.iter_mut()).collect();
-                par::map(items, |(ks, scratch)| {
-                    ks.iter()
-                        .enumerate()
-                        .map(|(idx, &k)| {
-                            // The clusters' particles and their outside neighbours are
-                            // scattered: fetched one and two clusters ahead (measured 15 %
-                            // faster at 1e5 particles, the same at 4000).
-                            if let Some(&ka) = ks.get(idx + 1) {
-                                for &g in &clusters[ka] {
-                                    let g = g as usize;
-                                    p.prefetch(g);
-                                    par::prefetch(&this.windows.slot[g]);
-                                    if let Some(e) = nl.of(g).first() {
-                                        par::prefetch(e);
-                                    }
+                par::for_each(items, |(ks, scratch)| {
+                    let mut done = std::mem::take(&mut scratch.done);
+                    done.clear();
+                    for (idx, &k) in ks.iter().enumerate() {
+                        // The clusters' particles and their outside neighbours are
+                        // scattered: fetched one and two clusters ahead (measured 15 %
+                        // faster at 1e5 particles, the same at 4000).
+                        if let Some(&ka) = ks.get(idx + 1) {
+                            for &g in &clusters[ka] {
+                                let g = g as usize;
+                                p.prefetch(g);
+                                par::prefetch(&this.windows.slot[g]);
+                                if let Some(e) = nl.of(g).first() {
+                                    par::prefetch(e);
                                 }
                             }
-                            if let Some(&ka) = ks.get(idx + 2) {
-                                for &g in &clusters[ka] {
-                                    for e in nl.of(g as usize) {
-                                        let j = e.j as usize;
-                                        par::prefetch(&p.positions[j]);
-                                        par::prefetch(&p.velocities[j]);
-                                        par::prefetch(&p.radii[j]);
-                                        par::prefetch(&this.binary_of[j]);
-                                        par::prefetch(&this.windows.slot[j]);
-                                    }
+                        }
+                        if let Some(&ka) = ks.get(idx + 2) {
+                            for &g in &clusters[ka] {
+                                for e in nl.of(g as usize) {
+                                    let j = e.j as usize;
+                                    par::prefetch(&p.positions[j]);
+                                    par::prefetch(&p.velocities[j]);
+                                    par::prefetch(&p.radii[j]);
+                                    par::prefetch(&this.binary_of[j]);
+                                    par::prefetch(&this.windows.slot[j]);
                                 }
                             }
-                            (
-                                k,
-                                this.integrate_cluster_in(
-                                    p,
-                                    nl,
-                                    ctx,
-                                    &clusters[k],
-                                    binaries,
-                                    scratch,
-                                ),
-                            )
-                        })
-                        .collect::<Vec<_>>()
-                })
-            };
-            for (k, result) in results.into_iter().flatten() {
+                        }
+                        let mut shell = scratch.shells.pop().unwrap_or_default();
+                        let result = this.integrate_cluster_in(
+                            p,
+                            nl,
+                            ctx,
+                            &clusters[k],
+                            binaries,
+                            scratch,
+                            &mut shell,
+                        );
+                        match result {
+                            Ok(()) => done.push((k, Ok(shell))),
+                            Err(hits) => {
+                                scratch.shells.push(shell);
+                                done.push((k, Err(hits)));
+                            }
+                        }
+                    }
+                    scratch.done = done;
+                });
+            }
+            let results = scratches[..n_groups]
+                .iter_mut()
+                .flat_map(|s| s.done.drain(..));
+            for (k, result) in results {
                 if clusters[k].is_empty() {
-                    continue; // absorbed by an earlier cluster of this round
+                    // Absorbed by an earlier cluster of this round.
+                    if let Ok(o) = result {
+                        pool.push(o);
+                    }
+                    continue;
                 }
                 match result {
                     Ok(outcome) => outcomes[k] = Some(outcome),
@@ -1708,7 +1731,7 @@ impl HybridState {
                                             add.push(r);
                                         }
                                     }
-                                    outcomes[kc] = None;
+                                    pool.extend(outcomes[kc].take());
                                 }
                             }
                         }
@@ -1724,6 +1747,7 @@ impl HybridState {
             }
         }
         self.buffers.cluster_scratches = scratches;
+        self.buffers.outcome_pool = pool;
         self.timings.clusters += lap(&mut clock);
         self.commit_clusters(p, &mut outcomes, events);
 
@@ -2913,7 +2937,8 @@ impl HybridState {
     /// Integrates one cluster over the step (spec section 6) from the stored state (the exact
     /// one, reconstructed with E27 for open windows), in the working arrays of an earlier
     /// cluster. On a closure hit returns the bodies hit (the caller absorbs them and restarts);
-    /// otherwise the outcome, to be committed. Reads the state only.
+    /// otherwise writes the outcome, to be committed, into `out` (an earlier outcome's arrays).
+    /// Reads the state only.
     fn integrate_cluster_in(
         &self,
         p: &Particles,
@@ -2922,7 +2947,8 @@ impl HybridState {
         members: &[u32],
         binaries: &[Binary],
         scratch: &mut ClusterScratch,
-    ) -> std::result::Result<ClusterOutcome, Vec<u32>> {
+        out: &mut ClusterOutcome,
+    ) -> std::result::Result<(), Vec<u32>> {
         let ClusterScratch {
             masses,
             radii,
@@ -2942,6 +2968,10 @@ impl HybridState {
             jump_of_path,
             kick_v,
             kick_w,
+            touch_pairs,
+            touch_walls,
+            shells: _,
+            done: _,
         } = scratch;
         let law = ctx.law;
         let t_n = ctx.t_n;
@@ -2966,18 +2996,18 @@ impl HybridState {
         }
         // Members are in ascending order: a member's local index is its place there.
         let local = |g: u32| members.binary_search(&g).expect("a member") as u32;
-        let mut x: Vec<Vec3> = members.iter().map(|&g| p.positions[g as usize]).collect();
-        let mut v: Vec<Vec3> = members.iter().map(|&g| p.velocities[g as usize]).collect();
-        let mut w: Vec<Vec3> = members
-            .iter()
-            .map(|&g| p.angular_velocities[g as usize])
-            .collect();
+        let (x, v, w) = (&mut out.x, &mut out.v, &mut out.w);
+        fill(x, members.iter().map(|&g| p.positions[g as usize]));
+        fill(v, members.iter().map(|&g| p.velocities[g as usize]));
+        fill(w, members.iter().map(|&g| p.angular_velocities[g as usize]));
         fill(masses, members.iter().map(|&g| p.masses[g as usize]));
         fill(radii, members.iter().map(|&g| p.radii[g as usize]));
         fill(inv_i, members.iter().map(|&g| p.inv_inertias[g as usize]));
         let friction = law.friction > 0.0;
-        let mut touching_pairs: BTreeMap<(u32, u32), SoftContact> = BTreeMap::new();
-        let mut touching_walls: BTreeMap<(u32, u8), SoftContact> = BTreeMap::new();
+        // The contacts open at the start, as sorted lists (a later entry of a key replaces an
+        // earlier one, as in a map).
+        touch_pairs.clear();
+        touch_walls.clear();
         // Energy the exact contacts of absorbed windows have yet to dissipate [J].
         let mut loss_correction = 0.0;
         let mut absorbed = 0;
@@ -3015,14 +3045,14 @@ impl HybridState {
                     + kinetic(masses[kb], inv_i[kb], vb, wb)
                     + lift;
                 loss_correction += phys + 0.5 * law.stiffness * delta * delta - stored;
-                touching_pairs.insert((g, win.partner), SoftContact::default());
+                touch_pairs.push(((g, win.partner), SoftContact::default()));
             } else {
                 let (xa, va, delta, wa) = reconstruct_wall(&win, masses[k], law, t_n, grav);
                 let lift = -masses[k] * vec3::dot(grav, vec3::sub(xa, x[k]));
                 (x[k], v[k], w[k]) = (xa, va, wa);
                 let phys = kinetic(masses[k], inv_i[k], va, wa) + lift;
                 loss_correction += phys + 0.5 * law.stiffness * delta * delta - stored_a;
-                touching_walls.insert((g, win.wall), SoftContact::default());
+                touch_walls.push(((g, win.wall), SoftContact::default()));
             }
             absorbed += 1;
         }
@@ -3033,12 +3063,26 @@ impl HybridState {
             .filter(|&&g| self.status[g as usize] == Status::Soft)
         {
             for (&key, c) in self.soft_pairs.range((g, 0)..=(g, u32::MAX)) {
-                touching_pairs.insert(key, *c);
+                touch_pairs.push((key, *c));
             }
             for (&key, c) in self.soft_walls.range((g, 0)..=(g, u8::MAX)) {
-                touching_walls.insert(key, *c);
+                touch_walls.push((key, *c));
             }
         }
+        sort_keep_last(touch_pairs);
+        sort_keep_last(touch_walls);
+        let touching_pair = |key: (u32, u32)| {
+            touch_pairs
+                .binary_search_by_key(&key, |e| e.0)
+                .ok()
+                .map(|k| touch_pairs[k].1)
+        };
+        let touching_wall = |key: (u32, u8)| {
+            touch_walls
+                .binary_search_by_key(&key, |e| e.0)
+                .ok()
+                .map(|k| touch_walls[k].1)
+        };
         // Member pairs from the Verlet list (lower index first) and outside neighbours.
         pairs.clear();
         outside.clear();
@@ -3063,7 +3107,8 @@ impl HybridState {
                 )
             }),
         );
-        let mut events: Vec<(f64, ContactChange)> = Vec::new();
+        let events = &mut out.events;
+        events.clear();
         let mut dissipated = 0.0;
         let mut dissipated_t = 0.0;
         // Touching state per member pair and per member wall, as local flags (the maps are only
@@ -3071,14 +3116,14 @@ impl HybridState {
         fill(
             pair_touch,
             pairs.iter().map(|&(la, lb, _)| {
-                touching_pairs.contains_key(&(members[la as usize], members[lb as usize]))
+                touching_pair((members[la as usize], members[lb as usize])).is_some()
             }),
         );
         fill(
             wall_touch,
             members.iter().map(|&g| {
                 (0..6u8)
-                    .filter(|&w| touching_walls.contains_key(&(g, w)))
+                    .filter(|&w| touching_wall((g, w)).is_some())
                     .fold(0u8, |acc, w| acc | (1 << w))
             }),
         );
@@ -3086,8 +3131,7 @@ impl HybridState {
         fill(
             pair_xi,
             pairs.iter().map(|&(la, lb, _)| {
-                touching_pairs
-                    .get(&(members[la as usize], members[lb as usize]))
+                touching_pair((members[la as usize], members[lb as usize]))
                     .map_or(vec3::ZERO, |c| c.xi)
             }),
         );
@@ -3096,7 +3140,7 @@ impl HybridState {
             members.iter().map(|&g| {
                 let mut a = [vec3::ZERO; 6];
                 for (wi, slot) in a.iter_mut().enumerate() {
-                    if let Some(c) = touching_walls.get(&(g, wi as u8)) {
+                    if let Some(c) = touching_wall((g, wi as u8)) {
                         *slot = c.xi;
                     }
                 }
@@ -3245,7 +3289,7 @@ impl HybridState {
         };
         fill(f, (0..m).map(|_| vec3::ZERO));
         fill(tq, (0..m).map(|_| vec3::ZERO));
-        forces(&x, &v, &w, t_n, 0.0, f, tq);
+        forces(x, v, w, t_n, 0.0, f, tq);
         let mut hits: Vec<u32> = Vec::new();
         // Closure slack of each outside neighbour [m]: a lower bound on its surface gap to its
         // member (minus the margin), lowered every sub-step by how far both can have moved
@@ -3283,8 +3327,8 @@ impl HybridState {
         };
         for s in 0..n_sub {
             // Velocity Verlet, kick-drift-kick (spec 6.3): no half-step velocities at hand-over.
-            half_kick(&mut v, &mut w, f, tq);
-            for ((xk, vk), dk) in x.iter_mut().zip(&v).zip(drift.iter_mut()) {
+            half_kick(v, w, f, tq);
+            for ((xk, vk), dk) in x.iter_mut().zip(v.iter()).zip(drift.iter_mut()) {
                 *xk = vec3::axpy(*xk, h, *vk);
                 *dk = h * vec3::norm(*vk);
             }
@@ -3313,51 +3357,48 @@ impl HybridState {
                 hits.dedup();
                 return Err(hits);
             }
-            forces(&x, &v, &w, t_n + tau, h, f, tq);
-            half_kick(&mut v, &mut w, f, tq);
+            forces(x, v, w, t_n + tau, h, f, tq);
+            half_kick(v, w, f, tq);
         }
-        // Contacts open at the end persist into the next step.
-        let touching_pairs: BTreeMap<(u32, u32), SoftContact> = pairs
-            .iter()
-            .zip(pair_touch.iter())
-            .zip(pair_xi.iter())
-            .filter(|((_, &t), _)| t)
-            .map(|((&(la, lb, _), _), &xi)| {
-                (
-                    (members[la as usize], members[lb as usize]),
-                    SoftContact { xi },
-                )
-            })
-            .collect();
-        let touching_walls: BTreeMap<(u32, u8), SoftContact> = members
-            .iter()
-            .zip(wall_touch.iter())
-            .zip(wall_xi.iter())
-            .flat_map(|((&g, &bits), xis)| {
-                (0..6u8)
-                    .filter(move |wi| bits & (1 << wi) != 0)
-                    .map(move |wi| {
-                        (
-                            (g, wi),
-                            SoftContact {
-                                xi: xis[wi as usize],
-                            },
-                        )
-                    })
-            })
-            .collect();
-        Ok(ClusterOutcome {
-            members: members.to_vec(),
-            x,
-            v,
-            w,
-            touching_pairs,
-            touching_walls,
-            dissipated: dissipated - loss_correction,
-            dissipated_t,
-            absorbed,
-            events,
-        })
+        // Contacts open at the end persist into the next step (each key once, in no order).
+        fill(
+            &mut out.touching_pairs,
+            pairs
+                .iter()
+                .zip(pair_touch.iter())
+                .zip(pair_xi.iter())
+                .filter(|((_, &t), _)| t)
+                .map(|((&(la, lb, _), _), &xi)| {
+                    (
+                        (members[la as usize], members[lb as usize]),
+                        SoftContact { xi },
+                    )
+                }),
+        );
+        fill(
+            &mut out.touching_walls,
+            members
+                .iter()
+                .zip(wall_touch.iter())
+                .zip(wall_xi.iter())
+                .flat_map(|((&g, &bits), xis)| {
+                    (0..6u8)
+                        .filter(move |wi| bits & (1 << wi) != 0)
+                        .map(move |wi| {
+                            (
+                                (g, wi),
+                                SoftContact {
+                                    xi: xis[wi as usize],
+                                },
+                            )
+                        })
+                }),
+        );
+        fill(&mut out.members, members.iter().copied());
+        out.dissipated = dissipated - loss_correction;
+        out.dissipated_t = dissipated_t;
+        out.absorbed = absorbed;
+        Ok(())
     }
 
     /// Writes the converged clusters' end states: contacts still open persist (SOFT), the other
@@ -3408,13 +3449,13 @@ impl HybridState {
                         }
                     }
                     // SAFETY: as above (both bodies of a contact are members of its cluster).
-                    for &(a, b) in o.touching_pairs.keys() {
+                    for &((a, b), _) in &o.touching_pairs {
                         unsafe {
                             status.set(a as usize, Status::Soft);
                             status.set(b as usize, Status::Soft);
                         }
                     }
-                    for &(a, _) in o.touching_walls.keys() {
+                    for &((a, _), _) in &o.touching_walls {
                         unsafe { status.set(a as usize, Status::Soft) };
                     }
                 }
@@ -3438,9 +3479,10 @@ impl HybridState {
             self.counters.clusters += 1;
             self.counters.cluster_particle_steps += o.members.len() as u64;
             self.counters.sub_steps += (o.members.len() * self.n_sub) as u64;
-            pairs.extend(o.touching_pairs);
-            walls.extend(o.touching_walls);
-            events.extend(o.events);
+            pairs.extend_from_slice(&o.touching_pairs);
+            walls.extend_from_slice(&o.touching_walls);
+            events.extend_from_slice(&o.events);
+            self.buffers.outcome_pool.push(o);
         }
         // The soft contacts of the members that were SOFT end (only a SOFT particle has any,
         // keyed by its lower index: both bodies of one are in the same cluster), and the ones
@@ -3470,6 +3512,8 @@ struct StepBuffers {
     grouping: Vec<(u32, u32)>,
     members: Vec<u32>,
     outcomes: Vec<Option<ClusterOutcome>>,
+    /// Committed outcomes, whose arrays the next step's clusters fill.
+    outcome_pool: Vec<ClusterOutcome>,
     /// Working arrays of each group of clusters integrated together.
     cluster_scratches: Vec<ClusterScratch>,
     /// The pair pass's outcome lists, one set per particle chunk (grown from empty in every
@@ -3524,6 +3568,32 @@ struct ClusterScratch {
     /// unit torque [s/(kg m^2)], fixed over the step.
     kick_v: Vec<f64>,
     kick_w: Vec<f64>,
+    /// The contacts open at the start of the cluster's step, sorted by key.
+    touch_pairs: Vec<((u32, u32), SoftContact)>,
+    touch_walls: Vec<((u32, u8), SoftContact)>,
+    /// Outcomes of earlier steps, whose arrays the next clusters of this group fill (topped up
+    /// before every round from `StepBuffers::outcome_pool`): a step allocates nothing per
+    /// cluster once warm (at 1e5 particles the clusters' arrays and maps were over half of a
+    /// step's 4800 allocations).
+    shells: Vec<ClusterOutcome>,
+    /// The group's results of a round, in cluster order (its clusters' indices).
+    done: Vec<(usize, std::result::Result<ClusterOutcome, Vec<u32>>)>,
+}
+
+/// Sorts `v` by key, and of equal keys keeps the last one pushed (what inserting them in turn
+/// into a map would keep).
+fn sort_keep_last<K: Ord + Copy, V: Copy>(v: &mut Vec<(K, V)>) {
+    v.sort_by_key(|e| e.0);
+    let mut kept = 0;
+    for k in 0..v.len() {
+        if kept > 0 && v[kept - 1].0 == v[k].0 {
+            v[kept - 1] = v[k];
+        } else {
+            v[kept] = v[k];
+            kept += 1;
+        }
+    }
+    v.truncate(kept);
 }
 
 /// Replaces the contents of `v` with `items`, keeping its allocation.
@@ -3532,15 +3602,17 @@ fn fill<T>(v: &mut Vec<T>, items: impl Iterator<Item = T>) {
     v.extend(items);
 }
 
-/// The result of integrating one cluster over a step, not yet committed.
-#[derive(Debug, Clone)]
+/// The result of integrating one cluster over a step, not yet committed. Its arrays are reused
+/// from step to step (see `ClusterScratch::shells`).
+#[derive(Debug, Clone, Default)]
 struct ClusterOutcome {
     members: Vec<u32>,
     x: Vec<Vec3>,
     v: Vec<Vec3>,
     w: Vec<Vec3>,
-    touching_pairs: BTreeMap<(u32, u32), SoftContact>,
-    touching_walls: BTreeMap<(u32, u8), SoftContact>,
+    /// The contacts open at the end, each key once, in no particular order.
+    touching_pairs: Vec<((u32, u32), SoftContact)>,
+    touching_walls: Vec<((u32, u8), SoftContact)>,
     /// Energy dissipated in the cluster minus the loss already booked for absorbed windows [J]
     /// (normal dashpot), and by the tangential dashpot and slip [J].
     dissipated: f64,
