@@ -1,8 +1,9 @@
 //! The paper's box with either scheme:
-//! `boxrun N THREADS SCHEME [PHI E END N_SUB SEED SKIN_D SORT_EVERY SHUFFLE SAMPLES MU]` (SKIN_D
+//! `boxrun N THREADS SCHEME [PHI E END N_SUB SEED SKIN_D SORT_EVERY SHUFFLE SAMPLES MU DT_FACTOR]` (SKIN_D
 //! in diameters, `-` for the default; SORT_EVERY in builds, `-` for the default; SHUFFLE = 1
 //! starts from a randomly ordered storage; SAMPLES energy samples over the run, default 100,
-//! 1 as `hybrid-dem bench`; MU the friction coefficient, default 0).
+//! 1 as `hybrid-dem bench`; MU the friction coefficient, default 0; DT_FACTOR the soft sphere's
+//! t_coll / dt, `-` for the default).
 use hybrid_dem_core::*;
 fn main() {
     let a: Vec<String> = std::env::args().collect();
@@ -21,6 +22,7 @@ fn main() {
     let shuffle = get(11, "0") == "1";
     let samples: f64 = get(12, "100").parse().unwrap();
     let friction: f64 = get(13, "0").parse().unwrap();
+    let dt_factor: Option<f64> = opt(14).map(|s| s.parse().unwrap());
     let b = setup::BoundingBox {
         n,
         solids_fraction: phi,
@@ -50,6 +52,7 @@ fn main() {
         scheme,
         restitution: e,
         friction,
+        dt_factor: dt_factor.unwrap_or(SimulationParams::default().dt_factor),
         skin,
         n_sub,
         sort_every,

@@ -5,7 +5,8 @@
 //! eta_n) with a Coulomb cap. Against the soft sphere at dt = t_coll/100: rebound angle and spin
 //! within 2 % (the tolerance), for sliding and sticking impacts, particle-particle and
 //! particle-wall. The hybrid's energy bookkeeping is exact for a binary: kinetic (both kinds) +
-//! dissipated stays constant to round-off.
+//! dissipated stays constant to round-off; in a frictional box both schemes close their energy
+//! balance as well as without friction.
 
 use hybrid_dem_core::*;
 
@@ -125,5 +126,49 @@ fn frictional_binary_books_its_energy_exactly() {
             assert!(s1.dissipated_tangential > 0.0);
             assert!((e1 / e0 - 1.0).abs() < 1e-12, "{e1} vs {e0}");
         }
+    }
+}
+
+/// Largest |(E + D)/E0 - 1| over the samples of a box of `n` particles (phi = 0.4, e = 0.5,
+/// friction `mu`) run for 0.01 s [-].
+fn box_balance(scheme: Scheme, mu: f64, dt_factor: f64, n_sub: usize) -> f64 {
+    let b = setup::BoundingBox {
+        n: 2000,
+        solids_fraction: 0.4,
+        restitution: 0.5,
+        seed: 2,
+        ..Default::default()
+    };
+    let c = b.generate().unwrap();
+    let p = Particles::new(c.positions, c.velocities, c.radii, c.densities).unwrap();
+    let params = SimulationParams {
+        n_sub,
+        threads: Some(2),
+        ..params(scheme, mu, 0.5, dt_factor)
+    };
+    let mut sim = Simulation::new(p, c.domain, &params).unwrap();
+    sim.run_until(0.01, Some(1e-3)).unwrap();
+    let s = sim.samples();
+    let e0 = s[0].total();
+    s.iter()
+        .map(|x| ((x.total() + x.dissipated()) / e0 - 1.0).abs())
+        .fold(0.0, f64::max)
+}
+
+/// Kinetic + elastic (normal and tangential springs) + dissipated is conserved in a frictional
+/// box as well as in a frictionless one: what remains is the integrator's own error, which
+/// shrinks with the step (over 0.01 s, soft sphere at dt = t_coll/40 and hybrid clusters at
+/// n_sub = 40: 4.2e-4 - 6.1e-4 of E0 for mu = 0, 0.02 and 0.5). Tolerance 1.5e-3, about
+/// three times that. Before the tangential work was taken at the mean of the half-step
+/// velocities and a spring's energy booked as dissipated when its contact ends, the same runs
+/// were off by 3.6e-2 (soft) and 7.0e-3 (hybrid) at mu = 0.02, 1.1e-2 and 1.9e-3 at mu = 0.5.
+#[test]
+fn frictional_box_books_its_energy() {
+    for mu in [0.0, 0.02, 0.5] {
+        let soft = box_balance(Scheme::Soft, mu, 40.0, 10);
+        let hybrid = box_balance(Scheme::Hybrid, mu, 10.0, 40);
+        println!("mu = {mu}: soft {soft:.2e}, hybrid {hybrid:.2e}");
+        assert!(soft < 1.5e-3, "soft sphere, mu = {mu}: {soft}");
+        assert!(hybrid < 1.5e-3, "hybrid, mu = {mu}: {hybrid}");
     }
 }

@@ -1209,23 +1209,25 @@ impl HybridState {
         }
     }
 
-    /// Elastic energy of the persistent soft contacts at the current positions [J].
+    /// Elastic energy of the persistent soft contacts at the current positions, normal and
+    /// tangential springs [J].
     pub fn elastic_energy(&self, p: &Particles, law: &ContactLaw, domain: &Domain) -> f64 {
         let l = domain.lengths.unwrap_or([0.0; 3]);
+        let k_t = law.tangential_stiffness();
         let mut e = 0.0;
-        for &(a, b) in self.soft_pairs.keys() {
+        for (&(a, b), c) in &self.soft_pairs {
             let (a, b) = (a as usize, b as usize);
             let d = min_image(vec3::sub(p.positions[b], p.positions[a]), domain);
             let delta = p.radii[a] + p.radii[b] - vec3::norm(d);
             if delta > 0.0 {
-                e += 0.5 * law.stiffness * delta * delta;
+                e += 0.5 * law.stiffness * delta * delta + 0.5 * k_t * vec3::norm2(c.xi);
             }
         }
-        for &(a, w) in self.soft_walls.keys() {
+        for (&(a, w), c) in &self.soft_walls {
             let a = a as usize;
             let gap = Wall::from_index(w).gap(p.positions[a], p.radii[a], l);
             if gap < 0.0 {
-                e += 0.5 * law.stiffness * gap * gap;
+                e += 0.5 * law.stiffness * gap * gap + 0.5 * k_t * vec3::norm2(c.xi);
             }
         }
         e
@@ -3156,7 +3158,7 @@ impl HybridState {
         let damped = law.zeta > 0.0;
         let v_members = v.iter().map(|&vk| vec3::norm(vk)).fold(0.0, f64::max);
         let band = if damped { 2.0 * h * v_members } else { 0.0 };
-        let (dashpot, k_n) = (ctx.dashpot, law.stiffness);
+        let (dashpot, k_n, k_t) = (ctx.dashpot, law.stiffness, law.tangential_stiffness());
         let eta_scale = |delta: f64, g_n: f64, m_eff: f64| {
             if damped {
                 dashpot_weight(delta, g_n, h) * dashpot.factor_for(m_eff, h, k_n)
@@ -3216,6 +3218,8 @@ impl HybridState {
                     dissipated_t += cf.dissipated_tangential;
                 }
                 if !touching {
+                    // The spring's energy goes with the contact (as in the soft sphere).
+                    dissipated_t += 0.5 * k_t * vec3::norm2(pair_xi[q]);
                     pair_xi[q] = vec3::ZERO;
                 }
                 if touching != pair_touch[q] {
@@ -3272,7 +3276,9 @@ impl HybridState {
                             dissipated_t += cf.dissipated_tangential;
                         }
                         if !touching {
-                            wall_xi[k][widx as usize] = vec3::ZERO;
+                            let xi = &mut wall_xi[k][widx as usize];
+                            dissipated_t += 0.5 * k_t * vec3::norm2(*xi);
+                            *xi = vec3::ZERO;
                         }
                         if touching != (wall_touch[k] & bit != 0) {
                             wall_touch[k] ^= bit;

@@ -263,6 +263,11 @@ fn pair_entry<const BAND: bool>(
         if e.touching {
             e.touching = false;
             if friction {
+                // The spring's energy goes with the contact: dissipated (the dashpot's share of
+                // a slip reset, -eta_t g_t / k_t, is stored there; left unbooked, a box at
+                // phi = 0.4, e = 0.5, mu = 0.02 lost 3.6 % of its energy unaccounted over
+                // 0.01 s at dt = t_coll/40, `tests/hybrid_friction.rs`).
+                sums.diss[1] += 0.5 * inp.law.tangential_stiffness() * vec3::norm2(out.xi[k]);
                 out.xi[k] = vec3::ZERO;
             }
             out.changes.push(pair_change(i, j, false));
@@ -361,6 +366,8 @@ fn wall_contacts<const BAND: bool>(
                 if was {
                     *out.wall_touching &= !bit;
                     if let Some(s) = out.wall_xi.as_deref_mut() {
+                        // As a pair's: the spring's energy is dissipated.
+                        diss[1] += 0.5 * inp.law.tangential_stiffness() * vec3::norm2(s[axis]);
                         s[axis] = vec3::ZERO;
                     }
                     out.changes.push(ContactChange {
