@@ -1589,10 +1589,14 @@ impl HybridState {
             grouping.push((self.uf.find(i), i));
         }
         grouping.sort_unstable();
-        let mut clusters: Vec<Vec<u32>> = grouping
-            .chunk_by(|a, b| a.0 == b.0)
-            .map(|group| group.iter().map(|&(_, i)| i).collect())
-            .collect();
+        // (Each cluster's list is one of an earlier step's, refilled.)
+        let mut spare_lists = std::mem::take(&mut self.buffers.spare_clusters);
+        let mut clusters = std::mem::take(&mut self.buffers.clusters);
+        for group in grouping.chunk_by(|a, b| a.0 == b.0) {
+            let mut c = spare_lists.pop().unwrap_or_default();
+            fill(&mut c, group.iter().map(|&(_, i)| i));
+            clusters.push(c);
+        }
         for &i in &members {
             in_cluster[i as usize] = false;
         }
@@ -1728,11 +1732,13 @@ impl HybridState {
                             if let kc @ 1.. = self.cluster_of[q] {
                                 let kc = kc as usize - 1;
                                 if kc != k {
-                                    for r in std::mem::take(&mut clusters[kc]) {
+                                    let absorbed = std::mem::take(&mut clusters[kc]);
+                                    for &r in &absorbed {
                                         if !add.contains(&r) {
                                             add.push(r);
                                         }
                                     }
+                                    spare_lists.push(absorbed);
                                     pool.extend(outcomes[kc].take());
                                 }
                             }
@@ -1798,6 +1804,9 @@ impl HybridState {
                 self.cluster_of[i as usize] = 0;
             }
         }
+        spare_lists.append(&mut clusters);
+        self.buffers.spare_clusters = spare_lists;
+        self.buffers.clusters = clusters;
         self.index_binaries(&[]);
         for &i in &forced {
             self.forced[i as usize] = false;
@@ -1822,11 +1831,14 @@ impl HybridState {
             merge_sorted_union(&mut opened, &added);
             self.buffers.added_windows = added;
         }
-        let closed = {
+        let mut closed = std::mem::take(&mut self.buffers.closed_windows);
+        {
             let slot = par::Shared::new(&mut self.windows.slot);
             let pool = par::Shared::new(&mut self.windows.pool);
-            par::map(opened.chunks(par::CHUNK).collect(), |piece| {
-                let (mut keep, mut ends, mut freed) = (Vec::new(), Vec::new(), Vec::new());
+            let pieces: Vec<&[u32]> = opened.chunks(par::CHUNK).collect();
+            closed.resize_with(pieces.len().max(closed.len()), Default::default);
+            let items: Vec<_> = pieces.into_iter().zip(closed.iter_mut()).collect();
+            par::for_each(items, |(piece, (keep, ends, freed))| {
                 for (q, &i) in piece.iter().enumerate() {
                     // The records are scattered: fetched some particles ahead, the slot (to
                     // know the record) twice as far (measured 29 % faster at 1e5 particles,
@@ -1862,15 +1874,16 @@ impl HybridState {
                         keep.push(i);
                     }
                 }
-                (keep, ends, freed)
-            })
-        };
-        opened.clear();
-        for (keep, ends, freed) in closed {
-            opened.extend(keep);
-            events.extend(ends);
-            self.windows.free.extend(freed);
+            });
         }
+        let pieces = opened.len().div_ceil(par::CHUNK);
+        opened.clear();
+        for (keep, ends, freed) in &mut closed[..pieces] {
+            opened.append(keep);
+            events.append(ends);
+            self.windows.free.append(freed);
+        }
+        self.buffers.closed_windows = closed;
         self.opened = opened;
         self.predictions.clock = self.predictions.clock.saturating_add(1);
         // Every union joined involved particles, or cluster members (partners, demoted and
@@ -2125,18 +2138,23 @@ impl HybridState {
         {
             // The reads of the window records are the cost: in parallel over fixed pieces of
             // the list, gathered in order.
+            // (Into lists kept from step to step, one per piece.)
             let windows = &self.windows;
             let pieces: Vec<&[u32]> = self.opened.chunks(par::CHUNK).collect();
-            let open = par::map(pieces, |piece| {
-                (0..piece.len())
-                    .filter(|&q| {
-                        windows.prefetch_ahead(piece, q);
-                        windows[piece[q] as usize].open_at(t_n)
-                    })
-                    .map(|q| piece[q])
-                    .collect::<Vec<u32>>()
+            let n_pieces = pieces.len();
+            let mut open = std::mem::take(&mut self.buffers.open_windows);
+            open.resize_with(n_pieces.max(open.len()), Vec::new);
+            let items: Vec<_> = pieces.into_iter().zip(open.iter_mut()).collect();
+            par::for_each(items, |(piece, out)| {
+                out.extend((0..piece.len()).filter_map(|q| {
+                    windows.prefetch_ahead(piece, q);
+                    windows[piece[q] as usize].open_at(t_n).then_some(piece[q])
+                }));
             });
-            special_list.extend(open.into_iter().flatten());
+            for list in &mut open[..n_pieces] {
+                special_list.append(list);
+            }
+            self.buffers.open_windows = open;
         }
         // `opened` is ascending after a step (its window pass leaves it so), hence the open ones
         // too: then only the SOFT particles are sorted, and the two lists merged. (A sort of
@@ -3422,7 +3440,10 @@ impl HybridState {
         // Per group of clusters: the window records freed and the members that were SOFT (whose
         // soft contacts end below). The members' statuses are written here too: FREE, then
         // SOFT for the bodies of the contacts open at the end (the cluster's own members).
-        let done = {
+        let mut done = std::mem::take(&mut self.buffers.committed_clusters);
+        let groups = outcomes.len().div_ceil(CLUSTER_GROUP);
+        done.resize_with(groups.max(done.len()), Default::default);
+        {
             let xs = par::Shared::new(&mut p.positions);
             let vs = par::Shared::new(&mut p.velocities);
             let ws = par::Shared::new(&mut p.angular_velocities);
@@ -3430,8 +3451,11 @@ impl HybridState {
             let slot = par::Shared::new(&mut self.windows.slot);
             let pool = par::Shared::new(&mut self.windows.pool);
             let status = par::Shared::new(&mut self.status);
-            par::map(outcomes.chunks(CLUSTER_GROUP).collect(), |group| {
-                let (mut freed, mut was_soft) = (Vec::new(), Vec::new());
+            let items: Vec<_> = outcomes
+                .chunks(CLUSTER_GROUP)
+                .zip(done.iter_mut())
+                .collect();
+            par::for_each(items, |(group, (freed, was_soft))| {
                 for o in group.iter().flatten() {
                     for (k, &g) in o.members.iter().enumerate() {
                         let gi = g as usize;
@@ -3465,15 +3489,15 @@ impl HybridState {
                         unsafe { status.set(a as usize, Status::Soft) };
                     }
                 }
-                (freed, was_soft)
-            })
-        };
+            });
+        }
         let mut ended = std::mem::take(&mut self.buffers.ended_soft);
         ended.clear();
-        for (freed, was_soft) in done {
-            self.windows.free.extend(freed);
-            ended.extend(was_soft);
+        for (freed, was_soft) in &mut done[..groups] {
+            self.windows.free.append(freed);
+            ended.append(was_soft);
         }
+        self.buffers.committed_clusters = done;
         let mut pairs = std::mem::take(&mut self.buffers.touching_pairs);
         let mut walls = std::mem::take(&mut self.buffers.touching_walls);
         pairs.clear();
@@ -3520,6 +3544,20 @@ struct StepBuffers {
     outcomes: Vec<Option<ClusterOutcome>>,
     /// Committed outcomes, whose arrays the next step's clusters fill.
     outcome_pool: Vec<ClusterOutcome>,
+    /// The step's clusters (each its particles, ascending; empty between steps), and the
+    /// lists of earlier steps' clusters, for the next ones.
+    clusters: Vec<Vec<u32>>,
+    spare_clusters: Vec<Vec<u32>>,
+    /// Per piece of the open windows' list at the end of a step: the ones still open, the end
+    /// events and the freed records (empty between steps).
+    #[allow(clippy::type_complexity)]
+    closed_windows: Vec<(Vec<u32>, Vec<(f64, ContactChange)>, Vec<u32>)>,
+    /// Per group of committed clusters: the window records freed and the members that were
+    /// SOFT (empty between steps).
+    committed_clusters: Vec<(Vec<u32>, Vec<u32>)>,
+    /// Per piece of the list of opened windows: the ones open at the start of the step (empty
+    /// between steps).
+    open_windows: Vec<Vec<u32>>,
     /// Working arrays of each group of clusters integrated together.
     cluster_scratches: Vec<ClusterScratch>,
     /// The pair pass's outcome lists, one set per particle chunk (grown from empty in every
