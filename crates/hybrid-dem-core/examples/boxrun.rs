@@ -1,9 +1,9 @@
 //! The paper's box with either scheme:
-//! `boxrun N THREADS SCHEME [PHI E END N_SUB SEED SKIN_D SORT_EVERY SHUFFLE SAMPLES MU DT_FACTOR]` (SKIN_D
+//! `boxrun N THREADS SCHEME [PHI E END N_SUB SEED SKIN_D SORT_EVERY SHUFFLE SAMPLES MU DT_FACTOR PERIODIC]` (SKIN_D
 //! in diameters, `-` for the default; SORT_EVERY in builds, `-` for the default; SHUFFLE = 1
 //! starts from a randomly ordered storage; SAMPLES energy samples over the run, default 100,
 //! 1 as `hybrid-dem bench`; MU the friction coefficient, default 0; DT_FACTOR the soft sphere's
-//! t_coll / dt, `-` for the default).
+//! t_coll / dt, `-` for the default; PERIODIC the periodic axes, as `xy`, walls on the others).
 use hybrid_dem_core::*;
 fn main() {
     let a: Vec<String> = std::env::args().collect();
@@ -23,11 +23,13 @@ fn main() {
     let samples: f64 = get(12, "100").parse().unwrap();
     let friction: f64 = get(13, "0").parse().unwrap();
     let dt_factor: Option<f64> = opt(14).map(|s| s.parse().unwrap());
+    let periodic = opt(15).map_or([false; 3], |s| ['x', 'y', 'z'].map(|c| s.contains(c)));
     let b = setup::BoundingBox {
         n,
         solids_fraction: phi,
         restitution: e,
         seed,
+        periodic,
         ..Default::default()
     };
     let mut c = b.generate().unwrap();

@@ -844,6 +844,9 @@ struct Predictions {
     builds: Option<u64>,
     /// Every pair of the list once (the found halves, in particle order), as one stream.
     pairs: Vec<PairRecord>,
+    /// The periodic image of each pair of `pairs` (apart: the stamp scan streams the records
+    /// without them, 16 bytes a pair instead of 20; only the due pairs read their image).
+    images: Vec<u8>,
     /// Start of each particle's pairs in `pairs` (n + 1 entries).
     firsts: Vec<u32>,
     /// Per particle: the step from which its stored line is the current one (see the stamps
@@ -871,7 +874,6 @@ const STALE: u32 = u32::MAX;
 struct PairRecord {
     i: u32,
     j: u32,
-    image: u8,
     /// Step from which the prediction holds (`STALE`: none, always with `next` = 0; see
     /// [`Predictions`]), and the first step at which the pair must be tested again.
     made: u32,
@@ -2030,9 +2032,13 @@ impl HybridState {
             // either side; from the other one the image is the inverse, code 26 - c).
             let carry = pr.builds.is_some() && pr.firsts.len() == n + 1;
             let old = std::mem::take(&mut pr.pairs);
+            let old_images = std::mem::take(&mut pr.images);
             let old_firsts = std::mem::take(&mut pr.firsts);
-            // The pairs particle a found in the old list.
-            let own_row = |a: usize| &old[old_firsts[a] as usize..old_firsts[a + 1] as usize];
+            // The pairs particle a found in the old list, and their images.
+            let own_row = |a: usize| {
+                let r = old_firsts[a] as usize..old_firsts[a + 1] as usize;
+                (&old[r.clone()], &old_images[r])
+            };
             pr.firsts.clear();
             crate::neighbor::fit(&mut pr.firsts, n + 1);
             pr.firsts.push(0);
@@ -2046,18 +2052,28 @@ impl HybridState {
             // at 1e5 particles on two threads).
             let total = pr.firsts[n] as usize;
             pr.pairs.clear();
+            pr.images.clear();
             crate::neighbor::fit(&mut pr.pairs, total);
+            crate::neighbor::fit(&mut pr.images, total);
             let pair_cuts: Vec<usize> = cuts.iter().map(|&i| pr.firsts[i] as usize).collect();
             let parts: Vec<_> =
                 par::split_at_cuts(&mut pr.pairs.spare_capacity_mut()[..total], &pair_cuts)
                     .into_iter()
+                    .zip(par::split_at_cuts(
+                        &mut pr.images.spare_capacity_mut()[..total],
+                        &pair_cuts,
+                    ))
                     .zip(cuts.windows(2))
                     .collect();
-            par::for_each(parts, |(recs, c)| {
+            par::for_each(parts, |((recs, imgs), c)| {
                 let len = recs.len();
-                let mut out = recs.iter_mut();
+                let mut out = recs.iter_mut().zip(imgs.iter_mut());
                 for i in c[0]..c[1] {
-                    let row = if carry { own_row(i) } else { &[] };
+                    let (row, row_images) = if carry {
+                        own_row(i)
+                    } else {
+                        (&[][..], &[][..])
+                    };
                     // Where the last pair was found in the old row.
                     let mut at = 0;
                     for e in nl.upper(i) {
@@ -2068,38 +2084,48 @@ impl HybridState {
                             // search finds: a row holds each pair once). (A search of the row
                             // for every pair took 9 - 15 ns a pair, 6 % of a step at 4000
                             // particles.)
-                            let same = |r: &PairRecord| r.j == e.j && r.image == e.image;
-                            let found = match row.get(at) {
-                                Some(r) if same(r) => Some(at),
-                                _ => row.iter().position(same),
+                            let same = |k: usize| row[k].j == e.j && row_images[k] == e.image;
+                            let found = if at < row.len() && same(at) {
+                                Some(at)
+                            } else {
+                                (0..row.len()).find(|&k| same(k))
                             };
                             match found {
                                 Some(k) => {
                                     at = k + 1;
                                     (row[k].made, row[k].next)
                                 }
-                                None => own_row(e.j as usize)
-                                    .iter()
-                                    .find(|r| r.j == i as u32 && r.image == 26 - e.image)
-                                    .map_or((STALE, 0), |r| (r.made, r.next)),
+                                None => {
+                                    let (other, other_images) = own_row(e.j as usize);
+                                    (0..other.len())
+                                        .find(|&k| {
+                                            other[k].j == i as u32
+                                                && other_images[k] == 26 - e.image
+                                        })
+                                        .map_or((STALE, 0), |k| (other[k].made, other[k].next))
+                                }
                             }
                         } else {
                             (STALE, 0)
                         };
-                        out.next().expect("sized from the list").write(PairRecord {
+                        let (rec, image) = out.next().expect("sized from the list");
+                        rec.write(PairRecord {
                             i: i as u32,
                             j: e.j,
-                            image: e.image,
                             made,
                             next,
                         });
+                        image.write(e.image);
                     }
                 }
                 assert!(out.next().is_none(), "{len} records sized from the list");
             });
-            // SAFETY: the chunks cover the first `total` places, and each chunk wrote every one
-            // of its places (asserted above; a panic there leaves the length at 0).
-            unsafe { pr.pairs.set_len(total) };
+            // SAFETY: the chunks cover the first `total` places of both, and each chunk wrote
+            // every one of its places (asserted above; a panic there leaves the lengths at 0).
+            unsafe {
+                pr.pairs.set_len(total);
+                pr.images.set_len(total);
+            }
             // The wall candidates of this list, from the positions at its build.
             let (refs, skin) = (&nl.reference, nl.skin);
             let found = par::map(cuts.windows(2).collect(), |c| {
@@ -2296,10 +2322,11 @@ impl HybridState {
         outs.resize_with(pair_cuts.len() - 1, GraphChunk::default);
         let items: Vec<_> = par::split_at_cuts(&mut pr.pairs, &pair_cuts)
             .into_iter()
+            .zip(pair_cuts.windows(2).map(|c| &pr.images[c[0]..c[1]]))
             .zip(&wall_due)
             .zip(outs)
             .collect();
-        let chunks = par::map(items, |((recs, wall_due), mut out)| {
+        let chunks = par::map(items, |(((recs, images), wall_due), mut out)| {
             // A particle's record, read where it is needed (most pairs never are).
             let hot = |i: usize| {
                 debug_assert!(i < n && special_ref.len() == n);
@@ -2373,7 +2400,7 @@ impl HybridState {
                         continue;
                     }
                     let (hi, hj) = (&hot(rec.i as usize), &hot(rec.j as usize));
-                    let shift = ctx.shifts[rec.image as usize];
+                    let shift = ctx.shifts[images[q] as usize];
                     let r = vec3::sub(hi.x, vec3::add(hj.x, shift));
                     let w = vec3::sub(hi.v, hj.v);
                     out.audit.0 += 1;
@@ -2399,7 +2426,7 @@ impl HybridState {
                 }
                 let rec = &mut recs[q as usize];
                 let (i, j) = (rec.i as usize, rec.j as usize);
-                let image = rec.image;
+                let image = images[q as usize];
                 let hi = hot(i);
                 let ei = ext(i, &hi);
                 let open_i = ei.tau_e > t_n;
