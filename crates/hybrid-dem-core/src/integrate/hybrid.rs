@@ -2067,6 +2067,7 @@ impl HybridState {
                     .collect();
             par::for_each(parts, |((recs, imgs), c)| {
                 let len = recs.len();
+                assert_eq!(len, imgs.len(), "records and images split alike");
                 let mut out = recs.iter_mut().zip(imgs.iter_mut());
                 for i in c[0]..c[1] {
                     let (row, row_images) = if carry {
