@@ -107,6 +107,11 @@ def test_case_file_options_and_vtk(tmp_path: Path) -> None:
     summary = json.loads((out / "summary.json").read_text())
     assert summary["n"] == 300 and summary["solids_fraction"] == 0.3
     assert summary["restitution"] == 0.9
+    # e = 0.9 dissipates about 13 % of the energy over the run; total + dissipated stays
+    # within the integrator's own error (measured 7.2e-4 for this hybrid run, 1.9e-3 for the
+    # soft sphere's): 5e-3, against a balance that would miss the dissipated 0.13 entirely.
+    assert summary["total_energy_max_relative_deviation"] > 0.1
+    assert summary["energy_balance_max_relative_deviation"] < 5e-3
     pvd = ET.parse(out / "vtk" / "particles.pvd").getroot()
     files = [d.get("file") for d in pvd.iter("DataSet")]
     assert len(files) == 3  # t = 0, 0.002, 0.004

@@ -217,6 +217,10 @@ def _summary(
     steps = sim.steps
     e0 = float(trace.total_energy[0])
     dev = float(np.max(np.abs(trace.total_energy / e0 - 1.0))) if e0 != 0 else 0.0
+    # Of a dissipative run the total falls by what is dissipated: total + dissipated is what
+    # stays constant (up to the integrator's own error, see docs/validation.md).
+    balance = (trace.total_energy + trace.dissipated_energy) / e0 - 1.0 if e0 != 0 else [0.0]
+    balance_dev = float(np.max(np.abs(balance)))
     return {
         "status": status,
         "version": hd.__version__,
@@ -252,6 +256,7 @@ def _summary(
         "total_energy_max_relative_deviation": dev,
         "elastic_energy_final": float(trace.elastic_energy[-1]),
         "dissipated_energy_final": float(trace.dissipated_energy[-1]),
+        "energy_balance_max_relative_deviation": balance_dev,
         "collisions": {
             "binary": stats["binary"],
             "multibody": stats["multibody"],
@@ -312,6 +317,11 @@ def _table(summary: dict[str, Any]) -> str:
         (
             "kinetic energy",
             f"{summary['kinetic_energy_final'] / summary['kinetic_energy_initial']:.6f} of initial",
+        ),
+        (
+            "energy balance",
+            f"total + dissipated within {summary['energy_balance_max_relative_deviation']:.2e} "
+            "of initial",
         ),
         ("collisions/particle", f"{c['per_particle']:.2f}"),
         (
