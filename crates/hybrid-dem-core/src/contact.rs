@@ -326,8 +326,8 @@ pub fn soft_contact(
         // m_eff (translation, and for solid spheres spin: R^2 / I = 5 / (2 m)). At the
         // half-step velocity alone a sticking spring booked 0.5 k_t h^2 |g_t|^2 of loss per step
         // that it never lost: in a box at phi = 0.4, e = 0.5, mu = 0.5, dt = t_coll/10, total +
-        // dissipated over 0.02 s was 1.060 E0 (0.988 E0 without friction, and with friction
-        // once this and the spring's energy at a contact's end are booked, see `soft.rs`).
+        // dissipated over 0.02 s was 1.060 E0; 0.991 E0 once this and the spring's energy at a
+        // contact's end are booked (see `soft.rs`), 0.988 E0 without friction.
         let g_t_mean = vec3::axpy(g_t, 0.5 * h / (TANGENTIAL_STIFFNESS_RATIO * m_eff), f_t);
         let stored = 0.5 * k_t * (vec3::norm2(xi_new) - old_len2);
         out.dissipated_tangential = -vec3::dot(f_t, g_t_mean) * h - stored;

@@ -129,7 +129,7 @@ fn frictional_binary_books_its_energy_exactly() {
     }
 }
 
-/// Largest |(E + D)/E0 - 1| over the samples of a box of `n` particles (phi = 0.4, e = 0.5,
+/// Largest |(E + D)/E0 - 1| over the samples of a box of 2000 particles (phi = 0.4, e = 0.5,
 /// friction `mu`) run for 0.01 s [-].
 fn box_balance(scheme: Scheme, mu: f64, dt_factor: f64, n_sub: usize) -> f64 {
     let b = setup::BoundingBox {

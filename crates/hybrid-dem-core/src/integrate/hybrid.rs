@@ -804,8 +804,8 @@ pub struct HybridState {
     r_max: f64,
     /// Largest deviation margin of the windows open at the start of the step [m] (0 without
     /// any), from the contact graph's records of the special particles: the bound that pass 2
-    /// takes for every neighbour's margin (a scan of the whole record pool for it streamed
-    /// 9 MB a step at 10^6 particles).
+    /// takes for every neighbour's margin (instead of a read of every record of the pool, open
+    /// or not, at every step).
     #[serde(skip)]
     lambda_max: f64,
     /// Particles whose `binary_of` entry is set (scratch, empty between steps).
@@ -3646,7 +3646,7 @@ struct ClusterScratch {
     /// Outcomes of earlier steps, whose arrays the next clusters of this group fill (topped up
     /// before every round from `StepBuffers::outcome_pool`): a step allocates nothing per
     /// cluster once warm (at 1e5 particles the clusters' arrays and maps were over half of a
-    /// step's 4800 allocations).
+    /// step's 4857 allocations).
     shells: Vec<ClusterOutcome>,
     /// The group's results of a round, in cluster order (its clusters' indices).
     done: Vec<(usize, std::result::Result<ClusterOutcome, Vec<u32>>)>,
