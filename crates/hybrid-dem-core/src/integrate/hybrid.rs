@@ -2410,20 +2410,23 @@ impl HybridState {
                     }
                 }
             }
-            // The due pairs are scattered: their partners' data are fetched some pairs ahead,
-            // their records twice as far, so that the partner's index is at hand (measured 20 %
-            // faster at 1e5 particles, the same at 4000).
+            // The due pairs are scattered: their particles' data are fetched some pairs ahead,
+            // their records twice as far, so that the indices are at hand (the partners'
+            // measured 20 % faster at 1e5 particles, the same at 4000; the finders' as well, the
+            // pair pass 2 % faster at 1e6, the same at 4000).
             const AHEAD: usize = 32;
             for (k, &q) in due.iter().enumerate() {
                 if let Some(&qa) = due.get(k + 2 * AHEAD) {
                     par::prefetch(&recs[qa as usize]);
                 }
                 if let Some(&qa) = due.get(k + AHEAD) {
-                    let ja = recs[qa as usize].j as usize;
-                    par::prefetch(&p.positions[ja]);
-                    par::prefetch(&p.velocities[ja]);
-                    par::prefetch(&p.radii[ja]);
-                    par::prefetch(&special_ref[ja]);
+                    let ahead = &recs[qa as usize];
+                    for a in [ahead.i as usize, ahead.j as usize] {
+                        par::prefetch(&p.positions[a]);
+                        par::prefetch(&p.velocities[a]);
+                        par::prefetch(&p.radii[a]);
+                        par::prefetch(&special_ref[a]);
+                    }
                 }
                 let rec = &mut recs[q as usize];
                 let (i, j) = (rec.i as usize, rec.j as usize);
