@@ -51,6 +51,7 @@ def test_default_run_is_the_papers_case(tmp_path: Path) -> None:
     summary = json.loads((out / "summary.json").read_text())
     assert SUMMARY_KEYS <= summary.keys()
     assert summary["status"] == "completed"
+    assert summary["machine"]["build_target"] == hd.BUILD_TARGET
     assert summary["n"] == 4000 and summary["solids_fraction"] == 0.4
     assert summary["restitution"] == 1.0 and summary["stiffness"] == 2e4
     assert summary["scheme"] == "hybrid" and summary["n_sub"] == 10
@@ -235,7 +236,9 @@ def test_bench_repeats_and_keeps_the_fastest_round(
     out = tmp_path / "bench.json"
     args = ["bench", "--n", "200", "--threads", "1", "--end-time", "0.002", "--repeat", "2"]
     assert main([*args, "--json", str(out)]) == 0
-    rows = json.loads(out.read_text())["rows"]
+    bench = json.loads(out.read_text())
+    assert bench["build_target"] == hd.BUILD_TARGET and bench["version"] == hd.__version__
+    rows = bench["rows"]
     assert {(r["scheme"], r["threads"]) for r in rows} == {("soft", 1), ("hybrid", 1)}
     for r in rows:
         assert len(r["wall_times"]) == 2
@@ -247,6 +250,7 @@ def test_bench_repeats_and_keeps_the_fastest_round(
     assert hybrid["speedup_over_soft_per_round"] == pytest.approx(per_round)
     assert hybrid["speedup_over_soft_median"] == pytest.approx(sum(per_round) / 2)
     text = capsys.readouterr().out
+    assert f"core compiled for {hd.BUILD_TARGET}" in text.splitlines()[0]
     assert "hybrid/soft speed-up" in text and "median" in text
     # The second round runs in the reverse order.
     order = [line.split()[1] for line in text.splitlines() if "(round" in line]

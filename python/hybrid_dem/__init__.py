@@ -12,7 +12,9 @@ SI units throughout. Quick start::
 
 from __future__ import annotations
 
-from hybrid_dem._core import __version__
+# First the check that this CPU runs the compiled core (see hybrid_dem/_build.py).
+from hybrid_dem import _build  # noqa: F401
+from hybrid_dem._core import BUILD_TARGET, __version__
 from hybrid_dem.case import BoundingBox, load_case, validate_case
 from hybrid_dem.errors import (
     CheckpointError,
@@ -25,6 +27,7 @@ from hybrid_dem.memory import set_malloc_mmap_threshold
 from hybrid_dem.simulation import Simulation, Trace
 
 __all__ = [
+    "BUILD_TARGET",
     "BoundingBox",
     "CheckpointError",
     "ConfigError",

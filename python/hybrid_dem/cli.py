@@ -282,7 +282,11 @@ def _summary(
         "timings": _timings(sim),
         "packing": layout["packing"],
         "warnings": list(sim._sim.warnings),
-        "machine": {"python": platform.python_version(), "platform": platform.platform()},
+        "machine": {
+            "python": platform.python_version(),
+            "platform": platform.platform(),
+            "build_target": hd.BUILD_TARGET,
+        },
     }
 
 
@@ -736,6 +740,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
                 origin="hybrid-dem bench",
             )
     rows: list[dict[str, Any]] = []
+    print(f"hybrid-dem {hd.__version__}, core compiled for {hd.BUILD_TARGET}", flush=True)
     print(
         f"{'N':>8} {'scheme':<7}{'threads':>7}{'steps':>8}{'wall [s]':>10}"
         f"{'particle-steps/s':>18}{'sim s/wall s':>13}{'peak MB':>9}{'B/particle':>11}",
@@ -797,7 +802,15 @@ def _bench_n(
     rows.extend(best.values())
     # Written after every N: a long benchmark stopped later keeps what it measured.
     if args.json:
-        output.write_json(args.json, {"end_time": args.end_time, "rows": rows})
+        output.write_json(
+            args.json,
+            {
+                "end_time": args.end_time,
+                "version": hd.__version__,
+                "build_target": hd.BUILD_TARGET,
+                "rows": rows,
+            },
+        )
 
 
 def cmd_paper(args: argparse.Namespace) -> int:

@@ -489,6 +489,30 @@ fn collision_time(stiffness: f64, restitution: f64, m_eff: f64) -> PyResult<f64>
     Ok(law.collision_time(m_eff))
 }
 
+/// The instruction set this build of the core was compiled for: `x86-64-v3` (AVX2, FMA, BMI1/2,
+/// what `make setup` picks where the machine has it), `x86-64-v2`, `x86-64` (the baseline), or the
+/// architecture's name elsewhere. Results are bit for bit the same whichever it is (no
+/// multiply-add is fused, no sum reordered).
+fn build_target() -> &'static str {
+    if cfg!(target_arch = "x86_64") {
+        if cfg!(all(
+            target_feature = "avx2",
+            target_feature = "fma",
+            target_feature = "bmi2",
+            target_feature = "lzcnt",
+            target_feature = "movbe"
+        )) {
+            "x86-64-v3"
+        } else if cfg!(all(target_feature = "sse4.2", target_feature = "popcnt")) {
+            "x86-64-v2"
+        } else {
+            "x86-64"
+        }
+    } else {
+        std::env::consts::ARCH
+    }
+}
+
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Simulation>()?;
@@ -497,5 +521,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(case_warnings, m)?)?;
     m.add_function(wrap_pyfunction!(collision_time, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    m.add("BUILD_TARGET", build_target())?;
     Ok(())
 }
