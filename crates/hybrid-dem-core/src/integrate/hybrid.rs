@@ -1303,39 +1303,45 @@ impl HybridState {
         let mut binary_bounds = (0.0f64, 0.0f64, 0.0f64);
         {
             let this = &*self;
-            let chunks: Vec<&[Component]> = binary_comps.chunks(par::CHUNK).collect();
-            let chunks = par::map(chunks, |cs| {
+            // Written in place, each chunk into its own stretch (collected per chunk and then
+            // copied, the 296-byte records were moved twice: about 7 MB a step at 1e6
+            // particles).
+            let nb = binary_comps.len();
+            binaries.reserve(nb);
+            let cuts = par::chunk_cuts(nb);
+            let slots = par::split_at_cuts(&mut binaries.spare_capacity_mut()[..nb], &cuts);
+            let chunks: Vec<_> = binary_comps.chunks(par::CHUNK).zip(slots).collect();
+            let chunks = par::map(chunks, |(cs, out)| {
+                assert_eq!(cs.len(), out.len(), "a chunk's binaries and places");
                 let mut bounds = (0.0f64, 0.0f64, 0.0f64);
-                let out = cs
-                    .iter()
-                    .enumerate()
-                    .map(|(kc, c)| {
-                        // The particles are scattered: their data are fetched a few binaries
-                        // ahead (measured 35 % faster at 1e5 particles, 17 - 27 % at 4000).
-                        if let Some(ahead) = cs.get(kc + 4) {
-                            if ahead.predicted_pp == 1 {
-                                p.prefetch(ahead.pair.0 as usize);
-                                p.prefetch(ahead.pair.1 as usize);
-                            } else {
-                                p.prefetch(ahead.wall.0 as usize);
-                            }
-                        }
-                        let bin = if c.predicted_pp == 1 {
-                            let (a, b, t_c, image) = c.pair;
-                            this.binary_pp(p, law, a, b, t_c, ctx.shifts[image as usize])
+                for (kc, (c, place)) in cs.iter().zip(out.iter_mut()).enumerate() {
+                    // The particles are scattered: their data are fetched a few binaries
+                    // ahead (measured 35 % faster at 1e5 particles, 17 - 27 % at 4000).
+                    if let Some(ahead) = cs.get(kc + 4) {
+                        if ahead.predicted_pp == 1 {
+                            p.prefetch(ahead.pair.0 as usize);
+                            p.prefetch(ahead.pair.1 as usize);
                         } else {
-                            let (a, w, t_c) = c.wall;
-                            this.binary_pw(p, law, a, w, t_c)
-                        };
-                        let b = bin.bounds(p, g, dt);
-                        bounds = (bounds.0.max(b.0), bounds.1.max(b.1), bounds.2.max(b.2));
-                        bin
-                    })
-                    .collect::<Vec<_>>();
-                (out, bounds)
+                            p.prefetch(ahead.wall.0 as usize);
+                        }
+                    }
+                    let bin = if c.predicted_pp == 1 {
+                        let (a, b, t_c, image) = c.pair;
+                        this.binary_pp(p, law, a, b, t_c, ctx.shifts[image as usize])
+                    } else {
+                        let (a, w, t_c) = c.wall;
+                        this.binary_pw(p, law, a, w, t_c)
+                    };
+                    let b = bin.bounds(p, g, dt);
+                    bounds = (bounds.0.max(b.0), bounds.1.max(b.1), bounds.2.max(b.2));
+                    place.write(bin);
+                }
+                bounds
             });
-            for (c, b) in chunks {
-                binaries.extend(c);
+            // SAFETY: the chunks cover the first nb places, each wrote every one of its places
+            // (as many as its components, asserted; a panic there leaves the length at 0).
+            unsafe { binaries.set_len(nb) };
+            for b in chunks {
                 binary_bounds = (
                     binary_bounds.0.max(b.0),
                     binary_bounds.1.max(b.1),
