@@ -21,14 +21,16 @@ def test_the_core_reports_a_known_target() -> None:
 
 def test_the_record_matches_the_core() -> None:
     # Where make setup recorded x86-64-v3, the loaded core was compiled so (and the other way):
-    # the record is what the CPU check trusts.
-    if not _build.TARGET_FILE.exists():
-        pytest.skip("built without make setup: no record, no check")
-    recorded = _build.TARGET_FILE.read_text().strip()
-    assert (recorded == "x86-64-v3") == (hd.BUILD_TARGET == "x86-64-v3"), (
-        recorded,
-        hd.BUILD_TARGET,
-    )
+    # the record is what the CPU check trusts. Without a record (a plain pip install) the check
+    # never refuses.
+    if _build.TARGET_FILE.exists():
+        recorded = _build.TARGET_FILE.read_text().strip()
+        assert (recorded == "x86-64-v3") == (hd.BUILD_TARGET == "x86-64-v3"), (
+            recorded,
+            hd.BUILD_TARGET,
+        )
+    else:
+        assert _build.check_cpu() is None
 
 
 def test_host_target_needs_every_flag(monkeypatch: pytest.MonkeyPatch) -> None:
