@@ -271,16 +271,29 @@ impl StepScan {
         self.d2.push(vec3::norm2(vec3::sub(x, reference)));
         // NaN fails every comparison; open axes have infinite bounds. The squared speed is
         // finite for a finite velocity (an infinite or NaN component makes it infinite or NaN;
-        // speeds beyond 1e154 m/s count as unhealthy too).
-        let ok = (x[0] > lo[0] - r)
-            & (x[0] < hi[0] + r)
-            & (x[1] > lo[1] - r)
-            & (x[1] < hi[1] + r)
-            & (x[2] > lo[2] - r)
-            & (x[2] < hi[2] + r)
+        // speeds beyond 1e154 m/s count as unhealthy too). A centre within the wall planes is
+        // healthy whatever its radius (r > 0): the test with the radius only for the rare
+        // others (a branch almost never taken; the two tests together were a third of this
+        // pass's instructions).
+        let inside = (x[0] > lo[0])
+            & (x[0] < hi[0])
+            & (x[1] > lo[1])
+            & (x[1] < hi[1])
+            & (x[2] > lo[2])
+            & (x[2] < hi[2])
             & (v2 < f64::INFINITY);
-        // The first bad particle, without a branch per particle.
-        self.first_bad = self.first_bad.min(if ok { usize::MAX } else { i });
+        if !inside {
+            let ok = (x[0] > lo[0] - r)
+                & (x[0] < hi[0] + r)
+                & (x[1] > lo[1] - r)
+                & (x[1] < hi[1] + r)
+                & (x[2] > lo[2] - r)
+                & (x[2] < hi[2] + r)
+                & (v2 < f64::INFINITY);
+            if !ok {
+                self.first_bad = self.first_bad.min(i);
+            }
+        }
     }
     /// Merges chunks given in ascending particle order (maxima do not depend on the order;
     /// the first bad particle is the one of lowest index, as in a serial scan).
@@ -1859,8 +1872,49 @@ fn validate_geometry(p: &mut Particles, domain: &Domain, skin: f64) -> Result<()
 
 #[cfg(test)]
 mod tests {
-    use super::{apply_reactions, par, Reaction, Top2};
+    use super::{apply_reactions, par, Reaction, StepScan, Top2};
     use crate::integrate::soft::Load;
+
+    #[test]
+    fn the_health_scan_flags_the_first_centre_beyond_a_wall_by_more_than_its_radius() {
+        // Walls at 0 and 1 on x, open on y and z (infinite planes); radius 0.1.
+        let (lo, hi) = (
+            [0.0, f64::NEG_INFINITY, f64::NEG_INFINITY],
+            [1.0, f64::INFINITY, 1e300],
+        );
+        let r = 0.1;
+        let v = [1.0, 0.0, 0.0];
+        let scan_of = |xs: &[[f64; 3]], vs: &[[f64; 3]]| {
+            let mut s = StepScan::default();
+            for (i, (&x, &v)) in xs.iter().zip(vs).enumerate() {
+                s.push(i, x, v, r, x, lo, hi);
+            }
+            s.bad()
+        };
+        let inside = [0.5, 3.0, -7.0];
+        // Centres past a plane by less than the radius are healthy (a contact's overlap).
+        let touching = [[-0.05, 0.0, 0.0], [1.0999, 0.0, 0.0], [0.0, 0.0, 0.0]];
+        assert_eq!(
+            scan_of(&[inside, touching[0], touching[1], touching[2]], &[v; 4]),
+            None
+        );
+        // Past it by more: the first such one, whichever test caught it.
+        let out = [[-0.2, 0.0, 0.0], [1.2, 0.0, 0.0]];
+        assert_eq!(scan_of(&[inside, out[1], inside, out[0]], &[v; 4]), Some(1));
+        assert_eq!(scan_of(&[inside, inside, out[0]], &[v; 3]), Some(2));
+        // Non-finite positions and velocities, and speeds beyond 1e154 m/s.
+        let nan = [f64::NAN, 0.5, 0.5];
+        assert_eq!(scan_of(&[inside, nan], &[v; 2]), Some(1));
+        assert_eq!(
+            scan_of(&[inside, [0.5, f64::INFINITY, 0.0]], &[v; 2]),
+            Some(1)
+        );
+        assert_eq!(
+            scan_of(&[inside, inside], &[v, [f64::NAN, 0.0, 0.0]]),
+            Some(1)
+        );
+        assert_eq!(scan_of(&[inside, inside], &[[2e154, 0.0, 0.0], v]), Some(0));
+    }
 
     #[test]
     fn grouped_reactions_sum_as_the_serial_pass_on_any_thread_count() {
