@@ -272,27 +272,20 @@ impl StepScan {
         // NaN fails every comparison; open axes have infinite bounds. The squared speed is
         // finite for a finite velocity (an infinite or NaN component makes it infinite or NaN;
         // speeds beyond 1e154 m/s count as unhealthy too). A centre within the wall planes is
-        // healthy whatever its radius (r > 0): the test with the radius only for the rare
-        // others (a branch almost never taken; the two tests together were a third of this
-        // pass's instructions).
-        let inside = (x[0] > lo[0])
-            & (x[0] < hi[0])
-            & (x[1] > lo[1])
-            & (x[1] < hi[1])
-            & (x[2] > lo[2])
-            & (x[2] < hi[2])
-            & (v2 < f64::INFINITY);
-        if !inside {
-            let ok = (x[0] > lo[0] - r)
-                & (x[0] < hi[0] + r)
-                & (x[1] > lo[1] - r)
-                & (x[1] < hi[1] + r)
-                & (x[2] > lo[2] - r)
-                & (x[2] < hi[2] + r)
-                & (v2 < f64::INFINITY);
-            if !ok {
-                self.first_bad = self.first_bad.min(i);
-            }
+        // healthy whatever its radius: the test with the radius (about 24 instructions a
+        // particle with the search for the first bad one, counted with callgrind) only for the
+        // rare others, a branch almost never taken.
+        let within = |margin: f64| {
+            (x[0] > lo[0] - margin)
+                & (x[0] < hi[0] + margin)
+                & (x[1] > lo[1] - margin)
+                & (x[1] < hi[1] + margin)
+                & (x[2] > lo[2] - margin)
+                & (x[2] < hi[2] + margin)
+                & (v2 < f64::INFINITY)
+        };
+        if !within(0.0) && !within(r) {
+            self.first_bad = self.first_bad.min(i);
         }
     }
     /// Merges chunks given in ascending particle order (maxima do not depend on the order;
