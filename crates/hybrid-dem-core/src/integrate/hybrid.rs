@@ -1825,19 +1825,26 @@ impl HybridState {
         // return to the pool in particle order.
         let t_end = t_n + dt;
         let mut opened = std::mem::take(&mut self.opened);
-        // The list is the last step's ascending one followed by this step's openings: only those
-        // are sorted, and merged in. (With a parallel sort of the whole list the commit phase
-        // took 3 - 15 % longer at 1e6 particles on two threads.)
-        let ascending = 1 + opened.windows(2).take_while(|w| w[0] < w[1]).count();
-        if ascending < opened.len() {
-            let mut added = std::mem::take(&mut self.buffers.added_windows);
-            added.clear();
-            added.extend_from_slice(&opened[ascending..]);
-            opened.truncate(ascending);
-            added.sort_unstable();
-            added.dedup();
-            merge_sorted_union(&mut opened, &added);
-            self.buffers.added_windows = added;
+        // The list is the last step's ascending one followed by this step's openings: their
+        // union, ascending and each once, from a bitmap of the particles (all zero between
+        // steps, cleared as it is read): a pass over n/64 words and the list, without a sort.
+        // (With a sort of the openings and a merge this took 0.7 ms a step at 1e6 particles,
+        // 2.5 us at 4000; with a parallel sort of the whole list the commit phase took 3 - 15 %
+        // longer at 1e6 particles on two threads.)
+        {
+            let bits = &mut self.buffers.opened_bits;
+            bits.resize(n.div_ceil(64), 0);
+            for &i in &opened {
+                bits[i as usize / 64] |= 1u64 << (i % 64);
+            }
+            opened.clear();
+            for (k, word) in bits.iter_mut().enumerate() {
+                let mut b = std::mem::take(word);
+                while b != 0 {
+                    opened.push((k * 64) as u32 + b.trailing_zeros());
+                    b &= b - 1;
+                }
+            }
         }
         let mut closed = std::mem::take(&mut self.buffers.closed_windows);
         {
@@ -3605,8 +3612,9 @@ struct StepBuffers {
     wall_due: Vec<Vec<(u32, u8)>>,
     /// The SOFT particles of the pair pass, ascending.
     soft_specials: Vec<u32>,
-    /// The windows opened in a step, for their merge into the list of open ones.
-    added_windows: Vec<u32>,
+    /// One bit per particle, for the union of the open windows and a step's openings (all
+    /// zero between steps).
+    opened_bits: Vec<u64>,
     /// The cluster members that were SOFT, and the soft contacts open at the end of the
     /// clusters, for the update of the soft contacts.
     ended_soft: Vec<u32>,
