@@ -1267,15 +1267,14 @@ impl HybridState {
             let t = Instant::now();
             let (forced, pp_edges, wall_edges) = self.replay_graph();
             let replay = t.elapsed().as_secs_f64();
-            involved.clear();
-            for &(a, b, _, _) in &pp_edges {
-                involved.push(a);
-                involved.push(b);
-            }
-            involved.extend(wall_edges.iter().map(|e| e.0));
-            involved.extend(&forced);
-            involved.sort_unstable();
-            involved.dedup();
+            // Ascending and each once, from a bitmap (a sort took 0.6 ms a step of this serial
+            // stretch at 1e6 particles).
+            let items = pp_edges
+                .iter()
+                .flat_map(|&(a, b, _, _)| [a, b])
+                .chain(wall_edges.iter().map(|e| e.0))
+                .chain(forced.iter().copied());
+            ascending_set(&mut self.buffers.bits, n, items, &mut involved);
             self.components(&mut involved, &mut comps, &pp_edges, &wall_edges, t_n);
             ((forced, pp_edges, wall_edges), replay)
         };
@@ -1832,19 +1831,10 @@ impl HybridState {
         // 2.5 us at 4000; with a parallel sort of the whole list the commit phase took 3 - 15 %
         // longer at 1e6 particles on two threads.)
         {
-            let bits = &mut self.buffers.opened_bits;
-            bits.resize(n.div_ceil(64), 0);
-            for &i in &opened {
-                bits[i as usize / 64] |= 1u64 << (i % 64);
-            }
-            opened.clear();
-            for (k, word) in bits.iter_mut().enumerate() {
-                let mut b = std::mem::take(word);
-                while b != 0 {
-                    opened.push((k * 64) as u32 + b.trailing_zeros());
-                    b &= b - 1;
-                }
-            }
+            let mut all = std::mem::take(&mut self.buffers.added_windows);
+            std::mem::swap(&mut all, &mut opened);
+            ascending_set(&mut self.buffers.bits, n, all.iter().copied(), &mut opened);
+            self.buffers.added_windows = all;
         }
         let mut closed = std::mem::take(&mut self.buffers.closed_windows);
         {
@@ -3612,9 +3602,10 @@ struct StepBuffers {
     wall_due: Vec<Vec<(u32, u8)>>,
     /// The SOFT particles of the pair pass, ascending.
     soft_specials: Vec<u32>,
-    /// One bit per particle, for the union of the open windows and a step's openings (all
-    /// zero between steps).
-    opened_bits: Vec<u64>,
+    /// One bit per particle, for the sets made by `ascending_set` (all zero between its uses).
+    bits: Vec<u64>,
+    /// The open windows and a step's openings, before their union.
+    added_windows: Vec<u32>,
     /// The cluster members that were SOFT, and the soft contacts open at the end of the
     /// clusters, for the update of the soft contacts.
     ended_soft: Vec<u32>,
@@ -3777,6 +3768,28 @@ fn cuts_of_sorted<T>(list: &[T], key: impl Fn(&T) -> u32, cuts: &[usize]) -> Vec
 /// Makes the ascending `list` the ascending union of itself and the ascending `add` (each value
 /// once; neither may repeat one), in place: merged from the back into the room at the end, then
 /// moved down over the room the shared values left.
+/// Writes the distinct `items` (particle indices below `n`) into `out`, ascending, by a bitmap
+/// (`bits`: all zero before and after): a pass over the items and n/64 words instead of a sort.
+fn ascending_set(
+    bits: &mut Vec<u64>,
+    n: usize,
+    items: impl IntoIterator<Item = u32>,
+    out: &mut Vec<u32>,
+) {
+    bits.resize(n.div_ceil(64), 0);
+    for i in items {
+        bits[i as usize / 64] |= 1u64 << (i % 64);
+    }
+    out.clear();
+    for (k, word) in bits.iter_mut().enumerate() {
+        let mut b = std::mem::take(word);
+        while b != 0 {
+            out.push((k * 64) as u32 + b.trailing_zeros());
+            b &= b - 1;
+        }
+    }
+}
+
 fn merge_sorted_union(list: &mut Vec<u32>, add: &[u32]) {
     let (mut i, mut j) = (list.len(), add.len());
     list.resize(i + j, 0);
@@ -3826,6 +3839,24 @@ mod tests {
     use proptest::prelude::*;
 
     proptest! {
+        /// The bitmap's set is the sorted, deduplicated list of the items.
+        #[test]
+        fn ascending_set_is_the_sorted_dedup(
+            n in 1usize..300,
+            items in proptest::collection::vec(0u32..300, 0..200),
+        ) {
+            let items: Vec<u32> = items.into_iter().filter(|&i| (i as usize) < n).collect();
+            let mut bits = Vec::new();
+            let mut out = vec![7, 7];
+            ascending_set(&mut bits, n, items.iter().copied(), &mut out);
+            let mut expected = items.clone();
+            expected.sort_unstable();
+            expected.dedup();
+            prop_assert_eq!(out, expected);
+            // The bitmap is left all zero for the next use.
+            prop_assert!(bits.iter().all(|&w| w == 0));
+        }
+
         /// The merge gives the sorted union, as inserting each new value at its place did.
         #[test]
         fn merge_is_the_sorted_union(
