@@ -3765,9 +3765,6 @@ fn cuts_of_sorted<T>(list: &[T], key: impl Fn(&T) -> u32, cuts: &[usize]) -> Vec
         .collect()
 }
 
-/// Makes the ascending `list` the ascending union of itself and the ascending `add` (each value
-/// once; neither may repeat one), in place: merged from the back into the room at the end, then
-/// moved down over the room the shared values left.
 /// Writes the distinct `items` (particle indices below `n`) into `out`, ascending, by a bitmap
 /// (`bits`: all zero before and after): a pass over the items and n/64 words instead of a sort.
 fn ascending_set(
@@ -3790,6 +3787,9 @@ fn ascending_set(
     }
 }
 
+/// Makes the ascending `list` the ascending union of itself and the ascending `add` (each value
+/// once; neither may repeat one), in place: merged from the back into the room at the end, then
+/// moved down over the room the shared values left.
 fn merge_sorted_union(list: &mut Vec<u32>, add: &[u32]) {
     let (mut i, mut j) = (list.len(), add.len());
     list.resize(i + j, 0);
