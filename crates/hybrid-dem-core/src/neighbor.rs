@@ -128,6 +128,14 @@ pub struct CellGrid {
 /// Makes the capacity of the empty `v` about `len`: exact when it grows (the amortised doubling
 /// of a plain resize would leave up to twice the memory the list needs), and shrunk when it
 /// holds more than a quarter too much.
+/// Places of each run of cells that the list search tests in straight-line code, below
+/// `STRAIGHT_MAX_PARTICLES` particles (see there).
+const RUN_LANES: usize = 6;
+
+/// Particles from which the list search tests each run's candidates one by one (see
+/// `RUN_LANES`).
+const STRAIGHT_MAX_PARTICLES: usize = 16_384;
+
 pub(crate) fn fit<T>(v: &mut Vec<T>, len: usize) {
     if v.capacity() < len {
         v.reserve_exact(len);
@@ -676,12 +684,18 @@ impl NeighborList {
             spare.xi = std::mem::take(&mut self.xi);
         }
         self.reference_bounds = bounds(positions);
-        let grid = CellGrid::new_within(
+        let mut grid = CellGrid::new_within(
             self.reference_bounds,
             positions,
             domain,
             2.0 * r_max + self.skin,
         );
+        // Below STRAIGHT_MAX_PARTICLES, RUN_LANES places of padding after the candidates'
+        // arrays (here and below), read by the search's straight-line lanes and never kept.
+        let straight = n < STRAIGHT_MAX_PARTICLES;
+        if straight {
+            grid.particles.resize(n + RUN_LANES, 0);
+        }
         if self.stencil.dims != grid.dims || self.stencil.periodic != grid.periodic {
             let (start, runs) = grid.half_stencil();
             self.stencil = Stencil {
@@ -711,6 +725,13 @@ impl NeighborList {
         }
         // SAFETY: the chunks cover the first n places and each wrote every one of its places.
         unsafe { packed.set_len(n) };
+        if straight {
+            packed.resize(
+                n + RUN_LANES,
+                [f64::INFINITY, f64::INFINITY, f64::INFINITY, 0.0],
+            );
+        }
+        let room = if straight { RUN_LANES } else { 0 };
         let rank = &grid.rank;
         let skin = self.skin;
         let ranges: Vec<(usize, usize)> = cuts.windows(2).map(|w| (w[0], w[1])).collect();
@@ -751,8 +772,9 @@ impl NeighborList {
                     *span = range(seg);
                     candidates += span.1 - span.0;
                 }
-                entries.reserve(candidates);
-                let out = &mut entries.spare_capacity_mut()[..candidates];
+                // (`room` places more: the straight-line lanes past a run write there too.)
+                entries.reserve(candidates + room);
+                let out = &mut entries.spare_capacity_mut()[..candidates + room];
                 let mut w = 0;
                 let ri_skin = ri + skin;
                 for (seg, &(lo, hi)) in runs.iter().zip(&spans) {
@@ -760,16 +782,36 @@ impl NeighborList {
                     // different rounding than shifting every candidate, at most an ulp at the
                     // reach, where the skin makes either answer safe).
                     let xs = vec3::sub(xi, shifts[seg.image as usize]);
-                    let (qs, js) = (&packed[lo..hi], &grid.particles[lo..hi]);
-                    for (q, &j) in qs.iter().zip(js) {
+                    let mut test = |q: &[f64; 4], j: u32, w: &mut usize, real: bool| {
                         let d = vec3::sub([q[0], q[1], q[2]], xs);
                         let reach = ri_skin + q[3];
-                        out[w].write(Entry {
+                        out[*w].write(Entry {
                             j,
                             image: seg.image,
                             touching: false,
                         });
-                        w += (vec3::norm2(d) < reach * reach) as usize;
+                        *w += (real & (vec3::norm2(d) < reach * reach)) as usize;
+                    };
+                    // Below STRAIGHT_MAX_PARTICLES the first RUN_LANES places of the run in
+                    // straight-line code, those past its end masked (a run holds about four
+                    // candidates, and a loop over exactly its own mispredicts its exit about
+                    // once a run), then the rest one by one; above, every candidate one by
+                    // one (there the search waits on memory, and the padding cost more than
+                    // the lanes saved).
+                    let mut rest = lo..hi;
+                    if straight {
+                        let head: &[[f64; 4]; RUN_LANES] =
+                            packed[lo..lo + RUN_LANES].try_into().expect("padded");
+                        let head_js: &[u32; RUN_LANES] = grid.particles[lo..lo + RUN_LANES]
+                            .try_into()
+                            .expect("padded");
+                        for l in 0..RUN_LANES {
+                            test(&head[l], head_js[l], &mut w, lo + l < hi);
+                        }
+                        rest = (lo + RUN_LANES).min(hi)..hi;
+                    }
+                    for (q, &j) in packed[rest.clone()].iter().zip(&grid.particles[rest]) {
+                        test(q, j, &mut w, true);
                     }
                 }
                 // SAFETY: places `before..before + w` were written: place k when w was k (the

@@ -297,3 +297,26 @@ fn near_check_tells_distant_from_neighbouring_fast_particles() {
         assert_eq!(list.holds_near(&near, &domain, reach, need), None);
     }
 }
+
+/// From 16 384 particles on the list search tests every run's candidates one by one, below in
+/// straight-line groups with masked lanes (`neighbor::STRAIGHT_MAX_PARTICLES`): both sides of
+/// the switch find exactly the O(N^2) pairs, in a walled and in a periodic box of polydisperse
+/// spheres at about the paper's density.
+#[test]
+fn both_list_searches_equal_brute_force() {
+    // (About 5 s each in release: the O(N^2) search.)
+    for (n, periodic, seed) in [(16_383, false, 5), (16_384, true, 6)] {
+        let mut rand = uniform(seed);
+        let r0 = 1e-3;
+        let radii: Vec<f64> = (0..n).map(|_| r0 * (0.8 + 0.4 * rand())).collect();
+        // phi about 0.4: n (4/3 pi r0^3) / l^3.
+        let l = (n as f64 * 4.19 * r0.powi(3) / 0.4).cbrt();
+        let (domain, x) = random_box(&mut rand, n, l, [1.0, 1.0, 1.0], true, [periodic; 3]);
+        let skin = 0.4 * r0;
+        let mut list = NeighborList::new(skin);
+        list.build(&x, &radii, &domain, &domain.image_shifts(), false);
+        let oracle = brute_force_pairs(&x, &radii, &domain, skin);
+        assert!(oracle.len() > n, "{} pairs at n = {n}", oracle.len());
+        assert_eq!(list.pairs(), oracle, "n = {n}, periodic = {periodic}");
+    }
+}
