@@ -117,7 +117,9 @@ pub struct CellGrid {
     periodic: [bool; 3],
     /// CSR offsets into `particles`, one per cell plus one.
     pub cell_start: Vec<u32>,
-    /// Particle indices, sorted by cell, ascending within a cell.
+    /// Particle indices, sorted by cell, ascending within a cell (followed, in the list
+    /// search's grid below `STRAIGHT_MAX_PARTICLES` particles, by `RUN_LANES` places of
+    /// padding).
     pub particles: Vec<u32>,
     /// Cell of every particle.
     pub cell_of: Vec<u32>,
@@ -125,9 +127,6 @@ pub struct CellGrid {
     pub rank: Vec<u32>,
 }
 
-/// Makes the capacity of the empty `v` about `len`: exact when it grows (the amortised doubling
-/// of a plain resize would leave up to twice the memory the list needs), and shrunk when it
-/// holds more than a quarter too much.
 /// Places of each run of cells that the list search tests in straight-line code, below
 /// `STRAIGHT_MAX_PARTICLES` particles (see there).
 const RUN_LANES: usize = 6;
@@ -136,6 +135,9 @@ const RUN_LANES: usize = 6;
 /// `RUN_LANES`).
 const STRAIGHT_MAX_PARTICLES: usize = 16_384;
 
+/// Makes the capacity of the empty `v` about `len`: exact when it grows (the amortised doubling
+/// of a plain resize would leave up to twice the memory the list needs), and shrunk when it
+/// holds more than a quarter too much.
 pub(crate) fn fit<T>(v: &mut Vec<T>, len: usize) {
     if v.capacity() < len {
         v.reserve_exact(len);
