@@ -117,6 +117,15 @@ pub fn prefetch_all<T>(r: &T) {
     prefetch_span(r as *const T);
 }
 
+/// [`prefetch`] of the first and the last byte of `r`: both lines of a record that may
+/// straddle two (a 24-byte `Vec3` in an array does so at one place in four), without a loop.
+#[inline(always)]
+pub fn prefetch_ends<T>(r: &T) {
+    let p = r as *const T as *const u8;
+    prefetch_ptr(p);
+    prefetch_ptr(p.wrapping_add(std::mem::size_of::<T>() - 1));
+}
+
 /// [`prefetch_all`] of an address (never dereferenced).
 #[inline(always)]
 fn prefetch_span<T>(p: *const T) {
@@ -163,6 +172,15 @@ impl<'a, T: Copy> Shared<'a, T> {
     pub fn prefetch(&self, i: usize) {
         assert!(i < self.len, "index {i} out of {}", self.len);
         prefetch_ptr(self.ptr.wrapping_add(i));
+    }
+
+    /// [`prefetch_ends`] of entry i (bounds-checked).
+    #[inline(always)]
+    pub fn prefetch_ends(&self, i: usize) {
+        assert!(i < self.len, "index {i} out of {}", self.len);
+        let p = self.ptr.wrapping_add(i) as *const u8;
+        prefetch_ptr(p);
+        prefetch_ptr(p.wrapping_add(std::mem::size_of::<T>() - 1));
     }
 
     /// [`prefetch_all`] of entry i (bounds-checked).

@@ -63,10 +63,10 @@ impl Particles {
     /// [`crate::par::prefetch`]), for passes over scattered particles.
     #[inline(always)]
     pub fn prefetch(&self, i: usize) {
-        use crate::par::prefetch;
-        prefetch(&self.positions[i]);
-        prefetch(&self.velocities[i]);
-        prefetch(&self.angular_velocities[i]);
+        use crate::par::{prefetch, prefetch_ends};
+        prefetch_ends(&self.positions[i]);
+        prefetch_ends(&self.velocities[i]);
+        prefetch_ends(&self.angular_velocities[i]);
         prefetch(&self.radii[i]);
         prefetch(&self.masses[i]);
         prefetch(&self.inv_masses[i]);

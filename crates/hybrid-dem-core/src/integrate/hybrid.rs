@@ -1418,8 +1418,8 @@ impl HybridState {
                     if let Some(ahead) = binaries.get(k + 2) {
                         for i in [ahead.a, ahead.b].into_iter().filter(|&i| i != NONE) {
                             for e in nl.of(i as usize) {
-                                par::prefetch(&p.positions[e.j as usize]);
-                                par::prefetch(&p.velocities[e.j as usize]);
+                                par::prefetch_ends(&p.positions[e.j as usize]);
+                                par::prefetch_ends(&p.velocities[e.j as usize]);
                                 par::prefetch(&this.binary_of[e.j as usize]);
                             }
                         }
@@ -1670,8 +1670,8 @@ impl HybridState {
                             for &g in &clusters[ka] {
                                 for e in nl.of(g as usize) {
                                     let j = e.j as usize;
-                                    par::prefetch(&p.positions[j]);
-                                    par::prefetch(&p.velocities[j]);
+                                    par::prefetch_ends(&p.positions[j]);
+                                    par::prefetch_ends(&p.velocities[j]);
                                     par::prefetch(&p.radii[j]);
                                     par::prefetch(&this.binary_of[j]);
                                     par::prefetch(&this.windows.slot[j]);
@@ -2416,7 +2416,8 @@ impl HybridState {
             // The due pairs are scattered: their particles' data are fetched some pairs ahead,
             // their records twice as far, so that the indices are at hand (the partners'
             // measured 20 % faster at 1e5 particles, the same at 4000; the finders' as well, the
-            // pair pass 2 % faster at 1e6, the same at 4000).
+            // pair pass 2 % faster at 1e6, the same at 4000; both lines of the vectors that
+            // straddle two, the due pairs 5 % faster at 1e6, see `par::prefetch_ends`).
             const AHEAD: usize = 32;
             for (k, &q) in due.iter().enumerate() {
                 if let Some(&qa) = due.get(k + 2 * AHEAD) {
@@ -2425,8 +2426,8 @@ impl HybridState {
                 if let Some(&qa) = due.get(k + AHEAD) {
                     let ahead = &recs[qa as usize];
                     for a in [ahead.i as usize, ahead.j as usize] {
-                        par::prefetch(&p.positions[a]);
-                        par::prefetch(&p.velocities[a]);
+                        par::prefetch_ends(&p.positions[a]);
+                        par::prefetch_ends(&p.velocities[a]);
                         par::prefetch(&p.radii[a]);
                         par::prefetch(&special_ref[a]);
                     }
@@ -2877,9 +2878,9 @@ impl HybridState {
                     for i in [ahead.a, ahead.b].into_iter().filter(|&i| i != NONE) {
                         let i = i as usize;
                         pool.prefetch_all(slot[i] as usize);
-                        xs.prefetch(i);
-                        vs.prefetch(i);
-                        ws.prefetch(i);
+                        xs.prefetch_ends(i);
+                        vs.prefetch_ends(i);
+                        ws.prefetch_ends(i);
                     }
                 }
                 if bin.a == NONE {
