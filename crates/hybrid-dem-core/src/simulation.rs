@@ -1397,7 +1397,9 @@ impl Simulation {
         // scattered over arrays larger than the caches: fetched for the particle
         // SOFT_PREFETCH_AHEAD places ahead, read from its list row (measured 13 % less time at
         // 1e6 particles, 6 % at 1e5). Below that they sit in cache, where such hints cost (the
-        // hybrid's stamp scan measured 10 % slower at 4000).
+        // hybrid's stamp scan measured 10 % slower at 4000). For the entries that touched at the
+        // last pass (they take `pair_entry`) also the partner's velocities and mass (400 steps
+        // at 1e6: 1 - 3 % less time in three alternated comparisons).
         let prefetch = self.particles.len() >= SOFT_PREFETCH_MIN;
         par::for_each(
             items,
@@ -1413,6 +1415,11 @@ impl Simulation {
                         let (lo, hi) = (starts[a] as usize - base, upper_end[a] as usize - base);
                         for ea in &e[lo..hi] {
                             par::prefetch(&inp.spheres[ea.j as usize]);
+                            if ea.touching {
+                                par::prefetch_ends(&inp.velocities[ea.j as usize]);
+                                par::prefetch(&inp.masses[ea.j as usize]);
+                                par::prefetch_ends(&inp.angular_velocities[ea.j as usize]);
+                            }
                         }
                     }
                     // The pairs that i found itself: each pair once (see `soft`).
