@@ -59,9 +59,12 @@ pub const SORT_MIN_PARTICLES: usize = 16384;
 
 /// Particles from which the soft sphere's force pass prefetches the partners of a particle
 /// some places ahead (see `compute_forces`).
-pub const SOFT_PREFETCH_MIN: usize = 16_384;
+pub const SOFT_PREFETCH_MIN: usize = 131_072;
 /// How many particles ahead the soft sphere's force pass prefetches.
 const SOFT_PREFETCH_AHEAD: usize = 8;
+/// How many list entries from the start of that particle's row it prefetches (the rows hold
+/// about two; see `compute_forces`).
+const SOFT_PREFETCH_ENTRIES: usize = 3;
 
 impl SimulationParams {
     /// Checks the run parameters and their fit to the scheme; case files call it before any
@@ -1394,12 +1397,15 @@ impl Simulation {
             })
             .collect();
         // From about SOFT_PREFETCH_MIN particles on the partners' positions and radii are
-        // scattered over arrays larger than the caches: fetched for the particle
-        // SOFT_PREFETCH_AHEAD places ahead, read from its list row (measured 13 % less time at
-        // 1e6 particles, 6 % at 1e5). Below that they sit in cache, where such hints cost (the
-        // hybrid's stamp scan measured 10 % slower at 4000). For the entries that touched at the
-        // last pass (they take `pair_entry`) also the partner's velocities and mass (400 steps
-        // at 1e6: 1 - 3 % less time in three alternated comparisons).
+        // scattered over arrays larger than the last-level cache: fetched for the particle
+        // SOFT_PREFETCH_AHEAD places ahead, from the first SOFT_PREFETCH_ENTRIES places of its
+        // list row, whatever the row's length (the next particles' entries past its end),
+        // without a loop over exactly the row: that loop mispredicted its exit about once a
+        // particle, and cost more than the hints gained at 16384 - 1e5 particles (the force
+        // pass 20 - 25 % slower there than without hints; 1e6: 13 % faster with these than
+        // with the loop, 28 % than without hints). Below, the partners come from the
+        // last-level cache fast enough (1e5: 1 - 5 % slower with the hints, 1.5e5 even, 3e5
+        // 10 % faster).
         let prefetch = self.particles.len() >= SOFT_PREFETCH_MIN;
         par::for_each(
             items,
@@ -1408,18 +1414,16 @@ impl Simulation {
                 re.clear();
                 let first = cuts[c];
                 let base = starts[first] as usize;
+                let prefetch = prefetch && !e.is_empty();
+                let last = e.len().saturating_sub(1);
                 for k in 0..f.len() {
                     let i = first + k;
                     if prefetch && k + SOFT_PREFETCH_AHEAD < f.len() {
                         let a = i + SOFT_PREFETCH_AHEAD;
-                        let (lo, hi) = (starts[a] as usize - base, upper_end[a] as usize - base);
-                        for ea in &e[lo..hi] {
+                        let lo = starts[a] as usize - base;
+                        for t in 0..SOFT_PREFETCH_ENTRIES {
+                            let ea = e[(lo + t).min(last)];
                             par::prefetch(&inp.spheres[ea.j as usize]);
-                            if ea.touching {
-                                par::prefetch_ends(&inp.velocities[ea.j as usize]);
-                                par::prefetch(&inp.masses[ea.j as usize]);
-                                par::prefetch_ends(&inp.angular_velocities[ea.j as usize]);
-                            }
                         }
                     }
                     // The pairs that i found itself: each pair once (see `soft`).
