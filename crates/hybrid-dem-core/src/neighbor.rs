@@ -523,6 +523,18 @@ impl NeighborList {
         &self.entries[self.start[i] as usize..self.start[i + 1] as usize]
     }
 
+    /// The `K` entries from the start of particle i's row, whatever its length (those of the
+    /// next rows past its end, the last entry of the list past the list's): for prefetching
+    /// the partners of scattered particles without a loop over exactly the row, whose exit a
+    /// branch predictor misses about once a row. Empty lists give none.
+    #[inline(always)]
+    pub fn about<const K: usize>(&self, i: usize) -> impl Iterator<Item = &Entry> {
+        let first = self.start[i] as usize;
+        let last = self.entries.len().saturating_sub(1);
+        let n = if self.entries.is_empty() { 0 } else { K };
+        (0..n).map(move |t| &self.entries[(first + t).min(last)])
+    }
+
     /// The entries that particle i found itself: each pair (with each periodic image) exactly
     /// once over all i, not necessarily with j > i.
     #[inline]

@@ -885,6 +885,10 @@ thread_local! {
     static DUE_SCRATCH: std::cell::Cell<Vec<u32>> = const { std::cell::Cell::new(Vec::new()) };
 }
 
+/// List entries of a tentative binary's particles whose data pass 2 prefetches (the full rows
+/// hold about six; see there).
+const PASS2_PREFETCH_ENTRIES: usize = 6;
+
 /// Particles from which the stamp scan of the pair pass prefetches (see there).
 const PREFETCH_MIN_PARTICLES: usize = 16_384;
 
@@ -1407,7 +1411,9 @@ impl HybridState {
                     // ahead, the neighbours' positions (read from those rows) half as far
                     // (measured 32 % faster at 1e5 particles, the same at 4000), and their
                     // velocities and binary indices, read for the near ones (pass 2 7 % faster
-                    // at 1e6, the same at 4000).
+                    // at 1e6, the same at 4000); for a fixed number of entries of each row, not
+                    // a loop over exactly the row (whose exit mispredicted: pass 2 9 % faster
+                    // at 4000, 1 % at 1e6).
                     if let Some(ahead) = binaries.get(k + 4) {
                         for i in [ahead.a, ahead.b].into_iter().filter(|&i| i != NONE) {
                             if let Some(e) = nl.of(i as usize).first() {
@@ -1417,7 +1423,7 @@ impl HybridState {
                     }
                     if let Some(ahead) = binaries.get(k + 2) {
                         for i in [ahead.a, ahead.b].into_iter().filter(|&i| i != NONE) {
-                            for e in nl.of(i as usize) {
+                            for e in nl.about::<PASS2_PREFETCH_ENTRIES>(i as usize) {
                                 par::prefetch_ends(&p.positions[e.j as usize]);
                                 par::prefetch_ends(&p.velocities[e.j as usize]);
                                 par::prefetch(&this.binary_of[e.j as usize]);
