@@ -61,7 +61,7 @@ pub const SORT_MIN_PARTICLES: usize = 16384;
 /// some places ahead (see `compute_forces`).
 pub const SOFT_PREFETCH_MIN: usize = 131_072;
 /// How many particles ahead the soft sphere's force pass prefetches.
-const SOFT_PREFETCH_AHEAD: usize = 8;
+const SOFT_PREFETCH_AHEAD: usize = 16;
 /// How many list entries from the start of that particle's row it prefetches (the rows hold
 /// about two; see `compute_forces`).
 const SOFT_PREFETCH_ENTRIES: usize = 3;
@@ -1405,7 +1405,8 @@ impl Simulation {
         // pass 20 - 25 % slower there than without hints; 1e6: 13 % faster with these than
         // with the loop, 28 % than without hints). Below, the partners come from the
         // last-level cache fast enough (1e5: 1 - 5 % slower with the hints, 1.5e5 even, 3e5
-        // 10 % faster).
+        // 10 % faster). (16 places ahead instead of 8: 1e6 and 3e5 2 - 3 % faster, 4 and 32
+        // no better.)
         let prefetch = self.particles.len() >= SOFT_PREFETCH_MIN;
         par::for_each(
             items,
