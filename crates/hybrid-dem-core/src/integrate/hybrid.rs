@@ -899,28 +899,30 @@ const PREDICT_INFLATE: f64 = 1e-7;
 /// 1: this step was tested), or `u32::MAX` when they never do (E14-E15 on the unbounded line).
 #[inline]
 fn steps_to_contact(r: Vec3, w: Vec3, sigma: f64, dt: f64) -> u32 {
+    // Every value computed and the answer selected, without a branch: whether the pair
+    // approaches (b < 0) is as likely as not, and as branches these tests were the pair
+    // pass's most mispredicted (callgrind's branch simulation at 4000 particles). Where a test
+    // would have returned early, the arithmetic below may give inf or NaN, never read.
     let s = sigma * (1.0 + PREDICT_INFLATE);
     let c = vec3::norm2(r) - s * s;
-    if c <= 0.0 {
-        return 1;
-    }
     let b = vec3::dot(r, w);
-    if b >= 0.0 {
-        return u32::MAX;
-    }
     let a = vec3::norm2(w);
     let disc = b * b - a * c;
-    if disc < 0.0 {
-        return u32::MAX;
-    }
-    let t = c / (-b + disc.sqrt());
+    let t = c / (-b + disc.max(0.0).sqrt());
     // (t >= 0: the conversion truncates to the floor without the maths library's call; a
-    // value from 2^31 - 1/2 on gives u32::MAX / 2 either way.)
+    // value from 2^31 - 1/2 on gives u32::MAX / 2 either way; NaN gives 0, then 1.)
     let m = t / dt * (1.0 - 1e-9);
-    if m >= u32::MAX as f64 / 2.0 {
+    let steps = if m >= u32::MAX as f64 / 2.0 {
         u32::MAX / 2
     } else {
         (m as u32).max(1)
+    };
+    let never = (b >= 0.0) | (disc < 0.0);
+    let later = if never { u32::MAX } else { steps };
+    if c <= 0.0 {
+        1
+    } else {
+        later
     }
 }
 
