@@ -1452,13 +1452,14 @@ impl HybridState {
                             + reach_all;
                         for e in nl.of(wi) {
                             let q = e.j;
-                            if q == bin.a || q == bin.b {
-                                continue;
-                            }
+                            // The binary's own particles are skipped in the same branch as the
+                            // far ones (most), so that it mispredicts on neither (apart, a row
+                            // took one miss at the partner's place).
+                            let own = (q == bin.a) | (q == bin.b);
                             let x_q0 =
                                 vec3::add(p.positions[q as usize], ctx.shifts[e.image as usize]);
-                            if vec3::norm2(vec3::sub(x_w0, x_q0)) > far * far {
-                                if audit {
+                            if own | (vec3::norm2(vec3::sub(x_w0, x_q0)) > far * far) {
+                                if audit && !own {
                                     // Test hook: the exact test below must find no contact.
                                     let path_q = this.path_of(p, binaries, q as usize);
                                     let sigma = p.radii[wi]
@@ -2281,7 +2282,9 @@ impl HybridState {
                     let (x, v, r) = (p.positions[i], p.velocities[i], p.radii[i]);
                     let near = (0..3).fold(0u8, |near, axis| {
                         let test = axes >> axis & 1 == 1;
-                        near | ((test && near_wall(x, v, r, lambda, axis)) as u8) << axis
+                        // (`&`, not `&&`: both sides are cheap, and the short cut was a branch
+                        // that mispredicted.)
+                        near | ((test & near_wall(x, v, r, lambda, axis)) as u8) << axis
                     });
                     if near != 0 {
                         due.push((i as u32, near));
