@@ -1208,6 +1208,31 @@ pub fn brute_force_pairs(
 mod tests {
     use super::*;
 
+    /// `about` gives K entries from the start of a row: the row's, then the next rows', then
+    /// the list's last one repeated; none for an empty list.
+    #[test]
+    fn about_reads_k_entries_from_the_row_start() {
+        let entry = |j: u32| Entry {
+            j,
+            image: 13,
+            touching: false,
+        };
+        let list = NeighborList {
+            start: vec![0, 2, 2, 3],
+            entries: vec![entry(10), entry(11), entry(12)],
+            ..NeighborList::default()
+        };
+        let js = |i: usize| list.about::<4>(i).map(|e| e.j).collect::<Vec<_>>();
+        assert_eq!(js(0), [10, 11, 12, 12]);
+        assert_eq!(js(1), [12, 12, 12, 12]);
+        assert_eq!(js(2), [12, 12, 12, 12]);
+        let empty = NeighborList {
+            start: vec![0, 0],
+            ..NeighborList::default()
+        };
+        assert_eq!(empty.about::<4>(0).count(), 0);
+    }
+
     /// The integer floor of `coords` puts every position in the cell of the floating-point
     /// formula it replaced (`floor`, `rem_euclid` and `clamp` on f64), on walled and periodic
     /// axes, at and next to cell faces, outside the grid and for non-finite values.

@@ -3850,7 +3850,58 @@ mod tests {
     use super::*;
     use proptest::prelude::*;
 
+    /// `steps_to_contact` as the obvious early returns give it (its branch-free form must
+    /// agree bit for bit).
+    fn steps_to_contact_branching(r: Vec3, w: Vec3, sigma: f64, dt: f64) -> u32 {
+        let s = sigma * (1.0 + PREDICT_INFLATE);
+        let c = vec3::norm2(r) - s * s;
+        if c <= 0.0 {
+            return 1;
+        }
+        let b = vec3::dot(r, w);
+        if b >= 0.0 {
+            return u32::MAX;
+        }
+        let a = vec3::norm2(w);
+        let disc = b * b - a * c;
+        if disc < 0.0 {
+            return u32::MAX;
+        }
+        let m = c / (-b + disc.sqrt()) / dt * (1.0 - 1e-9);
+        if m >= u32::MAX as f64 / 2.0 {
+            u32::MAX / 2
+        } else {
+            (m as u32).max(1)
+        }
+    }
+
     proptest! {
+        /// The line prediction without branches gives what the early returns give: for pairs
+        /// apart, touching and overlapping, approaching, receding and passing, slow enough to
+        /// take more than 2^31 steps, and for non-finite values.
+        #[test]
+        fn steps_to_contact_equals_its_branching_form(
+            r in proptest::array::uniform3(-3e-3f64..3e-3),
+            w in proptest::array::uniform3(-2.0f64..2.0),
+            slow in 0u32..4,
+            special in 0u32..8,
+        ) {
+            let (sigma, dt) = (1e-3, 1e-5);
+            // Every fourth case much slower (predictions far beyond u32 steps), some with a
+            // zero or non-finite velocity or position.
+            let w = if slow == 0 { vec3::scale(w, 1e-9) } else { w };
+            let (r, w) = match special {
+                0 => (r, [0.0; 3]),
+                1 => ([f64::NAN, r[1], r[2]], w),
+                2 => (r, [w[0], f64::INFINITY, w[2]]),
+                _ => (r, w),
+            };
+            prop_assert_eq!(
+                steps_to_contact(r, w, sigma, dt),
+                steps_to_contact_branching(r, w, sigma, dt)
+            );
+        }
+
         /// The bitmap's set is the sorted, deduplicated list of the items.
         #[test]
         fn ascending_set_is_the_sorted_dedup(
