@@ -121,7 +121,13 @@ pub fn prefetch_all<T>(r: &T) {
 /// straddle two (a 24-byte `Vec3` in an array does so at one place in four), without a loop.
 #[inline(always)]
 pub fn prefetch_ends<T>(r: &T) {
-    let p = r as *const T as *const u8;
+    prefetch_ends_ptr(r as *const T);
+}
+
+/// [`prefetch_ends`] of an address (never dereferenced).
+#[inline(always)]
+fn prefetch_ends_ptr<T>(p: *const T) {
+    let p = p as *const u8;
     prefetch_ptr(p);
     prefetch_ptr(p.wrapping_add(std::mem::size_of::<T>() - 1));
 }
@@ -178,9 +184,7 @@ impl<'a, T: Copy> Shared<'a, T> {
     #[inline(always)]
     pub fn prefetch_ends(&self, i: usize) {
         assert!(i < self.len, "index {i} out of {}", self.len);
-        let p = self.ptr.wrapping_add(i) as *const u8;
-        prefetch_ptr(p);
-        prefetch_ptr(p.wrapping_add(std::mem::size_of::<T>() - 1));
+        prefetch_ends_ptr(self.ptr.wrapping_add(i));
     }
 
     /// [`prefetch_all`] of entry i (bounds-checked).
