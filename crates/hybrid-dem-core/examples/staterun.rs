@@ -4,9 +4,10 @@
 //! `staterun run FILE STEPS THREADS SCHEME [SORT_EVERY [SKIN]]` builds a simulation from it
 //! (arrays sized exactly, as the Python layer passes them; SORT_EVERY in list builds, `-` or the
 //! default when left out; SKIN in mean diameters) and prints the wall time of STEPS steps, the
-//! list builds, re-sorts and finer list checks, and the time by phase. The fourteenth session's
-//! alternated figures were taken with glibc's mmap threshold at 1 MiB, as the CLI sets it
-//! (`MALLOC_MMAP_THRESHOLD_=1048576` in the environment does the same).
+//! list builds, re-sorts and finer list checks, the list's entries per particle and its skin, and
+//! the time by phase. The fourteenth session's alternated figures were taken with glibc's mmap
+//! threshold at 1 MiB, as the CLI sets it (`MALLOC_MMAP_THRESHOLD_=1048576` in the environment
+//! does the same).
 use hybrid_dem_core::*;
 
 /// Positions [m], velocities [m/s], radii [m], densities [kg/m^3] and the box.
@@ -63,11 +64,13 @@ fn main() {
             let t = std::time::Instant::now();
             sim.run_steps(steps, u64::MAX).expect("a healthy run");
             println!(
-                "{steps} steps {:.3}s, {} list builds, {} sorts, {} near checks",
+                "{steps} steps {:.3}s, {} list builds, {} sorts, {} near checks, {:.2} entries a particle, skin {:.3} d",
                 t.elapsed().as_secs_f64(),
                 sim.neighbor_builds(),
                 sim.sorts(),
-                sim.near_checks()
+                sim.near_checks(),
+                sim.neighbor_entries() as f64 / sim.particles().len() as f64,
+                sim.skin() / mean_d
             );
             println!("{:?}", sim.timings());
         }
