@@ -722,10 +722,37 @@ impl NeighborList {
         let (seg_start, segs) = (&self.stencil.start, &self.stencil.runs);
         let cell_start = &grid.cell_start;
         let cuts = par::chunk_cuts(n);
-        // The positions and radii in cell order, gathered in parallel (every place once).
-        let mut packed: Vec<[f64; 4]> = Vec::with_capacity(n);
-        {
-            let order = &grid.particles;
+        // The positions and radii in cell order, gathered in parallel (every place once): below
+        // STRAIGHT_MAX_PARTICLES as four arrays (coordinates and radius apart, so that the
+        // straight-line lanes load each for RUN_LANES candidates at once into vector
+        // registers), above packed per candidate (one cache line for one candidate read on its
+        // own).
+        let order = &grid.particles;
+        let mut packed: Vec<[f64; 4]> = Vec::new();
+        let mut lanes: [Vec<f64>; 4] = Default::default();
+        if straight {
+            for (k, a) in lanes.iter_mut().enumerate() {
+                // Padding past the last candidate: never within reach, masked anyway.
+                let pad = if k < 3 { f64::INFINITY } else { 0.0 };
+                a.resize(n + RUN_LANES, pad);
+            }
+            let [lx, ly, lz, lr] = &mut lanes;
+            let items: Vec<_> = par::split_at_cuts(&mut lx[..n], &cuts)
+                .into_iter()
+                .zip(par::split_at_cuts(&mut ly[..n], &cuts))
+                .zip(par::split_at_cuts(&mut lz[..n], &cuts))
+                .zip(par::split_at_cuts(&mut lr[..n], &cuts))
+                .zip(cuts.windows(2))
+                .collect();
+            par::for_each(items, |((((ox, oy), oz), or), c)| {
+                for (k, &j) in order[c[0]..c[1]].iter().enumerate() {
+                    let x = positions[j as usize];
+                    (ox[k], oy[k], oz[k]) = (x[0], x[1], x[2]);
+                    or[k] = radii[j as usize];
+                }
+            });
+        } else {
+            packed.reserve_exact(n);
             let slots = par::split_at_cuts(&mut packed.spare_capacity_mut()[..n], &cuts);
             par::for_each(
                 slots.into_iter().zip(cuts.windows(2)).collect(),
@@ -736,14 +763,9 @@ impl NeighborList {
                     }
                 },
             );
-        }
-        // SAFETY: the chunks cover the first n places and each wrote every one of its places.
-        unsafe { packed.set_len(n) };
-        if straight {
-            packed.resize(
-                n + RUN_LANES,
-                [f64::INFINITY, f64::INFINITY, f64::INFINITY, 0.0],
-            );
+            // SAFETY: the chunks cover the first n places and each wrote every one of its
+            // places.
+            unsafe { packed.set_len(n) };
         }
         let room = if straight { RUN_LANES } else { 0 };
         let rank = &grid.rank;
@@ -796,7 +818,11 @@ impl NeighborList {
                     // different rounding than shifting every candidate, at most an ulp at the
                     // reach, where the skin makes either answer safe).
                     let xs = vec3::sub(xi, shifts[seg.image as usize]);
-                    let mut test = |q: &[f64; 4], j: u32, w: &mut usize, real: bool| {
+                    let test = |out: &mut [std::mem::MaybeUninit<Entry>],
+                                q: &[f64; 4],
+                                j: u32,
+                                w: &mut usize,
+                                real: bool| {
                         let d = vec3::sub([q[0], q[1], q[2]], xs);
                         let reach = ri_skin + q[3];
                         out[*w].write(Entry {
@@ -812,20 +838,48 @@ impl NeighborList {
                     // once a run), then the rest one by one; above, every candidate one by
                     // one (there the search waits on memory, and the padding cost more than
                     // the lanes saved).
-                    let mut rest = lo..hi;
                     if straight {
-                        let head: &[[f64; 4]; RUN_LANES] =
-                            packed[lo..lo + RUN_LANES].try_into().expect("padded");
+                        let head = |a: &[f64]| -> [f64; RUN_LANES] {
+                            a[lo..lo + RUN_LANES].try_into().expect("padded")
+                        };
+                        let (hx, hy, hz, hr) = (
+                            head(&lanes[0]),
+                            head(&lanes[1]),
+                            head(&lanes[2]),
+                            head(&lanes[3]),
+                        );
                         let head_js: &[u32; RUN_LANES] = grid.particles[lo..lo + RUN_LANES]
                             .try_into()
                             .expect("padded");
+                        // Every lane's test first (the same operations as `test`, lane by
+                        // lane: the compiler keeps them in vector registers), then the writes.
+                        let mut keep = [false; RUN_LANES];
                         for l in 0..RUN_LANES {
-                            test(&head[l], head_js[l], &mut w, lo + l < hi);
+                            let d = vec3::sub([hx[l], hy[l], hz[l]], xs);
+                            let reach = ri_skin + hr[l];
+                            keep[l] = (lo + l < hi) & (vec3::norm2(d) < reach * reach);
                         }
-                        rest = (lo + RUN_LANES).min(hi)..hi;
-                    }
-                    for (q, &j) in packed[rest.clone()].iter().zip(&grid.particles[rest]) {
-                        test(q, j, &mut w, true);
+                        debug_assert!(w + RUN_LANES <= out.len());
+                        for l in 0..RUN_LANES {
+                            // SAFETY: `out` has room for every candidate of the particle and
+                            // RUN_LANES places more, and `w` counts kept candidates only (of
+                            // the runs so far, this one's real lanes included): below the
+                            // particle's candidates, so within `out`.
+                            unsafe { out.get_unchecked_mut(w) }.write(Entry {
+                                j: head_js[l],
+                                image: seg.image,
+                                touching: false,
+                            });
+                            w += keep[l] as usize;
+                        }
+                        for q in (lo + RUN_LANES).min(hi)..hi {
+                            let c = [lanes[0][q], lanes[1][q], lanes[2][q], lanes[3][q]];
+                            test(out, &c, grid.particles[q], &mut w, true);
+                        }
+                    } else {
+                        for (q, &j) in packed[lo..hi].iter().zip(&grid.particles[lo..hi]) {
+                            test(out, q, j, &mut w, true);
+                        }
                     }
                 }
                 // SAFETY: places `before..before + w` were written: place k when w was k (the
@@ -837,6 +891,7 @@ impl NeighborList {
         });
         // The search's copies go before the list is assembled (the peak memory of a build).
         drop(packed);
+        drop(lanes);
         drop(grid);
         // CSR: each particle's own finds first (`upper`), then the transposed ones, in the order
         // of the particles that found them. Assembled in parallel over pieces of the rows (whole
