@@ -3029,7 +3029,6 @@ impl HybridState {
             f,
             tq,
             slack,
-            drift,
             drift_of_path,
             jump_of_path,
             kick_v,
@@ -3363,7 +3362,7 @@ impl HybridState {
         let mut hits: Vec<u32> = Vec::new();
         // Closure slack of each outside neighbour [m]: a lower bound on its surface gap to its
         // member (minus the margin), lowered every sub-step by how far both can have moved
-        // (the member's actual drift, the path's speed bound and any break jump); only when it
+        // (the members' largest drift, the path's speed bound and any break jump); only when it
         // is used up is the gap measured again, so the test is exact at every sub-step.
         let g_speed = vec3::norm(grav) * ctx.dt;
         fill(slack, outside.iter().map(|_| -1.0));
@@ -3379,7 +3378,6 @@ impl HybridState {
                 .iter()
                 .map(|(path, _)| path.reach_bounds(0.0, ctx.dt).1),
         );
-        fill(drift, (0..m).map(|_| 0.0));
         // (The same products and quotients as evaluated in every half kick before: once per
         // cluster and step instead of a division per member and half kick.)
         fill(kick_v, masses.iter().map(|&mk| 0.5 * h / mk));
@@ -3398,10 +3396,15 @@ impl HybridState {
         for s in 0..n_sub {
             // Velocity Verlet, kick-drift-kick (spec 6.3): no half-step velocities at hand-over.
             half_kick(v, w, f, tq);
-            for ((xk, vk), dk) in x.iter_mut().zip(v.iter()).zip(drift.iter_mut()) {
+            // How far any member moved [m]: the largest speed's drift bounds every member's
+            // (one square root a sub-step instead of one a member; the slack below is a lower
+            // bound either way, and the gaps are measured where it runs out).
+            let mut v2 = 0.0f64;
+            for (xk, vk) in x.iter_mut().zip(v.iter()) {
                 *xk = vec3::axpy(*xk, h, *vk);
-                *dk = h * vec3::norm(*vk);
+                v2 = v2.max(vec3::norm2(*vk));
             }
+            let moved = h * v2.sqrt();
             let tau = (s + 1) as f64 * h;
             let per_outside = outside
                 .iter()
@@ -3409,7 +3412,7 @@ impl HybridState {
                 .zip(drift_of_path.iter().zip(jump_of_path.iter()))
                 .zip(paths.iter());
             for (((&(k, j, shift), slack), (&path_drift, &jump)), (path, lam)) in per_outside {
-                *slack -= drift[k as usize] + path_drift * h;
+                *slack -= moved + path_drift * h;
                 if *slack > 0.0 {
                     continue;
                 }
@@ -3653,7 +3656,6 @@ struct ClusterScratch {
     f: Vec<Vec3>,
     tq: Vec<Vec3>,
     slack: Vec<f64>,
-    drift: Vec<f64>,
     drift_of_path: Vec<f64>,
     jump_of_path: Vec<f64>,
     /// Per member: the half kicks' velocity change per unit force [s/kg] and spin change per
