@@ -8,6 +8,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 import xml.etree.ElementTree as ET
 from pathlib import Path
 from typing import Any
@@ -235,9 +236,10 @@ def test_bench_repeats_and_keeps_the_fastest_round(
 ) -> None:
     out = tmp_path / "bench.json"
     args = ["bench", "--n", "200", "--threads", "1", "--end-time", "0.002", "--repeat", "2"]
-    assert main([*args, "--json", str(out)]) == 0
+    assert main([*args, "--warm-up", "0.01", "--json", str(out)]) == 0
     bench = json.loads(out.read_text())
     assert bench["build_target"] == hd.BUILD_TARGET and bench["version"] == hd.__version__
+    assert bench["warm_up"] == 0.01
     rows = bench["rows"]
     assert {(r["scheme"], r["threads"]) for r in rows} == {("soft", 1), ("hybrid", 1)}
     for r in rows:
@@ -259,9 +261,21 @@ def test_bench_repeats_and_keeps_the_fastest_round(
     assert "--repeat = 0" in capsys.readouterr().err
 
 
+def test_warm_up_keeps_the_core_busy_for_at_least_its_seconds() -> None:
+    from hybrid_dem.cli import warm_up
+
+    t0 = time.perf_counter()
+    warm_up(0.03)
+    assert time.perf_counter() - t0 >= 0.03
+
+
 @pytest.mark.parametrize(
     ("flag", "value", "named"),
-    [("--n", "200,0", "n = 0"), ("--threads", "1,0", "threads = 0")],
+    [
+        ("--n", "200,0", "n = 0"),
+        ("--threads", "1,0", "threads = 0"),
+        ("--warm-up", "-1", "--warm-up = -1.0: expected 0 to 60 [s]"),
+    ],
 )
 def test_bench_refuses_a_bad_value_late_in_a_list_before_any_run(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], flag: str, value: str, named: str

@@ -35,6 +35,7 @@ import numpy as np
 
 import hybrid_dem as hd
 from hybrid_dem import lammps, output
+from hybrid_dem.cli import BENCH_WARM_UP, warm_up
 
 HERE = Path(__file__).resolve().parent
 
@@ -47,10 +48,19 @@ def main() -> None:
     ap.add_argument("--restitution", type=float, default=1.0)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--repeat", type=int, default=3, help="rounds of the three runs (>= 1)")
+    ap.add_argument(
+        "--warm-up",
+        type=float,
+        default=BENCH_WARM_UP,
+        help=f"busy waiting [s] right before each code's timed run (default {BENCH_WARM_UP}; "
+        "see hybrid_dem.cli.BENCH_WARM_UP)",
+    )
     ap.add_argument("--out", type=Path, default=HERE / "out")
     a = ap.parse_args()
     if a.repeat < 1:
         ap.error(f"--repeat = {a.repeat}: must be at least 1")
+    if not 0 <= a.warm_up <= 60:
+        ap.error(f"--warm-up = {a.warm_up}: expected 0 to 60 [s]")
     py = HERE / ".venv" / "bin" / "python"
     if not py.exists():
         sys.exit("benchmarks/lammps/.venv is missing: run `bash benchmarks/lammps/setup.sh` first")
@@ -95,6 +105,7 @@ def main() -> None:
                 repr(case.box[0]),
                 repr(0.1 * d),
                 str(lmp_json),
+                repr(a.warm_up),
             ],
             check=True,
             env=env,
@@ -114,6 +125,7 @@ def main() -> None:
                 if scheme == "soft" and rnd == 0
                 else hd.Simulation.from_case(case, scheme=scheme, threads=1)
             )
+            warm_up(a.warm_up)
             sim.run(a.end_time, sample_every=every * dt)
             tr = sim.trace
             walls[scheme] = sim.wall_time

@@ -5,9 +5,12 @@ frictionless), the same law as the pair style's gran/hooke; the wheel's legacy `
 with NULL tangential parameters produced NaN coordinates at the first step.
 
 Called by compare.py with the LAMMPS environment's Python:
-    python lammps_box.py DATA STIFFNESS GAMMA_PP GAMMA_WALL DT STEPS EVERY BOX_EDGE SKIN OUT_JSON
+    python lammps_box.py DATA STIFFNESS GAMMA_PP GAMMA_WALL DT STEPS EVERY BOX_EDGE SKIN OUT_JSON \
+        [WARM_UP]
 
-GAMMA_PP and GAMMA_WALL [1/s] are the damping rates of gran/hooke (F = -m_eff gamma v_n).
+GAMMA_PP and GAMMA_WALL [1/s] are the damping rates of gran/hooke (F = -m_eff gamma v_n);
+WARM_UP [s] of busy waiting right before the timed run, as before hybrid-dem's runs (default 0;
+this environment does not have hybrid_dem: the same loop as `hybrid_dem.cli.warm_up`).
 Prints nothing; writes the wall time of the run and the kinetic-energy series to OUT_JSON.
 """
 
@@ -17,7 +20,8 @@ import time
 
 import lammps
 
-data, k, gpp, gw, dt, steps, every, edge, skin, out = sys.argv[1:]
+data, k, gpp, gw, dt, steps, every, edge, skin, out = sys.argv[1:11]
+warm = float(sys.argv[11]) if len(sys.argv) > 11 else 0.0
 wall = f"granular hooke {k} {gw} tangential linear_nohistory 0.0 0.0 damping mass_velocity"
 lmp = lammps.lammps(cmdargs=["-log", "none", "-screen", "none", "-nocite"])
 setup = f"""
@@ -49,6 +53,9 @@ series = []
 # set-up and statistics (pre/post no), so their cost is that of the steps.
 lmp.command("run 0")
 series.append((lmp.get_thermo("time"), lmp.get_thermo("ke") + lmp.get_thermo("c_rot")))
+end = time.perf_counter() + warm
+while time.perf_counter() < end:
+    pass
 wall = 0.0
 done = 0
 while done < int(steps):

@@ -179,6 +179,13 @@ def _parser() -> argparse.ArgumentParser:
         "(each row reports its fastest round, and each ratio its value per round and their "
         "median; on a shared machine a change of load then affects every run alike)",
     )
+    bench.add_argument(
+        "--warm-up",
+        type=float,
+        default=BENCH_WARM_UP,
+        help="seconds [s] of busy waiting right before each timed run, so that it does not "
+        f"start on an idle, slowly clocked core (default {BENCH_WARM_UP}; 0 for none)",
+    )
     bench.add_argument("--json", type=Path, help="also write the table as JSON here")
 
     paper = sub.add_parser(
@@ -641,11 +648,32 @@ def _reset_peak() -> bool:
         return False
 
 
-def _bench_run(box: Any, n: int, scheme: str, threads: int, end_time: float) -> dict[str, Any]:
-    """One benchmark run: wall time, speed and the run's own peak memory."""
+#: Busy waiting [s] before each timed run of `hybrid-dem bench` and of
+#: `benchmarks/lammps/compare.py`. On the shared machine measured here a run that starts on a
+#: core that has been idle runs slowly for its first tens of milliseconds: the soft sphere's
+#: 1071 steps at N = 1000 took 0.021 - 0.036 s instead of 0.016 - 0.018 s in seven of eight
+#: processes that slept 0.3 s before them, in none of ten after 0.3 s of busy waiting on the
+#: same core (a shell loop before each), and in two of eight after 0.2 s of it in the process.
+BENCH_WARM_UP = 0.2
+
+
+def warm_up(seconds: float = BENCH_WARM_UP) -> None:
+    """Keeps the calling thread's core busy for `seconds` [s] (no effect for 0 or less): right
+    before a timed run, so that the run does not start on an idle core still clocked down."""
+    end = time.perf_counter() + seconds
+    while time.perf_counter() < end:
+        pass
+
+
+def _bench_run(
+    box: Any, n: int, scheme: str, threads: int, end_time: float, warm: float = 0.0
+) -> dict[str, Any]:
+    """One benchmark run: wall time, speed and the run's own peak memory; `warm` [s] of busy
+    waiting just before the timed run (see `warm_up`)."""
     measured = _reset_peak()
     before = _proc_status("VmRSS")
     sim = hd.Simulation.from_case(box, scheme=scheme, threads=threads)
+    warm_up(warm)
     sim.run(end_time, sample_every=end_time)
     peak = _proc_status("VmHWM") if measured else None
     # The run's own memory: peak resident set during it minus what was resident before the
@@ -728,6 +756,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         raise ConfigError(f"invalid --end-time = {args.end_time}: must be > 0 [s]")
     if args.repeat < 1:
         raise ConfigError(f"invalid --repeat = {args.repeat}: must be at least 1")
+    if not 0 <= args.warm_up <= 60:
+        raise ConfigError(f"invalid --warm-up = {args.warm_up}: expected 0 to 60 [s]")
     # Every combination is checked by the engine's case validation before the first run, so
     # that a bad value late in a list does not fail a long benchmark after its first runs.
     for n in ns:
@@ -774,7 +804,7 @@ def _bench_n(
         # the step, with two binaries that differ in one phase only), which alternation
         # cancels out of the medians of the per-round ratios.
         for scheme, threads in combos if rnd % 2 == 0 else combos[::-1]:
-            row = _bench_run(box, n, scheme, threads, args.end_time)
+            row = _bench_run(box, n, scheme, threads, args.end_time, args.warm_up)
             tag = f"  (round {rnd + 1})" if args.repeat > 1 else ""
             print(_bench_line(row) + tag, flush=True)
             key = (scheme, threads)
@@ -806,6 +836,7 @@ def _bench_n(
             args.json,
             {
                 "end_time": args.end_time,
+                "warm_up": args.warm_up,
                 "version": hd.__version__,
                 "build_target": hd.BUILD_TARGET,
                 "rows": rows,
