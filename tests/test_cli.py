@@ -253,6 +253,7 @@ def test_bench_repeats_and_keeps_the_fastest_round(
     assert hybrid["speedup_over_soft_median"] == pytest.approx(sum(per_round) / 2)
     text = capsys.readouterr().out
     assert f"core compiled for {hd.BUILD_TARGET}" in text.splitlines()[0]
+    assert "0.01 s of busy waiting before each timed run" in text.splitlines()[0]
     assert "hybrid/soft speed-up" in text and "median" in text
     # The second round runs in the reverse order.
     order = [line.split()[1] for line in text.splitlines() if "(round" in line]

@@ -770,7 +770,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
                 origin="hybrid-dem bench",
             )
     rows: list[dict[str, Any]] = []
-    print(f"hybrid-dem {hd.__version__}, core compiled for {hd.BUILD_TARGET}", flush=True)
+    print(
+        f"hybrid-dem {hd.__version__}, core compiled for {hd.BUILD_TARGET}, "
+        f"{args.warm_up:g} s of busy waiting before each timed run",
+        flush=True,
+    )
     print(
         f"{'N':>8} {'scheme':<7}{'threads':>7}{'steps':>8}{'wall [s]':>10}"
         f"{'particle-steps/s':>18}{'sim s/wall s':>13}{'peak MB':>9}{'B/particle':>11}",
