@@ -818,19 +818,21 @@ impl NeighborList {
                     // different rounding than shifting every candidate, at most an ulp at the
                     // reach, where the skin makes either answer safe).
                     let xs = vec3::sub(xi, shifts[seg.image as usize]);
+                    // Whether a candidate at `x` [m] with radius `r` [m] is within reach.
+                    let near = |x: Vec3, r: f64| {
+                        let reach = ri_skin + r;
+                        vec3::norm2(vec3::sub(x, xs)) < reach * reach
+                    };
                     let test = |out: &mut [std::mem::MaybeUninit<Entry>],
                                 q: &[f64; 4],
                                 j: u32,
-                                w: &mut usize,
-                                real: bool| {
-                        let d = vec3::sub([q[0], q[1], q[2]], xs);
-                        let reach = ri_skin + q[3];
+                                w: &mut usize| {
                         out[*w].write(Entry {
                             j,
                             image: seg.image,
                             touching: false,
                         });
-                        *w += (real & (vec3::norm2(d) < reach * reach)) as usize;
+                        *w += near([q[0], q[1], q[2]], q[3]) as usize;
                     };
                     // Below STRAIGHT_MAX_PARTICLES the first RUN_LANES places of the run in
                     // straight-line code, those past its end masked (a run holds about four
@@ -851,13 +853,11 @@ impl NeighborList {
                         let head_js: &[u32; RUN_LANES] = grid.particles[lo..lo + RUN_LANES]
                             .try_into()
                             .expect("padded");
-                        // Every lane's test first (the same operations as `test`, lane by
-                        // lane: the compiler keeps them in vector registers), then the writes.
+                        // Every lane's test first (lane by lane: the compiler keeps them in
+                        // vector registers), then the writes.
                         let mut keep = [false; RUN_LANES];
                         for l in 0..RUN_LANES {
-                            let d = vec3::sub([hx[l], hy[l], hz[l]], xs);
-                            let reach = ri_skin + hr[l];
-                            keep[l] = (lo + l < hi) & (vec3::norm2(d) < reach * reach);
+                            keep[l] = (lo + l < hi) & near([hx[l], hy[l], hz[l]], hr[l]);
                         }
                         debug_assert!(w + RUN_LANES <= out.len());
                         for l in 0..RUN_LANES {
@@ -874,11 +874,11 @@ impl NeighborList {
                         }
                         for q in (lo + RUN_LANES).min(hi)..hi {
                             let c = [lanes[0][q], lanes[1][q], lanes[2][q], lanes[3][q]];
-                            test(out, &c, grid.particles[q], &mut w, true);
+                            test(out, &c, grid.particles[q], &mut w);
                         }
                     } else {
                         for (q, &j) in packed[lo..hi].iter().zip(&grid.particles[lo..hi]) {
-                            test(out, q, j, &mut w, true);
+                            test(out, q, j, &mut w);
                         }
                     }
                 }
