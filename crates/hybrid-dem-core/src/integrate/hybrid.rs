@@ -830,12 +830,17 @@ pub struct HybridState {
 /// 1e-17 m per step even if it never cancelled, so 1e-11 m after 10^6 steps without a change),
 /// so a skipped pair is one the exact test would have rejected.
 ///
-/// Stamps, in the hybrid's clock c of the step that sets them: a prediction made in step c is
-/// valid from step c + 1 (`made` = c + 1), as is a line changed by a commit in step c (that
-/// change comes after the step's predictions: `changed` = c + 1); a special particle (an open
-/// window or SOFT in step c) gets `changed` = c, so that no prediction made before holds in
-/// step c, while one made in step c from its stored line (the true path once its window has
-/// closed) holds from step c + 1 unless it is special again.
+/// A record's prediction holds until either line changes: every record is tested in every step
+/// and is due when its predicted step has come or when one of its particles is in the step's
+/// set of changed lines (`changed_now`): the particles special in this step (an open window or
+/// SOFT: their stored line is not their path in it) and those whose line a commit of the last
+/// step changed (or a periodic wrap since). A due record is re-predicted or left stale
+/// (`next` = 0, due in every step until it is re-predicted), so that a prediction made in step
+/// c is one that no line change up to then has touched, and only the changes of the steps
+/// after c can make it lapse: those are the sets of changed lines of the steps after c, each
+/// seen by the test of its step. (Per-particle stamps of the step of the last change, compared
+/// with a step stored in each record, did the same with a random read of a 4-byte stamp per
+/// partner, 4 MB at 10^6 particles, where the bits take 125 kB, and a record 4 bytes larger.)
 #[derive(Debug, Clone, Default)]
 struct Predictions {
     /// The hybrid's own step counter.
@@ -849,9 +854,10 @@ struct Predictions {
     images: Vec<u8>,
     /// Start of each particle's pairs in `pairs` (n + 1 entries).
     firsts: Vec<u32>,
-    /// Per particle: the step from which its stored line is the current one (see the stamps
-    /// above).
-    changed: Vec<u32>,
+    /// The particles whose line changed for this step's predictions (see above), and those
+    /// for the next step's (a commit's changes come after the predictions of its step).
+    changed_now: par::AtomicBits,
+    changed_next: par::AtomicBits,
     /// The particles that may reach a wall before the list is rebuilt, ascending: those whose
     /// gap to a wall was below the skin at the build. (The list is rebuilt before any particle
     /// has moved by `skin - 4 v_max dt` since; within a step a particle comes closer to a
@@ -867,16 +873,16 @@ struct Predictions {
     audit_pass2: (u64, u64),
 }
 
-const STALE: u32 = u32::MAX;
+/// `PairRecord::next` of a record without a prediction (due in every step).
+const STALE: u32 = 0;
 
 /// A pair of the list with its line prediction.
 #[derive(Debug, Clone, Copy)]
 struct PairRecord {
     i: u32,
     j: u32,
-    /// Step from which the prediction holds (`STALE`: none, always with `next` = 0; see
-    /// [`Predictions`]), and the first step at which the pair must be tested again.
-    made: u32,
+    /// The first step at which the pair must be tested again while neither line changes
+    /// (`STALE`: now; see [`Predictions`]).
     next: u32,
 }
 
@@ -888,9 +894,6 @@ thread_local! {
 /// List entries of a tentative binary's particles whose data pass 2 prefetches (the full rows
 /// hold about six; see there).
 const PASS2_PREFETCH_ENTRIES: usize = 6;
-
-/// Particles from which the stamp scan of the pair pass prefetches (see there).
-const PREFETCH_MIN_PARTICLES: usize = 16_384;
 
 /// Relative inflation of sigma for the line predictions (see [`Predictions`]).
 const PREDICT_INFLATE: f64 = 1e-7;
@@ -1069,7 +1072,9 @@ impl HybridState {
             permute_in_place(&mut self.in_cluster, perm, &mut done);
         }
         debug_assert!(self.binary_marked.is_empty());
-        permute_in_place(&mut self.predictions.changed, perm, &mut done);
+        // (The records go with the predictions; so do the sets of changed lines.)
+        self.predictions.changed_now.clear();
+        self.predictions.changed_next.clear();
         self.forget_predictions();
     }
 
@@ -1082,9 +1087,10 @@ impl HybridState {
             }
         }
         // Its pairs change images (and so their keys, which is enough); belt and braces, its
-        // predictions lapse too.
-        if let Some(c) = self.predictions.changed.get_mut(i) {
-            *c = self.predictions.clock;
+        // predictions lapse too (in the next step: this runs between steps).
+        // (Not sized before the first step, which makes every prediction anew.)
+        if self.predictions.changed_now.covers(i) {
+            self.predictions.changed_now.insert(i);
         }
     }
 
@@ -1899,7 +1905,10 @@ impl HybridState {
         }
         self.buffers.closed_windows = closed;
         self.opened = opened;
-        self.predictions.clock = self.predictions.clock.saturating_add(1);
+        let pr = &mut self.predictions;
+        pr.clock = pr.clock.saturating_add(1);
+        std::mem::swap(&mut pr.changed_now, &mut pr.changed_next);
+        pr.changed_next.clear();
         // Every union joined involved particles, or cluster members (partners, demoted and
         // absorbed bodies), to each other.
         self.uf.reset_some(&involved);
@@ -2090,7 +2099,7 @@ impl HybridState {
                     // Where the last pair was found in the old row.
                     let mut at = 0;
                     for e in nl.upper(i) {
-                        let (made, next) = if carry {
+                        let next = if carry {
                             // Two builds list the pairs they share mostly in the same order
                             // (cells in stencil order, then storage order), so the old entry
                             // after the last one found is tried first (the same entry as the
@@ -2106,7 +2115,7 @@ impl HybridState {
                             match found {
                                 Some(k) => {
                                     at = k + 1;
-                                    (row[k].made, row[k].next)
+                                    row[k].next
                                 }
                                 None => {
                                     let (other, other_images) = own_row(e.j as usize);
@@ -2115,17 +2124,16 @@ impl HybridState {
                                             other[k].j == i as u32
                                                 && other_images[k] == 26 - e.image
                                         })
-                                        .map_or((STALE, 0), |k| (other[k].made, other[k].next))
+                                        .map_or(STALE, |k| other[k].next)
                                 }
                             }
                         } else {
-                            (STALE, 0)
+                            STALE
                         };
                         let (rec, image) = out.next().expect("sized from the list");
                         rec.write(PairRecord {
                             i: i as u32,
                             j: e.j,
-                            made,
                             next,
                         });
                         image.write(e.image);
@@ -2158,7 +2166,8 @@ impl HybridState {
             pr.wall_candidates.extend(found.into_iter().flatten());
             pr.builds = Some(nl.builds);
         }
-        pr.changed.resize(n, 0);
+        pr.changed_now.resize(n);
+        pr.changed_next.resize(n);
         // Within reach of a wall of `axis` during the step (walls only).
         // (`lambda` [m]: the particle's window margin, 0 without one.)
         let near_wall = |x: Vec3, v: Vec3, r: f64, lambda: f64, axis: usize| {
@@ -2216,15 +2225,14 @@ impl HybridState {
             // particle (ascending) gets entry k of `hot_extra`.
             extra.resize(special_list.len(), HotExtra::PLAIN);
             let list_cuts = cuts_of_sorted(&special_list, |&i| i, &cuts);
-            let clock = self.predictions.clock;
+            let changed = &self.predictions.changed_now;
             let (windows, status, list) = (&self.windows, &self.status, &special_list);
             let items: Vec<_> = par::split_at_cuts(&mut special, &cuts)
                 .into_iter()
-                .zip(par::split_at_cuts(&mut self.predictions.changed, &cuts))
                 .zip(par::split_at_cuts(&mut extra, &list_cuts))
                 .zip(cuts.windows(2).zip(list_cuts.windows(2)))
                 .collect();
-            par::for_each(items, |(((sp, changed), ex), (c, l))| {
+            par::for_each(items, |((sp, ex), (c, l))| {
                 let mine = &list[l[0]..l[1]];
                 for (q, &i) in mine.iter().enumerate() {
                     windows.prefetch_ahead(mine, q);
@@ -2244,7 +2252,7 @@ impl HybridState {
                     sp[k] = (l[0] + q) as u32;
                     // A special particle takes the full path: its predictions lapse, and the
                     // pair pass sees that without reading its record.
-                    changed[k] = clock;
+                    changed.insert(i);
                 }
             });
         }
@@ -2329,7 +2337,7 @@ impl HybridState {
         let (special_ref, extra_ref) = (&special, &extra);
         let pr = &mut self.predictions;
         let clock = pr.clock;
-        let changed = &pr.changed;
+        let changed = &pr.changed_now;
         let audit = pr.audit.is_some();
         // The pairs of each particle chunk, in the chunk order of the particles that found them.
         let pair_cuts: Vec<usize> = cuts.iter().map(|&i| pr.firsts[i] as usize).collect();
@@ -2365,7 +2373,7 @@ impl HybridState {
             };
             // The pairs whose prediction has lapsed (a line changed, a special particle, or
             // the predicted step reached), gathered without a branch per pair; special
-            // particles have `changed` = now.
+            // particles are in `changed`.
             // Into this thread's scratch (allocated and zeroed once, not per chunk and step;
             // its contents beyond `count` never matter).
             let mut due_buf = DUE_SCRATCH.take();
@@ -2374,38 +2382,20 @@ impl HybridState {
             }
             let due = &mut due_buf[..recs.len()];
             let mut count = 0;
-            debug_assert!(recs.iter().all(|r| (r.i.max(r.j) as usize) < changed.len()));
-            let mut lapsed = |q: usize| {
-                let rec = &recs[q];
+            debug_assert!(recs.iter().all(|r| (r.i.max(r.j) as usize) < n));
+            for (q, rec) in recs.iter().enumerate() {
                 // SAFETY: the records hold pairs of the list's n particles (`i`, `j` < n, made
-                // from it above) and `changed` has n entries (resized above); `count` <= q <
+                // from it above) and `changed` was resized to n above; `count` <= q <
                 // `due.len()`. (The checked accesses were a fifth of this scan's instructions.)
-                let (ci, cj) = unsafe {
-                    (
-                        *changed.get_unchecked(rec.i as usize),
-                        *changed.get_unchecked(rec.j as usize),
-                    )
+                let moved = unsafe {
+                    changed.contains_unchecked(rec.i as usize)
+                        | changed.contains_unchecked(rec.j as usize)
                 };
                 // (A record without a prediction has `next` = 0: always due.)
-                let known = (rec.made > ci) & (rec.made > cj) & (clock < rec.next);
+                let known = !moved & (clock < rec.next);
                 unsafe { *due.get_unchecked_mut(count) = q as u32 };
                 count += !known as usize;
-            };
-            // The partners' stamps are scattered over an array larger than the cache from
-            // about PREFETCH_MIN_PARTICLES on: fetched some records ahead (below that, the
-            // hint only costs: measured about 10 % slower at 4000 particles, 5 - 12 % faster
-            // at 1e5).
-            const SCAN_AHEAD: usize = 64;
-            let lead = if n >= PREFETCH_MIN_PARTICLES {
-                recs.len().saturating_sub(SCAN_AHEAD)
-            } else {
-                0
-            };
-            for q in 0..lead {
-                par::prefetch(&changed[recs[q + SCAN_AHEAD].j as usize]);
-                lapsed(q);
             }
-            (lead..recs.len()).for_each(&mut lapsed);
             let due = &due[..count];
             if audit {
                 let mut next_due = due.iter().peekable();
@@ -2445,6 +2435,9 @@ impl HybridState {
                 }
                 let rec = &mut recs[q as usize];
                 let (i, j) = (rec.i as usize, rec.j as usize);
+                // Stale unless re-predicted below: due again in the next step (see
+                // `Predictions`).
+                rec.next = STALE;
                 let image = images[q as usize];
                 let hi = hot(i);
                 let ei = ext(i, &hi);
@@ -2460,7 +2453,6 @@ impl HybridState {
                     // pair `contact_time` could accept, so that only the rare candidates
                     // take the exact path below; a rejected pair learns when to look again.
                     if !may_touch(r, w, sigma, dt) {
-                        rec.made = clock + 1;
                         rec.next = clock.saturating_add(steps_to_contact(r, w, sigma, dt));
                         continue;
                     }
@@ -2476,7 +2468,6 @@ impl HybridState {
                     // From the next step on the stored lines are the true paths (a window
                     // still open then makes the particle special again, a commit this step
                     // changes its line): the lines' prediction holds from then.
-                    rec.made = clock + 1;
                     rec.next = clock.saturating_add(steps_to_contact(r, w, sigma, dt));
                     continue;
                 }
@@ -2862,14 +2853,14 @@ impl HybridState {
             }
         }
         let g = self.gravity;
-        // The line changes after this step's predictions were made (see `Predictions`).
-        let now = self.predictions.clock + 1;
         let slot = &self.windows.slot;
         let pool = par::Shared::new(&mut self.windows.pool);
         let xs = par::Shared::new(&mut p.positions);
         let vs = par::Shared::new(&mut p.velocities);
         let ws = par::Shared::new(&mut p.angular_velocities);
-        let changed = par::Shared::new(&mut self.predictions.changed);
+        // The line changes after this step's predictions were made: they count for the next
+        // step's (see `Predictions`).
+        let changed = &self.predictions.changed_next;
         let chunks: Vec<&[Binary]> = binaries.chunks(par::CHUNK).collect();
         let out = par::map(chunks, |bins| {
             let mut ev = Vec::with_capacity(3 * bins.len());
@@ -2882,7 +2873,6 @@ impl HybridState {
                 if let Some(ahead) = bins.get(kb + 16).filter(|b| b.a != NONE) {
                     for i in [ahead.a, ahead.b].into_iter().filter(|&i| i != NONE) {
                         par::prefetch(&slot[i as usize]);
-                        changed.prefetch(i as usize);
                     }
                 }
                 if let Some(ahead) = bins.get(kb + 8).filter(|b| b.a != NONE) {
@@ -2964,7 +2954,7 @@ impl HybridState {
                         xs.set(i, x1);
                         vs.set(i, v1);
                         ws.set(i, vec3::add(w_minus, dw));
-                        changed.set(i, now);
+                        changed.insert(i);
                         pool.set(k, window);
                     }
                     opened.push(who);
@@ -3485,7 +3475,6 @@ impl HybridState {
         outcomes: &mut Vec<Option<ClusterOutcome>>,
         events: &mut Vec<(f64, ContactChange)>,
     ) {
-        let now = self.predictions.clock + 1;
         // Per group of clusters: the window records freed and the members that were SOFT (whose
         // soft contacts end below). The members' statuses are written here too: FREE, then
         // SOFT for the bodies of the contacts open at the end (the cluster's own members).
@@ -3496,7 +3485,8 @@ impl HybridState {
             let xs = par::Shared::new(&mut p.positions);
             let vs = par::Shared::new(&mut p.velocities);
             let ws = par::Shared::new(&mut p.angular_velocities);
-            let changed = par::Shared::new(&mut self.predictions.changed);
+            // (For the next step's predictions, as the binaries' changes.)
+            let changed = &self.predictions.changed_next;
             let slot = par::Shared::new(&mut self.windows.slot);
             let pool = par::Shared::new(&mut self.windows.pool);
             let status = par::Shared::new(&mut self.status);
@@ -3511,7 +3501,7 @@ impl HybridState {
                         // SAFETY (every access here): a particle is a member of one cluster,
                         // and its window record is its own.
                         unsafe {
-                            changed.set(gi, now);
+                            changed.insert(gi);
                             xs.set(gi, o.x[k]);
                             vs.set(gi, o.v[k]);
                             ws.set(gi, o.w[k]);
