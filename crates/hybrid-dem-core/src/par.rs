@@ -238,7 +238,11 @@ impl Clone for AtomicBits {
     fn clone(&self) -> Self {
         use std::sync::atomic::{AtomicU64, Ordering::Relaxed};
         AtomicBits {
-            words: self.words.iter().map(|w| AtomicU64::new(w.load(Relaxed))).collect(),
+            words: self
+                .words
+                .iter()
+                .map(|w| AtomicU64::new(w.load(Relaxed)))
+                .collect(),
         }
     }
 }
