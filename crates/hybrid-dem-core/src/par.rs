@@ -226,69 +226,6 @@ impl<'a, T: Copy> Shared<'a, T> {
     }
 }
 
-/// A set of indices below a fixed bound, one bit each, that tasks on any thread may add to (an
-/// atomic OR: the set that results does not depend on the order of the additions). Reads see
-/// every addition made before the parallel pass that made them returned.
-#[derive(Debug, Default)]
-pub struct AtomicBits {
-    words: Vec<std::sync::atomic::AtomicU64>,
-}
-
-impl Clone for AtomicBits {
-    fn clone(&self) -> Self {
-        use std::sync::atomic::{AtomicU64, Ordering::Relaxed};
-        AtomicBits {
-            words: self
-                .words
-                .iter()
-                .map(|w| AtomicU64::new(w.load(Relaxed)))
-                .collect(),
-        }
-    }
-}
-
-impl AtomicBits {
-    /// Room for the indices below `n`; every index already held stays held if below it.
-    pub fn resize(&mut self, n: usize) {
-        self.words
-            .resize_with(n.div_ceil(64), || std::sync::atomic::AtomicU64::new(0));
-    }
-
-    /// Empties the set (a pass over `n / 64` words).
-    pub fn clear(&mut self) {
-        self.words.iter_mut().for_each(|w| *w.get_mut() = 0);
-    }
-
-    /// Whether `i` is below the bound (rounded up to a multiple of 64) of the last resize.
-    pub fn covers(&self, i: usize) -> bool {
-        i / 64 < self.words.len()
-    }
-
-    /// Adds `i` (bounds-checked).
-    #[inline]
-    pub fn insert(&self, i: usize) {
-        self.words[i / 64].fetch_or(1 << (i % 64), std::sync::atomic::Ordering::Relaxed);
-    }
-
-    /// Whether `i` is in the set (bounds-checked).
-    #[inline]
-    pub fn contains(&self, i: usize) -> bool {
-        self.words[i / 64].load(std::sync::atomic::Ordering::Relaxed) >> (i % 64) & 1 == 1
-    }
-
-    /// [`AtomicBits::contains`] without the bounds check.
-    ///
-    /// # Safety
-    /// `i` is below the `n` of the last [`AtomicBits::resize`].
-    #[inline(always)]
-    pub unsafe fn contains_unchecked(&self, i: usize) -> bool {
-        debug_assert!(i / 64 < self.words.len());
-        // SAFETY: in bounds (caller's contract).
-        let w = unsafe { self.words.get_unchecked(i / 64) };
-        w.load(std::sync::atomic::Ordering::Relaxed) >> (i % 64) & 1 == 1
-    }
-}
-
 /// Runs `f` inside `pool` if one is given (fixed thread count), else on the global pool.
 pub struct Threads {
     #[cfg(feature = "parallel")]
@@ -373,23 +310,6 @@ mod tests {
             }
         });
         assert_eq!(v, serial);
-    }
-
-    #[test]
-    fn atomic_bits_from_many_tasks_hold_exactly_the_added_indices() {
-        let n = 5 * CHUNK + 17;
-        let mut bits = AtomicBits::default();
-        bits.resize(n);
-        // Overlapping index sets from parallel tasks: words shared between them.
-        let sets: Vec<Vec<usize>> = (2..9).map(|r| (0..n).step_by(r).collect()).collect();
-        for_each(sets, |set| set.into_iter().for_each(|i| bits.insert(i)));
-        let want = |i: usize| (2..9).any(|r| i % r == 0);
-        assert!((0..n).all(|i| bits.contains(i) == want(i)));
-        // SAFETY: every i < n.
-        assert!((0..n).all(|i| unsafe { bits.contains_unchecked(i) } == want(i)));
-        bits.clear();
-        assert!((0..n).all(|i| !bits.contains(i)));
-        assert!(std::panic::catch_unwind(|| bits.contains(n.next_multiple_of(64))).is_err());
     }
 
     #[test]

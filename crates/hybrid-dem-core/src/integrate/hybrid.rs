@@ -777,12 +777,11 @@ pub struct HybridState {
     cluster_of: Vec<u32>,
     /// Per involved particle: its component index during classification (`NONE` otherwise).
     slot: Vec<u32>,
-    /// Scratch: which particles are special this step (open window or SOFT), as each one's
-    /// entry in `hot_extra` (`NONE` for a plain particle), and their details, in particle
-    /// order (rebuilt every step, not saved; 4 bytes per particle, the details only for the
-    /// few special ones).
+    /// Scratch: which particles are special this step (open window or SOFT), with each one's
+    /// entry in `hot_extra` (its rank), and their details, in particle order (rebuilt every
+    /// step, not saved; a bit per particle, the details only for the few special ones).
     #[serde(skip)]
-    special: Vec<u32>,
+    special: RankedSet,
     #[serde(skip)]
     hot_extra: Vec<HotExtra>,
     /// Scratch: the special particles of the step, ascending (their `special` entries are
@@ -832,15 +831,17 @@ pub struct HybridState {
 ///
 /// A record's prediction holds until either line changes: every record is tested in every step
 /// and is due when its predicted step has come or when one of its particles is in the step's
-/// set of changed lines (`changed_now`): the particles special in this step (an open window or
+/// set of changed lines (bit `NOW` of `changed`): the particles special in this step (an open window or
 /// SOFT: their stored line is not their path in it) and those whose line a commit of the last
 /// step changed (or a periodic wrap since). A due record is re-predicted or left stale
 /// (`next` = 0, due in every step until it is re-predicted), so that a prediction made in step
 /// c is one that no line change up to then has touched, and only the changes of the steps
 /// after c can make it lapse: those are the sets of changed lines of the steps after c, each
 /// seen by the test of its step. (Per-particle stamps of the step of the last change, compared
-/// with a step stored in each record, did the same with a random read of a 4-byte stamp per
-/// partner, 4 MB at 10^6 particles, where the bits take 125 kB, and a record 4 bytes larger.)
+/// with a step stored in each record, did the same with random reads of a 4-byte stamp per
+/// particle, 4 MB at 10^6 particles where these flags take 1 MB, and a record 4 bytes larger.
+/// One bit per particle, 125 kB, made the test of a record six instructions longer, which
+/// cost more at 4000 particles than the smaller reads saved.)
 #[derive(Debug, Clone, Default)]
 struct Predictions {
     /// The hybrid's own step counter.
@@ -849,15 +850,16 @@ struct Predictions {
     builds: Option<u64>,
     /// Every pair of the list once (the found halves, in particle order), as one stream.
     pairs: Vec<PairRecord>,
-    /// The periodic image of each pair of `pairs` (apart: the stamp scan streams the records
-    /// without them, 16 bytes a pair instead of 20; only the due pairs read their image).
+    /// The periodic image of each pair of `pairs` (apart: the scan of the predictions streams
+    /// the records without them, 12 bytes a pair instead of 16; only the due pairs read their
+    /// image).
     images: Vec<u8>,
     /// Start of each particle's pairs in `pairs` (n + 1 entries).
     firsts: Vec<u32>,
-    /// The particles whose line changed for this step's predictions (see above), and those
-    /// for the next step's (a commit's changes come after the predictions of its step).
-    changed_now: par::AtomicBits,
-    changed_next: par::AtomicBits,
+    /// Per particle: bit `NOW` if its line changed for this step's predictions (see above),
+    /// bit `NEXT` if for the next step's (a commit's changes come after the predictions of its
+    /// step).
+    changed: Vec<u8>,
     /// The particles that may reach a wall before the list is rebuilt, ascending: those whose
     /// gap to a wall was below the skin at the build. (The list is rebuilt before any particle
     /// has moved by `skin - 4 v_max dt` since; within a step a particle comes closer to a
@@ -875,6 +877,11 @@ struct Predictions {
 
 /// `PairRecord::next` of a record without a prediction (due in every step).
 const STALE: u32 = 0;
+
+/// The bits of `Predictions::changed`: the line changed for this step's predictions, for the
+/// next step's (shifted down at the end of each step).
+const NOW: u8 = 1;
+const NEXT: u8 = 2;
 
 /// A pair of the list with its line prediction.
 #[derive(Debug, Clone, Copy)]
@@ -1005,7 +1012,7 @@ impl HybridState {
             binary_of: vec![0; n],
             cluster_of: vec![0; n],
             slot: vec![NONE; n],
-            special: Vec::with_capacity(n),
+            special: RankedSet::default(),
             hot_extra: Vec::new(),
             special_list: Vec::new(),
             opened: Vec::new(),
@@ -1072,9 +1079,8 @@ impl HybridState {
             permute_in_place(&mut self.in_cluster, perm, &mut done);
         }
         debug_assert!(self.binary_marked.is_empty());
-        // (The records go with the predictions; so do the sets of changed lines.)
-        self.predictions.changed_now.clear();
-        self.predictions.changed_next.clear();
+        // (The records go with the predictions; so do the changed lines.)
+        self.predictions.changed.fill(0);
         self.forget_predictions();
     }
 
@@ -1089,8 +1095,8 @@ impl HybridState {
         // Its pairs change images (and so their keys, which is enough); belt and braces, its
         // predictions lapse too (in the next step: this runs between steps).
         // (Not sized before the first step, which makes every prediction anew.)
-        if self.predictions.changed_now.covers(i) {
-            self.predictions.changed_now.insert(i);
+        if let Some(c) = self.predictions.changed.get_mut(i) {
+            *c |= NOW;
         }
     }
 
@@ -1907,8 +1913,7 @@ impl HybridState {
         self.opened = opened;
         let pr = &mut self.predictions;
         pr.clock = pr.clock.saturating_add(1);
-        std::mem::swap(&mut pr.changed_now, &mut pr.changed_next);
-        pr.changed_next.clear();
+        pr.changed.iter_mut().for_each(|c| *c >>= 1);
         // Every union joined involved particles, or cluster members (partners, demoted and
         // absorbed bodies), to each other.
         self.uf.reset_some(&involved);
@@ -2166,8 +2171,7 @@ impl HybridState {
             pr.wall_candidates.extend(found.into_iter().flatten());
             pr.builds = Some(nl.builds);
         }
-        pr.changed_now.resize(n);
-        pr.changed_next.resize(n);
+        pr.changed.resize(n, 0);
         // Within reach of a wall of `axis` during the step (walls only).
         // (`lambda` [m]: the particle's window margin, 0 without one.)
         let near_wall = |x: Vec3, v: Vec3, r: f64, lambda: f64, axis: usize| {
@@ -2177,7 +2181,6 @@ impl HybridState {
         let mut special = std::mem::take(&mut self.special);
         let mut extra = std::mem::take(&mut self.hot_extra);
         let mut special_list = std::mem::take(&mut self.special_list);
-        special.resize(n, NONE);
         extra.clear();
         // Special particles (an open window or SOFT) from the lists that hold them, not from a
         // pass over every particle: open windows are all in `opened`, SOFT particles in the
@@ -2223,20 +2226,20 @@ impl HybridState {
         {
             // Each particle chunk writes the records of its special particles; the k-th special
             // particle (ascending) gets entry k of `hot_extra`.
+            special.fill(n, &special_list);
             extra.resize(special_list.len(), HotExtra::PLAIN);
             let list_cuts = cuts_of_sorted(&special_list, |&i| i, &cuts);
-            let changed = &self.predictions.changed_now;
+            let changed = par::Shared::new(&mut self.predictions.changed);
             let (windows, status, list) = (&self.windows, &self.status, &special_list);
-            let items: Vec<_> = par::split_at_cuts(&mut special, &cuts)
+            let items: Vec<_> = par::split_at_cuts(&mut extra, &list_cuts)
                 .into_iter()
-                .zip(par::split_at_cuts(&mut extra, &list_cuts))
-                .zip(cuts.windows(2).zip(list_cuts.windows(2)))
+                .zip(list_cuts.windows(2))
                 .collect();
-            par::for_each(items, |((sp, ex), (c, l))| {
+            par::for_each(items, |(ex, l)| {
                 let mine = &list[l[0]..l[1]];
                 for (q, &i) in mine.iter().enumerate() {
                     windows.prefetch_ahead(mine, q);
-                    let (i, k) = (i as usize, i as usize - c[0]);
+                    let i = i as usize;
                     let w = &windows[i];
                     let mut e = HotExtra {
                         soft: status[i] == Status::Soft,
@@ -2249,10 +2252,10 @@ impl HybridState {
                         e.wall = w.wall;
                     }
                     ex[q] = e;
-                    sp[k] = (l[0] + q) as u32;
                     // A special particle takes the full path: its predictions lapse, and the
                     // pair pass sees that without reading its record.
-                    changed.insert(i);
+                    // SAFETY: the list holds each particle once, in one piece.
+                    unsafe { changed.set(i, changed.get(i) | NOW) };
                 }
             });
         }
@@ -2278,8 +2281,8 @@ impl HybridState {
                 for &(i, mut axes) in &cand[c[0]..c[1]] {
                     let i = i as usize;
                     let mut lambda = 0.0;
-                    if special[i] != NONE {
-                        let e = &extra[special[i] as usize];
+                    if let Some(k) = special.rank(i) {
+                        let e = &extra[k];
                         if e.soft {
                             due.push((i as u32, EVERY_AXIS));
                             continue;
@@ -2310,7 +2313,7 @@ impl HybridState {
                 let w = &self.windows[i];
                 let open = w.open_at(t_n);
                 let soft = self.status[i] == Status::Soft;
-                if (soft || open) != (special[i] != NONE) {
+                if (soft || open) != special.contains(i) {
                     audit.1 += 1;
                 }
                 let lambda = if open { w.lambda.max(0.0) } else { 0.0 };
@@ -2337,7 +2340,7 @@ impl HybridState {
         let (special_ref, extra_ref) = (&special, &extra);
         let pr = &mut self.predictions;
         let clock = pr.clock;
-        let changed = &pr.changed_now;
+        let changed = pr.changed.as_slice();
         let audit = pr.audit.is_some();
         // The pairs of each particle chunk, in the chunk order of the particles that found them.
         let pair_cuts: Vec<usize> = cuts.iter().map(|&i| pr.firsts[i] as usize).collect();
@@ -2350,23 +2353,26 @@ impl HybridState {
             .zip(outs)
             .collect();
         let chunks = par::map(items, |(((recs, images), wall_due), mut out)| {
+            // (Copies, held in registers through the scan below; else reloaded at every
+            // record, as the stores to `due` might change them.)
+            let (clock, changed, special_words) = (clock, changed, special_ref.words.as_slice());
             // A particle's record, read where it is needed (most pairs never are).
             let hot = |i: usize| {
-                debug_assert!(i < n && special_ref.len() == n);
+                debug_assert!(i < n && special_ref.covers(i));
                 // SAFETY: i is a particle of the records or the wall lists (< n, every array
-                // here has n entries).
+                // here has n entries, the set was filled for n).
                 unsafe {
                     Hot {
                         x: *p.positions.get_unchecked(i),
                         r: *p.radii.get_unchecked(i),
                         v: *p.velocities.get_unchecked(i),
-                        special: *special_ref.get_unchecked(i) != NONE,
+                        special: special_words.get_unchecked(i / 64).bits >> (i % 64) & 1 == 1,
                     }
                 }
             };
             let ext = |i: usize, h: &Hot| {
                 if h.special {
-                    extra_ref[special_ref[i] as usize]
+                    extra_ref[special_ref.rank(i).expect("a special particle")]
                 } else {
                     HotExtra::PLAIN
                 }
@@ -2383,14 +2389,13 @@ impl HybridState {
             let due = &mut due_buf[..recs.len()];
             let mut count = 0;
             debug_assert!(recs.iter().all(|r| (r.i.max(r.j) as usize) < n));
+            debug_assert!(changed.len() == n);
             for (q, rec) in recs.iter().enumerate() {
                 // SAFETY: the records hold pairs of the list's n particles (`i`, `j` < n, made
                 // from it above) and `changed` was resized to n above; `count` <= q <
                 // `due.len()`. (The checked accesses were a fifth of this scan's instructions.)
-                let moved = unsafe {
-                    changed.contains_unchecked(rec.i as usize)
-                        | changed.contains_unchecked(rec.j as usize)
-                };
+                let flags = |k: u32| unsafe { *changed.get_unchecked(k as usize) };
+                let moved = (flags(rec.i) | flags(rec.j)) & NOW != 0;
                 // (A record without a prediction has `next` = 0: always due.)
                 let known = !moved & (clock < rec.next);
                 unsafe { *due.get_unchecked_mut(count) = q as u32 };
@@ -2430,7 +2435,7 @@ impl HybridState {
                         par::prefetch_ends(&p.positions[a]);
                         par::prefetch_ends(&p.velocities[a]);
                         par::prefetch(&p.radii[a]);
-                        par::prefetch(&special_ref[a]);
+                        special_ref.prefetch(a);
                     }
                 }
                 let rec = &mut recs[q as usize];
@@ -2570,10 +2575,7 @@ impl HybridState {
         self.buffers.graph_chunks = chunks;
         self.buffers.wall_due = wall_due;
         self.buffers.wall_due.iter_mut().for_each(Vec::clear);
-        // All plain again between steps (so that a re-sort need not move them).
-        for &i in &special_list {
-            special[i as usize] = NONE;
-        }
+        // (The special set is remade at the next step's fill: a re-sort need not move it.)
         self.special = special;
         self.hot_extra = extra;
         self.special_list = special_list;
@@ -2860,7 +2862,7 @@ impl HybridState {
         let ws = par::Shared::new(&mut p.angular_velocities);
         // The line changes after this step's predictions were made: they count for the next
         // step's (see `Predictions`).
-        let changed = &self.predictions.changed_next;
+        let changed = par::Shared::new(&mut self.predictions.changed);
         let chunks: Vec<&[Binary]> = binaries.chunks(par::CHUNK).collect();
         let out = par::map(chunks, |bins| {
             let mut ev = Vec::with_capacity(3 * bins.len());
@@ -2868,11 +2870,12 @@ impl HybridState {
             for (kb, bin) in bins.iter().enumerate() {
                 // The particles' records and states are scattered: fetched a few binaries
                 // ahead (measured 13 - 17 % faster at 4000 and at 1e5 particles), the slots
-                // (to know the records) and the stamps twice as far, the records whole (they
-                // are rewritten whole).
+                // (to know the records) and the changed-line flags twice as far, the records
+                // whole (they are rewritten whole).
                 if let Some(ahead) = bins.get(kb + 16).filter(|b| b.a != NONE) {
                     for i in [ahead.a, ahead.b].into_iter().filter(|&i| i != NONE) {
                         par::prefetch(&slot[i as usize]);
+                        changed.prefetch(i as usize);
                     }
                 }
                 if let Some(ahead) = bins.get(kb + 8).filter(|b| b.a != NONE) {
@@ -2954,7 +2957,7 @@ impl HybridState {
                         xs.set(i, x1);
                         vs.set(i, v1);
                         ws.set(i, vec3::add(w_minus, dw));
-                        changed.insert(i);
+                        changed.set(i, changed.get(i) | NEXT);
                         pool.set(k, window);
                     }
                     opened.push(who);
@@ -3486,7 +3489,7 @@ impl HybridState {
             let vs = par::Shared::new(&mut p.velocities);
             let ws = par::Shared::new(&mut p.angular_velocities);
             // (For the next step's predictions, as the binaries' changes.)
-            let changed = &self.predictions.changed_next;
+            let changed = par::Shared::new(&mut self.predictions.changed);
             let slot = par::Shared::new(&mut self.windows.slot);
             let pool = par::Shared::new(&mut self.windows.pool);
             let status = par::Shared::new(&mut self.status);
@@ -3501,7 +3504,7 @@ impl HybridState {
                         // SAFETY (every access here): a particle is a member of one cluster,
                         // and its window record is its own.
                         unsafe {
-                            changed.insert(gi);
+                            changed.set(gi, changed.get(gi) | NEXT);
                             xs.set(gi, o.x[k]);
                             vs.set(gi, o.v[k]);
                             ws.set(gi, o.w[k]);
@@ -3563,6 +3566,59 @@ impl HybridState {
         self.buffers.ended_soft = ended;
         self.buffers.touching_pairs = pairs;
         self.buffers.touching_walls = walls;
+    }
+}
+
+/// A set of particles, a bit each, that also gives each member's rank (its place in the
+/// ascending list of the members): the word of 64 particles holds the members before it.
+/// 16 bytes per 64 particles (250 kB at 10^6), where an index per particle took 4 MB, read at
+/// random for both particles of every due pair of the pair pass.
+#[derive(Debug, Clone, Default)]
+struct RankedSet {
+    words: Vec<RankedWord>,
+}
+
+#[derive(Debug, Clone, Copy, Default)]
+#[repr(C, align(16))]
+struct RankedWord {
+    bits: u64,
+    /// Members in the words before this one.
+    below: u32,
+}
+
+impl RankedSet {
+    /// Makes the set that of the ascending `members` (each below `n`).
+    fn fill(&mut self, n: usize, members: &[u32]) {
+        self.words.clear();
+        self.words.resize(n.div_ceil(64), RankedWord::default());
+        for &i in members {
+            self.words[i as usize / 64].bits |= 1 << (i % 64);
+        }
+        let mut below = 0;
+        for w in &mut self.words {
+            w.below = below;
+            below += w.bits.count_ones();
+        }
+    }
+
+    fn covers(&self, i: usize) -> bool {
+        i / 64 < self.words.len()
+    }
+
+    fn contains(&self, i: usize) -> bool {
+        self.words[i / 64].bits >> (i % 64) & 1 == 1
+    }
+
+    /// The rank of `i` if it is a member.
+    #[inline]
+    fn rank(&self, i: usize) -> Option<usize> {
+        let w = self.words[i / 64];
+        let bit = 1u64 << (i % 64);
+        (w.bits & bit != 0).then(|| w.below as usize + (w.bits & (bit - 1)).count_ones() as usize)
+    }
+
+    fn prefetch(&self, i: usize) {
+        par::prefetch(&self.words[i / 64]);
     }
 }
 
@@ -3910,6 +3966,28 @@ mod tests {
             prop_assert_eq!(out, expected);
             // The bitmap is left all zero for the next use.
             prop_assert!(bits.iter().all(|&w| w == 0));
+        }
+
+        #[test]
+        fn ranked_set_ranks_are_places_in_the_ascending_members(
+            n in 1usize..400,
+            items in proptest::collection::vec(0u32..400, 0..200),
+            again in proptest::collection::vec(0u32..400, 0..50),
+            // (A second fill of the same set: nothing of the first may remain.)
+        ) {
+            let mut set = RankedSet::default();
+            for items in [items, again] {
+                let mut members: Vec<u32> =
+                    items.into_iter().filter(|&i| (i as usize) < n).collect();
+                members.sort_unstable();
+                members.dedup();
+                set.fill(n, &members);
+                for i in 0..n {
+                    let place = members.binary_search(&(i as u32)).ok();
+                    prop_assert_eq!(set.rank(i), place);
+                    prop_assert_eq!(set.contains(i), place.is_some());
+                }
+            }
         }
 
         /// The merge gives the sorted union, as inserting each new value at its place did.
