@@ -784,8 +784,8 @@ pub struct HybridState {
     special: RankedSet,
     #[serde(skip)]
     hot_extra: Vec<HotExtra>,
-    /// Scratch: the special particles of the step, ascending (their `special` entries are
-    /// reset from it at the end of the contact graph).
+    /// Scratch: the special particles of the step, ascending (the members of `special`, in
+    /// the order of their details in `hot_extra`).
     #[serde(skip)]
     special_list: Vec<u32>,
     /// Particles whose window was opened and may still be open (a superset, possibly with
@@ -830,13 +830,13 @@ pub struct HybridState {
 /// so a skipped pair is one the exact test would have rejected.
 ///
 /// A record's prediction holds until either line changes: every record is tested in every step
-/// and is due when its predicted step has come or when one of its particles is in the step's
-/// set of changed lines (bit `NOW` of `changed`): the particles special in this step (an open window or
-/// SOFT: their stored line is not their path in it) and those whose line a commit of the last
-/// step changed (or a periodic wrap since). A due record is re-predicted or left stale
-/// (`next` = 0, due in every step until it is re-predicted), so that a prediction made in step
-/// c is one that no line change up to then has touched, and only the changes of the steps
-/// after c can make it lapse: those are the sets of changed lines of the steps after c, each
+/// and is due when its predicted step has come or when one of its particles has its line
+/// flagged as changed for the step (bit `NOW` of `changed`): the particles special in this step
+/// (an open window or SOFT: their stored line is not their path in it) and those whose line a
+/// commit of the last step changed (or a periodic wrap since). A due record is re-predicted or
+/// left stale (`next` = 0, due in every step until it is re-predicted), so that a prediction
+/// made in step c is one that no line change up to then has touched, and only the changes of
+/// the steps after c can make it lapse: those are the lines flagged in the steps after c, each
 /// seen by the test of its step. (Per-particle stamps of the step of the last change, compared
 /// with a step stored in each record, did the same with random reads of a 4-byte stamp per
 /// particle, 4 MB at 10^6 particles where these flags take 1 MB, and a record 4 bytes larger.
