@@ -1,4 +1,4 @@
-//! A bed settling under gravity in a closed box: `settle N SCHEME E END SEED`.
+//! A bed settling under gravity in a closed box: `settle N SCHEME E END SEED [THREADS]`.
 //! Prints the wall time, the bed's mean and top heights and the contacts at the end.
 use hybrid_dem_core::*;
 fn main() {
@@ -9,6 +9,7 @@ fn main() {
     let e: f64 = get(3, "0.5").parse().unwrap();
     let end: f64 = get(4, "0.5").parse().unwrap();
     let seed: u64 = get(5, "1").parse().unwrap();
+    let threads: usize = get(6, "1").parse().unwrap();
     let b = setup::BoundingBox {
         n,
         solids_fraction: 0.2,
@@ -19,7 +20,7 @@ fn main() {
     let c = b.generate().unwrap();
     let p = Particles::new(c.positions, c.velocities, c.radii, c.densities).unwrap();
     let params = SimulationParams {
-        threads: Some(1),
+        threads: Some(threads),
         scheme,
         restitution: e,
         gravity: [0.0, 0.0, -9.81],

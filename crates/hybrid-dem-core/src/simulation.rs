@@ -1615,11 +1615,19 @@ impl Simulation {
 /// t_coll [s] of the lightest particle pair (E6), or of the wall contact for a single particle.
 /// Adds the partners' shares of the pair contacts (`bufs`, one list per particle chunk of
 /// `cuts`) to their `forces`, `torques` (empty without friction: every torque is zero) and
-/// dissipation `diss`, in the order of the chunks and, within a
-/// chunk, of the force pass, so that every particle's sum has the same order for any thread
-/// count. `grouped`: grouped by partner with a sort that keeps that order, and added in
-/// parallel over the particle chunks (for many reactions: dense packings); else one serial
-/// pass. Both give the same sums, bit for bit.
+/// dissipation `diss`, in the order of the chunks and, within a chunk, of the force pass, so
+/// that every particle's sum has the same order for any thread count. `grouped` (for many
+/// reactions: dense packings) and more than one thread: added in parallel over pieces of the
+/// particles (whole chunks, one piece per thread), each adding only into its own particles;
+/// else one serial pass. Both give the same sums, bit for bit.
+///
+/// A piece takes, in this order, the reactions onto its particles queued by the pieces before
+/// it, its own, and those of the pieces after it, each in the pass order: for every particle
+/// that is the serial pass's order. The reactions onto another piece's particles (few: partners
+/// are near in the storage's order, and a piece is a long run of it) are listed by a first
+/// parallel pass, and every piece reads every piece's list. (Until the twenty-sixth session the
+/// reactions were grouped by a comparison sort of (partner, chunk, place), on one thread too:
+/// in a settled bed of 4000 particles that sort took a quarter of the soft sphere's step.)
 fn apply_reactions(
     bufs: &[Vec<Reaction>],
     cuts: &[usize],
@@ -1636,46 +1644,62 @@ fn apply_reactions(
         d[0] += r.dissipated[0];
         d[1] += r.dissipated[1];
     };
-    let rotate = !torques.is_empty();
-    if !grouped {
+    let chunks = cuts.len() - 1;
+    let pieces = par::threads().clamp(1, chunks.max(1));
+    if !grouped || pieces == 1 {
         for r in bufs.iter().flatten() {
             let j = r.j as usize;
             add(&mut forces[j], torques.get_mut(j), &mut diss[j], r);
         }
         return;
     }
-    let total = bufs.iter().map(Vec::len).sum();
-    let mut order: Vec<(u32, u32, u32)> = Vec::with_capacity(total);
-    for (c, buf) in bufs.iter().enumerate() {
-        order.extend(
-            buf.iter()
-                .enumerate()
-                .map(|(k, r)| (r.j, c as u32, k as u32)),
-        );
-    }
-    // The key orders every field (chunk, then place in it, break the ties of j in the pass
-    // order), so the unstable sort gives the one order of a stable sort by j.
-    par::sort_unstable_by(&mut order, |a, b| a.cmp(b));
-    let t = if rotate {
-        split_at_cuts(torques, cuts)
-    } else {
-        (1..cuts.len()).map(|_| &mut [][..]).collect()
+    let piece_chunks: Vec<usize> = (0..=pieces).map(|p| p * chunks / pieces).collect();
+    let piece_cuts: Vec<usize> = piece_chunks.iter().map(|&k| cuts[k]).collect();
+    // Whether particle j is in piece p, and the reactions of piece p's chunks in pass order.
+    let within = |p: usize, j: u32| {
+        (j as usize).wrapping_sub(piece_cuts[p]) < piece_cuts[p + 1] - piece_cuts[p]
     };
-    let items: Vec<_> = split_at_cuts(forces, cuts)
+    let queued = |p: usize| {
+        (piece_chunks[p]..piece_chunks[p + 1])
+            .flat_map(|c| bufs[c].iter().enumerate().map(move |(k, r)| (c, k, r)))
+    };
+    let outboxes: Vec<Vec<(u32, u32)>> = par::map((0..pieces).collect(), |p| {
+        queued(p)
+            .filter(|(_, _, r)| !within(p, r.j))
+            .map(|(c, k, _)| (c as u32, k as u32))
+            .collect()
+    });
+    let t = if torques.is_empty() {
+        (0..pieces).map(|_| &mut [][..]).collect()
+    } else {
+        split_at_cuts(torques, &piece_cuts)
+    };
+    let items: Vec<_> = split_at_cuts(forces, &piece_cuts)
         .into_iter()
         .zip(t)
-        .zip(split_at_cuts(diss, cuts))
-        .zip(cuts.windows(2))
+        .zip(split_at_cuts(diss, &piece_cuts))
+        .enumerate()
         .collect();
-    let order = &order;
-    par::for_each(items, |(((f, t), d), c)| {
-        let (i0, i1) = (c[0] as u32, c[1] as u32);
-        let from = order.partition_point(|o| o.0 < i0);
-        let to = order.partition_point(|o| o.0 < i1);
-        for &(j, chunk, k) in &order[from..to] {
-            let r = &bufs[chunk as usize][k as usize];
-            let jj = (j - i0) as usize;
+    let outboxes = &outboxes;
+    par::for_each(items, |(p, ((f, t), d))| {
+        let base = piece_cuts[p];
+        let mut add_here = |r: &Reaction| {
+            let jj = r.j as usize - base;
             add(&mut f[jj], t.get_mut(jj), &mut d[jj], r);
+        };
+        for (q, outbox) in outboxes.iter().enumerate() {
+            if q == p {
+                for (_, _, r) in queued(p).filter(|(_, _, r)| within(p, r.j)) {
+                    add_here(r);
+                }
+                continue;
+            }
+            for &(c, k) in outbox {
+                let r = &bufs[c as usize][k as usize];
+                if within(p, r.j) {
+                    add_here(r);
+                }
+            }
         }
     });
 }
@@ -1950,7 +1974,7 @@ mod tests {
         let start = |k: usize| (vec![[0.0; 3]; k], vec![[0.0; 3]; k], vec![[0.0; 2]; k]);
         let (mut f0, mut t0, mut d0) = start(n);
         apply_reactions(&bufs, &cuts, &mut f0, &mut t0, &mut d0, false);
-        for threads in [1, 2] {
+        for threads in [1, 2, 3] {
             let pool = rayon::ThreadPoolBuilder::new()
                 .num_threads(threads)
                 .build()

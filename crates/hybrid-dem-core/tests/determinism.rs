@@ -3,14 +3,16 @@
 //! gravity, walls on two axes and one periodic axis, and a dissipative hybrid run (its parallel
 //! contact-graph pass replays its findings in particle order, its clusters are integrated in
 //! parallel rounds), which also re-sorts its particle storage every other neighbour-list build;
-//! and a soft-sphere run large enough for the force pass to prefetch (re-sorted at every build).
+//! a soft-sphere run large enough for the force pass to prefetch (re-sorted at every build); and
+//! a dense, frictional soft-sphere bed, whose partner shares are added in parallel.
 
 use hybrid_dem_core::vec3::Vec3;
 use hybrid_dem_core::*;
 
 /// Positions, velocities and angular velocities as bits, the statistics and the last sample, the
-/// number of cluster closure restarts and of storage re-sorts.
-type Outcome = (Vec<u64>, String, u64, u64);
+/// number of cluster closure restarts and of storage re-sorts, and the particle contacts open
+/// at the end.
+type Outcome = (Vec<u64>, String, u64, u64, u64);
 
 fn run(
     threads: usize,
@@ -53,6 +55,7 @@ fn run(
             format!("{:?} {:?}", stats, sim.sample()),
             stats.closure_restarts,
             sim.sorts(),
+            sim.sample().particle_contacts,
         )
     })
 }
@@ -89,6 +92,27 @@ fn one_and_two_threads_are_bit_identical() {
         ..Default::default()
     };
     assert_thread_independent(Scheme::Soft, b, [0.0, -9.81, 0.0], 600, None);
+}
+
+#[test]
+fn dense_soft_bed_is_bit_identical() {
+    // With many reactions (more than one particle in eight touching) the force pass's partner
+    // shares are added in parallel, over pieces of the particles: the order of every
+    // particle's sum must stay that of one thread.
+    let b = setup::BoundingBox {
+        n: 2000,
+        solids_fraction: 0.57,
+        restitution: 0.3,
+        friction: 0.4,
+        equilibration_sweeps: 20,
+        ..Default::default()
+    };
+    let a = assert_thread_independent(Scheme::Soft, b, [0.0, 0.0, -9.81], 300, None);
+    assert!(
+        a.4 > 2000 / 8,
+        "only {} contacts: the dense path did not run",
+        a.4
+    );
 }
 
 #[test]
