@@ -1,4 +1,5 @@
-//! A bed settling under gravity in a closed box: `settle N SCHEME E END SEED [THREADS]`.
+//! A bed settling under gravity in a closed box: `settle N SCHEME E END SEED [THREADS [SAVE]]`.
+//! SAVE: a checkpoint of the settled bed at the end, for `staterun resume`.
 //! Prints the wall time, the bed's mean and top heights and the contacts at the end.
 use hybrid_dem_core::*;
 fn main() {
@@ -69,4 +70,7 @@ fn main() {
         "cluster share {:.3} fallback steps {} entries {}",
         s.cluster_particle_step_share, s.fallback_steps, s.fallback_entries
     );
+    if let Some(path) = a.get(7) {
+        checkpoint::save(&sim, "settled bed", std::path::Path::new(path)).unwrap();
+    }
 }

@@ -5,7 +5,8 @@
 //! (arrays sized exactly, as the Python layer passes them; SORT_EVERY in list builds, `-` or the
 //! default when left out; SKIN in mean diameters) and prints the wall time of STEPS steps, the
 //! list builds, re-sorts and finer list checks, the list's entries per particle and its skin, and
-//! the time by phase. The fourteenth session's alternated figures were taken with glibc's mmap
+//! the time by phase. `staterun resume FILE STEPS THREADS` does the same from a checkpoint (as
+//! `settle` writes of a settled bed). The fourteenth session's alternated figures were taken with glibc's mmap
 //! threshold at 1 MiB, as the CLI sets it (`MALLOC_MMAP_THRESHOLD_=1048576` in the environment
 //! does the same).
 use hybrid_dem_core::*;
@@ -15,8 +16,7 @@ type Stored = (Vec<vec3::Vec3>, Vec<vec3::Vec3>, Vec<f64>, Vec<f64>, Domain);
 
 fn main() {
     let a: Vec<String> = std::env::args().collect();
-    let usage =
-        "usage: staterun gen FILE N | staterun run FILE STEPS THREADS SCHEME [SORT_EVERY [SKIN]]";
+    let usage = "usage: staterun gen FILE N | staterun run FILE STEPS THREADS SCHEME [SORT_EVERY [SKIN]] | staterun resume FILE STEPS THREADS";
     let arg = |k: usize| a.get(k).map(String::as_str).expect(usage);
     let path = std::path::Path::new(arg(2));
     match arg(1) {
@@ -71,6 +71,21 @@ fn main() {
                 sim.near_checks(),
                 sim.neighbor_entries() as f64 / sim.particles().len() as f64,
                 sim.skin() / mean_d
+            );
+            println!("{:?}", sim.timings());
+        }
+        "resume" => {
+            let steps: u64 = arg(3).parse().expect("STEPS: a step count");
+            let threads: usize = arg(4).parse().expect("THREADS: a thread count");
+            let (mut sim, _) = checkpoint::load(path, Some(threads)).expect("a checkpoint");
+            let t = std::time::Instant::now();
+            sim.run_steps(steps, u64::MAX).expect("a healthy run");
+            println!(
+                "{steps} steps {:.3}s, {} list builds, {:.2} entries a particle, {} contacts",
+                t.elapsed().as_secs_f64(),
+                sim.neighbor_builds(),
+                sim.neighbor_entries() as f64 / sim.particles().len() as f64,
+                sim.sample().particle_contacts + sim.sample().wall_contacts,
             );
             println!("{:?}", sim.timings());
         }

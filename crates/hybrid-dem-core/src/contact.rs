@@ -273,7 +273,7 @@ pub fn discrete_dashpot_factor(zeta: f64, x: f64) -> f64 {
 /// exactly, so the result does not depend on which particle of a pair evaluates it (both
 /// schemes evaluate each pair once and give the partner the negated force).
 #[allow(clippy::too_many_arguments)]
-#[inline]
+#[inline(always)]
 pub fn soft_contact(
     law: &ContactLaw,
     n: Vec3,
