@@ -1,5 +1,6 @@
-//! A bed settling under gravity in a closed box: `settle N SCHEME E END SEED [THREADS [SAVE]]`.
-//! SAVE: a checkpoint of the settled bed at the end, for `staterun resume`.
+//! A bed settling under gravity in a closed box: `settle N SCHEME E END SEED [THREADS [SAVE [MU]]]`.
+//! SAVE: a checkpoint of the settled bed at the end, for `staterun resume` (`-`: none); MU: the
+//! friction coefficient of particles and walls, default 0.
 //! Prints the wall time, the bed's mean and top heights and the contacts at the end.
 use hybrid_dem_core::*;
 fn main() {
@@ -11,10 +12,12 @@ fn main() {
     let end: f64 = get(4, "0.5").parse().unwrap();
     let seed: u64 = get(5, "1").parse().unwrap();
     let threads: usize = get(6, "1").parse().unwrap();
+    let friction: f64 = get(8, "0").parse().unwrap();
     let b = setup::BoundingBox {
         n,
         solids_fraction: 0.2,
         restitution: e,
+        friction,
         seed,
         ..Default::default()
     };
@@ -24,6 +27,7 @@ fn main() {
         threads: Some(threads),
         scheme,
         restitution: e,
+        friction,
         gravity: [0.0, 0.0, -9.81],
         ..Default::default()
     };
@@ -70,7 +74,7 @@ fn main() {
         "cluster share {:.3} fallback steps {} entries {}",
         s.cluster_particle_step_share, s.fallback_steps, s.fallback_entries
     );
-    if let Some(path) = a.get(7) {
+    if let Some(path) = a.get(7).filter(|p| p.as_str() != "-") {
         checkpoint::save(&sim, "settled bed", std::path::Path::new(path)).unwrap();
     }
 }
