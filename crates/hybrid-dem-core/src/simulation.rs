@@ -1655,19 +1655,21 @@ fn apply_reactions(
     }
     let piece_chunks: Vec<usize> = (0..=pieces).map(|p| p * chunks / pieces).collect();
     let piece_cuts: Vec<usize> = piece_chunks.iter().map(|&k| cuts[k]).collect();
-    // Whether particle j is in piece p, and the reactions of piece p's chunks in pass order.
+    // Whether particle j is in piece p (plain loops below: the iterator adaptors were not
+    // inlined, 3 % of a dense bed's step on two threads).
     let within = |p: usize, j: u32| {
         (j as usize).wrapping_sub(piece_cuts[p]) < piece_cuts[p + 1] - piece_cuts[p]
     };
-    let queued = |p: usize| {
-        (piece_chunks[p]..piece_chunks[p + 1])
-            .flat_map(|c| bufs[c].iter().enumerate().map(move |(k, r)| (c, k, r)))
-    };
     let outboxes: Vec<Vec<(u32, u32)>> = par::map((0..pieces).collect(), |p| {
-        queued(p)
-            .filter(|(_, _, r)| !within(p, r.j))
-            .map(|(c, k, _)| (c as u32, k as u32))
-            .collect()
+        let mut out = Vec::new();
+        for c in piece_chunks[p]..piece_chunks[p + 1] {
+            for (k, r) in bufs[c].iter().enumerate() {
+                if !within(p, r.j) {
+                    out.push((c as u32, k as u32));
+                }
+            }
+        }
+        out
     });
     let t = if torques.is_empty() {
         (0..pieces).map(|_| &mut [][..]).collect()
@@ -1689,8 +1691,12 @@ fn apply_reactions(
         };
         for (q, outbox) in outboxes.iter().enumerate() {
             if q == p {
-                for (_, _, r) in queued(p).filter(|(_, _, r)| within(p, r.j)) {
-                    add_here(r);
+                for buf in &bufs[piece_chunks[p]..piece_chunks[p + 1]] {
+                    for r in buf {
+                        if within(p, r.j) {
+                            add_here(r);
+                        }
+                    }
                 }
                 continue;
             }
