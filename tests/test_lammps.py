@@ -71,7 +71,7 @@ def test_round_trip_is_exact(tmp_path: Path) -> None:
     assert np.allclose(d["densities"], 2500.0, rtol=1e-14)
     unwrapped = d["positions"] + d["images"] * np.asarray(sim.box)
     assert np.allclose(unwrapped, sim.unwrapped_positions, rtol=0, atol=1e-12)
-    # A state with contacts cannot seed a new run (overlaps are refused); the initial one can.
+    # The initial state seeds a new run with either scheme.
     fresh = hd.Simulation.from_case(case, scheme="soft")
     lammps.write_data(tmp_path / "b.data", fresh)
     again = hd.Simulation.from_lammps_data(
@@ -87,6 +87,30 @@ def test_round_trip_is_exact(tmp_path: Path) -> None:
     assert np.array_equal(dump["vz"], sim.velocities[:, 2])
     assert np.array_equal(dump["radius"], sim.radii)
     assert np.allclose(dump["bounds"][:, 1] - dump["bounds"][:, 0], sim.box)
+
+
+def test_a_state_with_contacts_seeds_a_soft_run(tmp_path: Path) -> None:
+    # A bed settled under gravity has contacts (overlaps) between particles and with the floor:
+    # the soft scheme continues it from a data file with the same contacts and the same elastic
+    # energy (the file keeps 17 digits: the same positions, so the same overlaps to round-off);
+    # the hybrid refuses the overlaps and says which scheme takes them.
+    case = hd.BoundingBox(n=300, solids_fraction=0.2, restitution=0.3, seed=2)
+    g = (0.0, 0.0, -9.81)
+    bed = hd.Simulation.from_case(case, scheme="soft", gravity=g, threads=1)
+    bed.run(0.15)
+    before = bed.energies()
+    assert before["contacts"] > 100
+    lammps.write_data(tmp_path / "bed.data", bed)
+    again = hd.Simulation.from_lammps_data(
+        tmp_path / "bed.data", 2e4, 0.3, scheme="soft", gravity=g, threads=1
+    )
+    after = again.energies()
+    assert after["contacts"] == before["contacts"]
+    assert after["elastic_energy"] == pytest.approx(before["elastic_energy"], rel=1e-9)
+    assert after["potential_energy"] == pytest.approx(before["potential_energy"], rel=1e-12)
+    assert after["elastic_energy"] > 0.0
+    with pytest.raises(hd.ConfigError, match="scheme = soft accepts initial overlaps"):
+        hd.Simulation.from_lammps_data(tmp_path / "bed.data", 2e4, 0.3, gravity=g)
 
 
 def test_bad_data_files_get_clear_errors(tmp_path: Path) -> None:

@@ -3,7 +3,7 @@
     bash benchmarks/lammps/setup.sh                      # once: LAMMPS from PyPI, own venv
     .venv/bin/python benchmarks/lammps/compare.py [--n 4000] [--end-time 0.1]
         [--solids-fraction 0.4] [--restitution 1.0] [--seed 1] [--repeat 3]
-        [--out benchmarks/lammps/out]
+        [--gravity 0] [--settle 0] [--out benchmarks/lammps/out]
 
 Exports the state as a LAMMPS data file, runs it in LAMMPS (gran/hooke with the same k_n,
 wall/gran on the six walls, nve/sphere, dt = t_coll/10, skin 0.1 d, one rank, one thread) and in
@@ -14,6 +14,13 @@ two in reverse order every other round), so that a change in the load of a share
 affects every code alike; the table gives each code's fastest run, and the ratios of every round
 and their medians are printed too. The kinetic-energy curves of all three go to
 OUT/kinetic_energy.png, the numbers to OUT/results.json. Not part of CI.
+
+A settled bed (dense, enduring contacts: the soft sphere's home ground): `--gravity 9.81
+--settle 0.3 --solids-fraction 0.2 --restitution 0.3` lets the box's gas fall onto the floor
+for 0.3 s (hybrid-dem's soft sphere, not timed), writes that state as the data file and starts
+LAMMPS and the soft sphere from it, with gravity [m/s^2] along -z (LAMMPS: `fix gravity`). The
+hybrid is not run there: it refuses a state with contacts (in a bed it hands every particle to
+its soft-sphere fallback anyway).
 
 Damping for e < 1: LAMMPS's gran/hooke force is -m_eff gamma_n v_n, so gamma_n = 2 zeta omega_0
 with omega_0 = sqrt(k_n / m_eff): particle pairs (m_eff = m/2) and walls (m_eff = m) need their
@@ -55,12 +62,25 @@ def main() -> None:
         help=f"busy waiting [s] right before each code's timed run (default {BENCH_WARM_UP}; "
         "see hybrid_dem.cli.BENCH_WARM_UP)",
     )
+    ap.add_argument("--gravity", type=float, default=0.0, help="[m/s^2] along -z")
+    ap.add_argument(
+        "--settle",
+        type=float,
+        default=0.0,
+        help="[s] of settling under gravity before the timed runs (not timed)",
+    )
     ap.add_argument("--out", type=Path, default=HERE / "out")
     a = ap.parse_args()
     if a.repeat < 1:
         ap.error(f"--repeat = {a.repeat}: must be at least 1")
     if not 0 <= a.warm_up <= 60:
         ap.error(f"--warm-up = {a.warm_up}: expected 0 to 60 [s]")
+    if not 0 <= a.gravity <= 1e3:
+        ap.error(f"--gravity = {a.gravity}: expected 0 to 1000 [m/s^2]")
+    if not 0 <= a.settle <= 100:
+        ap.error(f"--settle = {a.settle}: expected 0 to 100 [s]")
+    if a.settle > 0 and a.gravity == 0:
+        ap.error(f"--settle = {a.settle} needs --gravity > 0 (nothing settles without it)")
     py = HERE / ".venv" / "bin" / "python"
     if not py.exists():
         sys.exit("benchmarks/lammps/.venv is missing: run `bash benchmarks/lammps/setup.sh` first")
@@ -70,11 +90,33 @@ def main() -> None:
         n=a.n, solids_fraction=a.solids_fraction, restitution=a.restitution, seed=a.seed
     )
     k, d, rho = case.config["stiffness"], case.config["diameter"], case.config["density"]
-    soft = hd.Simulation.from_case(case, scheme="soft", threads=1)
+    g = (0.0, 0.0, -a.gravity)
+    data = a.out / "box.data"
+    soft = hd.Simulation.from_case(case, scheme="soft", threads=1, gravity=g)
+    if a.settle > 0:
+        print(f"settling for {a.settle} s (hybrid-dem soft, not timed) ...", flush=True)
+        soft.run(a.settle, sample_every=a.settle)
+        lammps.write_data(data, soft)
+        soft = None
+
+    def simulation(scheme: str) -> hd.Simulation:
+        """A simulation of the timed runs' initial state (the settled bed's data file)."""
+        if a.settle > 0:
+            return hd.Simulation.from_lammps_data(
+                data,
+                stiffness=k,
+                restitution=a.restitution,
+                scheme=scheme,
+                threads=1,
+                gravity=g,
+            )
+        return hd.Simulation.from_case(case, scheme=scheme, threads=1, gravity=g)
+
+    if soft is None:
+        soft = simulation("soft")
     dt, t_coll = soft.dt, soft.collision_time
     steps = soft._sim.steps_until(a.end_time)
     every = max(1, steps // 100)
-    data = a.out / "box.data"
     lammps.write_data(data, soft)
 
     m = rho * math.pi * d**3 / 6.0
@@ -106,6 +148,7 @@ def main() -> None:
                 repr(0.1 * d),
                 str(lmp_json),
                 repr(a.warm_up),
+                repr(a.gravity),
             ],
             check=True,
             env=env,
@@ -118,13 +161,10 @@ def main() -> None:
         curves["lammps"] = np.array(lmp["series"])
         # Every other round in the reverse order (the first of two runs in a row was
         # repeatably the faster on the shared machine measured here: see `hybrid-dem bench`).
-        for scheme in ("soft", "hybrid") if rnd % 2 == 0 else ("hybrid", "soft"):
+        order = ("soft", "hybrid") if rnd % 2 == 0 else ("hybrid", "soft")
+        for scheme in ("soft",) if a.settle > 0 else order:
             print(f"hybrid-dem {scheme}{tag} ...", flush=True)
-            sim = (
-                soft
-                if scheme == "soft" and rnd == 0
-                else hd.Simulation.from_case(case, scheme=scheme, threads=1)
-            )
+            sim = soft if scheme == "soft" and rnd == 0 else simulation(scheme)
             warm_up(a.warm_up)
             sim.run(a.end_time, sample_every=every * dt)
             tr = sim.trace
@@ -137,7 +177,11 @@ def main() -> None:
     for r in rows.values():
         r["particle_steps_per_second"] = a.n * r["steps"] / r["wall_time"]
         r["speedup_over_lammps"] = rows["lammps"]["wall_time"] / r["wall_time"]
-    rows["hybrid"]["speedup_over_soft"] = rows["soft"]["wall_time"] / rows["hybrid"]["wall_time"]
+    hybrid = "hybrid" in rows
+    if hybrid:
+        rows["hybrid"]["speedup_over_soft"] = (
+            rows["soft"]["wall_time"] / rows["hybrid"]["wall_time"]
+        )
     # The ratios of each round compare runs made next to each other; their medians.
     medians = {
         name: statistics.median(rw[a_] / rw[b_] for rw in rounds)
@@ -146,10 +190,16 @@ def main() -> None:
             ("hybrid/lammps", "lammps", "hybrid"),
             ("hybrid/soft", "soft", "hybrid"),
         )
+        if hybrid or b_ != "hybrid"
     }
 
+    what = (
+        f"a bed settled for {a.settle} s under {a.gravity} m/s^2"
+        if a.settle > 0
+        else f"phi = {a.solids_fraction}" + (f", gravity {a.gravity} m/s^2" if a.gravity else "")
+    )
     print(
-        f"\nN = {a.n}, phi = {a.solids_fraction}, e = {e}, {a.end_time} s, "
+        f"\nN = {a.n}, {what}, e = {e}, {a.end_time} s, "
         f"t_coll = {t_coll:.4e} s, one thread each (same initial state, same run)"
     )
     print(f"{'code':<18}{'steps':>8}{'wall [s]':>10}{'particle-steps/s':>18}{'vs LAMMPS':>11}")
@@ -163,18 +213,30 @@ def main() -> None:
             f"{label:<18}{r['steps']:>8}{r['wall_time']:>10.3f}"
             f"{r['particle_steps_per_second']:>18.3e}{r['speedup_over_lammps']:>10.2f}x"
         )
-    print(f"hybrid / soft (hybrid-dem): {rows['hybrid']['speedup_over_soft']:.2f}x")
+    if hybrid:
+        print(f"hybrid / soft (hybrid-dem): {rows['hybrid']['speedup_over_soft']:.2f}x")
+    else:
+        print("hybrid: not run (the bed has contacts at the start, which the hybrid refuses)")
     if a.repeat > 1:
         print(f"(fastest of {a.repeat} rounds; each round's ratios below)")
         print(f"{'round':<7}{'soft/LAMMPS':>13}{'hybrid/LAMMPS':>15}{'hybrid/soft':>13}")
+
+        def ratio(x: float | None, y: float | None) -> str:
+            return "-" if x is None or y is None else f"{x / y:.2f}x"
+
         for rnd, rw in enumerate(rounds):
+            h = rw.get("hybrid")
             print(
-                f"{rnd + 1:<7}{rw['lammps'] / rw['soft']:>12.2f}x"
-                f"{rw['lammps'] / rw['hybrid']:>14.2f}x{rw['soft'] / rw['hybrid']:>12.2f}x"
+                f"{rnd + 1:<7}{ratio(rw['lammps'], rw['soft']):>13}"
+                f"{ratio(rw['lammps'], h):>15}{ratio(rw['soft'], h):>13}"
             )
         print(
             f"{'median':<7}{medians['soft/lammps']:>12.2f}x"
-            f"{medians['hybrid/lammps']:>14.2f}x{medians['hybrid/soft']:>12.2f}x"
+            + (
+                f"{medians['hybrid/lammps']:>14.2f}x{medians['hybrid/soft']:>12.2f}x"
+                if hybrid
+                else f"{'-':>15}{'-':>13}"
+            )
         )
 
     import matplotlib
@@ -184,11 +246,14 @@ def main() -> None:
 
     fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=110)
     for name, style in (("lammps", "-"), ("soft", "--"), ("hybrid", ":")):
+        if name not in curves:
+            continue
         c = curves[name]
         ax.plot(c[:, 0], c[:, 1] / c[0, 1], style, label=name)
     ax.set_xlabel("time [s]")
     ax.set_ylabel("kinetic energy / initial [-]")
-    ax.set_title(f"paper's box, N = {a.n}, e = {e}: LAMMPS vs hybrid-dem")
+    title = "settled bed" if a.settle > 0 else "paper's box"
+    ax.set_title(f"{title}, N = {a.n}, e = {e}: LAMMPS vs hybrid-dem")
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()
@@ -199,6 +264,8 @@ def main() -> None:
             "n": a.n,
             "end_time": a.end_time,
             "restitution": e,
+            "gravity": a.gravity,
+            "settle": a.settle,
             "dt": dt,
             "rows": rows,
             "rounds": rounds,

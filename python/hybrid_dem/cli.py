@@ -44,6 +44,7 @@ OVERRIDES = {
     "vtk_every": ("run", "vtk_every"),
     "n_sub": ("run", "n_sub"),
     "sort_every": ("run", "sort_every"),
+    "gravity": ("run", "gravity"),
 }
 
 
@@ -99,6 +100,13 @@ def _parser() -> argparse.ArgumentParser:
         "--size-distribution",
         choices=["uniform", "bidisperse"],
         help="diameters evenly spread over [d, r d], or half d and half r d",
+    )
+    run.add_argument(
+        "--gravity",
+        type=float,
+        nargs=3,
+        metavar=("GX", "GY", "GZ"),
+        help="uniform gravity [m/s^2] (default 0 0 0; e.g. 0 0 -9.81)",
     )
     run.add_argument("--end-time", type=float, help="simulated time [s] (default 0.1)")
     run.add_argument(
@@ -243,6 +251,7 @@ def _summary(
         "max_velocity": bb["max_velocity"],
         "seed": bb["seed"],
         "box": layout["box"],
+        "gravity": list(sim.gravity),
         "dt_factor": sim.dt_factor,
         "n_sub": sim.n_sub,
         "dt": sim.dt,

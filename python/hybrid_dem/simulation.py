@@ -100,7 +100,9 @@ class Simulation:
     Parameters
     ----------
     positions : array (N, 3)
-        Centre positions [m]. Inside the walls, not overlapping.
+        Centre positions [m]. Inside the walls, not overlapping; with ``scheme="soft"``
+        overlaps below the smaller radius of the pair (or the radius, with a wall) are accepted
+        and start as contacts (a packed bed).
     velocities : array (N, 3)
         Velocities [m/s].
     radius : float or array (N,)

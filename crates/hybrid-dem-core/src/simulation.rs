@@ -423,7 +423,7 @@ impl Simulation {
         warnings.extend(restitution_warning(params, &law));
         check("skin", skin).positive("m")?;
         let mut particles = particles;
-        validate_geometry(&mut particles, &domain, skin)?;
+        validate_geometry(&mut particles, &domain, skin, params.scheme == Scheme::Soft)?;
 
         let n = particles.len();
         let friction = law.friction > 0.0;
@@ -1841,8 +1841,15 @@ fn shortest_collision_time(p: &Particles, law: &ContactLaw) -> f64 {
 }
 
 /// Refuses particles outside the walls, overlapping particles, and periodic boxes too short for
-/// the minimum-image convention; wraps positions on periodic axes into `[0, L)`.
-fn validate_geometry(p: &mut Particles, domain: &Domain, skin: f64) -> Result<()> {
+/// the minimum-image convention; wraps positions on periodic axes into `[0, L)`. With
+/// `overlaps` (the soft scheme: a packing or a settled bed from another code, or a LAMMPS data
+/// file of a state with contacts) contacts at the start are accepted, each overlap below the
+/// smaller radius of its pair (a wall's: below the particle's radius, so its centre is inside
+/// the box): the first force evaluation, at construction, finds them touching, so the initial
+/// energy includes their springs. The hybrid's binaries start from an approach and its clusters
+/// from a contact graph of touching-free paths: it refuses them.
+fn validate_geometry(p: &mut Particles, domain: &Domain, skin: f64, overlaps: bool) -> Result<()> {
+    const SOFT_HINT: &str = "; scheme = soft accepts initial overlaps below the radius";
     let r_max = p.max_radius();
     if let Some(l) = domain.lengths {
         for k in 0..3 {
@@ -1866,12 +1873,22 @@ fn validate_geometry(p: &mut Particles, domain: &Domain, skin: f64) -> Result<()
             } else {
                 for i in 0..p.len() {
                     let (x, r) = (p.positions[i][k], p.radii[i]);
-                    if x < r || x > l[k] - r {
+                    if overlaps && !(x > 0.0 && x < l[k]) {
                         return Err(Error::config(
                             format!("positions[{}]", p.ids[i]),
                             format!("{x:.6e} m on {axis}"),
                             format!(
-                                "particle of radius {r:.3e} m must lie inside the walls: {r:.6e} <= {axis} <= {:.6e} m",
+                                "the centre of a particle must lie inside the walls: 0 < {axis} < {:.6e} m (an overlap with a wall below the radius, {r:.3e} m, is accepted)",
+                                l[k]
+                            ),
+                        ));
+                    }
+                    if !overlaps && (x < r || x > l[k] - r) {
+                        return Err(Error::config(
+                            format!("positions[{}]", p.ids[i]),
+                            format!("{x:.6e} m on {axis}"),
+                            format!(
+                                "particle of radius {r:.3e} m must lie inside the walls: {r:.6e} <= {axis} <= {:.6e} m{SOFT_HINT}",
                                 l[k] - r
                             ),
                         ));
@@ -1885,21 +1902,33 @@ fn validate_geometry(p: &mut Particles, domain: &Domain, skin: f64) -> Result<()
     let mut probe = NeighborList::new(0.0);
     probe.build(&p.positions, &p.radii, domain, &shifts, false);
     for i in 0..p.len() {
-        if let Some(e) = probe.of(i).first() {
+        for e in probe.of(i) {
             let j = e.j as usize;
             let d = vec3::sub(
                 vec3::add(p.positions[j], shifts[e.image as usize]),
                 p.positions[i],
             );
-            let gap = vec3::norm(d) - p.radii[i] - p.radii[j];
-            return Err(Error::config(
-                "positions",
-                format!(
-                    "particles {} and {} overlap by {:.3e} m",
-                    p.ids[i], p.ids[j], -gap
-                ),
-                "explicit particles must not overlap",
-            ));
+            let overlap = p.radii[i] + p.radii[j] - vec3::norm(d);
+            let r_min = p.radii[i].min(p.radii[j]);
+            // (NaN-safe: a centre distance that is not finite was refused before.)
+            if overlaps && overlap < r_min {
+                continue;
+            }
+            let (a, b) = (p.ids[i].min(p.ids[j]), p.ids[i].max(p.ids[j]));
+            let what = format!("particles {a} and {b} overlap by {overlap:.3e} m");
+            return Err(if overlaps {
+                Error::config(
+                    "positions",
+                    what,
+                    format!("an initial overlap must be below the smaller radius of the pair, {r_min:.3e} m"),
+                )
+            } else {
+                Error::config(
+                    "positions",
+                    what,
+                    format!("explicit particles must not overlap with scheme = hybrid{SOFT_HINT}"),
+                )
+            });
         }
     }
     Ok(())

@@ -289,3 +289,61 @@ fn momentum_is_conserved_in_a_periodic_box() {
         );
     }
 }
+
+/// Contacts present at the start (a packing or a settled bed from another code): the soft scheme
+/// accepts overlaps below the smaller radius, books their springs in the initial energy and
+/// releases them. A pair and a particle pressed into the floor, both by `delta`, at rest, e = 1:
+/// the initial elastic energy is 0.5 k delta^2 each (to round-off in the positions: the overlaps
+/// are differences of coordinates near 1e-2 m, 1e-18 m of rounding in 1e-5 m, so 1e-9 relative
+/// is safe), and once both have separated their kinetic energy is that energy. Velocity Verlet
+/// at dt = t_coll/100 keeps the energy of a linear spring within (omega0 dt)^2 / 8 = 1.2e-4 of
+/// its true value (the shadow energy's deviation; measured: -1.3e-4), so the release holds it to 1e-3.
+#[test]
+fn contacts_at_the_start_are_accepted_and_released() {
+    let (r, l, delta) = (D / 2.0, 0.02, 1e-5);
+    let x = vec![
+        [0.01 - r + delta / 2.0, 0.01, 0.01],
+        [0.01 + r - delta / 2.0, 0.01, 0.01],
+        [0.004, 0.004, r - delta],
+    ];
+    let p = Particles::new(x, vec![[0.0; 3]; 3], vec![r; 3], vec![RHO; 3]).unwrap();
+    let domain = Domain::new(Some([l; 3]), [false; 3]).unwrap();
+    let mut sim = Simulation::new(p.clone(), domain.clone(), &params(1.0, 0.0, 100.0)).unwrap();
+    let s0 = sim.sample();
+    let want = 2.0 * 0.5 * K * delta * delta;
+    assert!(
+        (s0.elastic - want).abs() <= 1e-9 * want,
+        "initial elastic energy {} J, expected {want} J",
+        s0.elastic
+    );
+    assert_eq!((s0.particle_contacts, s0.wall_contacts), (1, 1));
+    let mut steps = 0;
+    while sim.sample().contacts() > 0 {
+        sim.run_steps(1, u64::MAX).unwrap();
+        steps += 1;
+        assert!(steps < 1000, "the contacts did not release");
+    }
+    let s = sim.sample();
+    assert!(
+        (s.kinetic() - want).abs() <= 1e-3 * want,
+        "kinetic energy after the release {} J, the springs held {want} J",
+        s.kinetic()
+    );
+    let stats = sim.collision_statistics();
+    assert_eq!((stats.particle_contacts, stats.wall_contacts), (1, 1));
+
+    // An overlap as deep as the smaller radius is refused, and the hybrid refuses any.
+    let mut deep = p.clone();
+    deep.positions[1][0] = deep.positions[0][0] + r;
+    let err = Simulation::new(deep, domain.clone(), &params(1.0, 0.0, 100.0)).unwrap_err();
+    assert!(
+        err.to_string().contains("below the smaller radius"),
+        "{err}"
+    );
+    let hybrid = SimulationParams {
+        scheme: Scheme::Hybrid,
+        ..params(1.0, 0.0, 100.0)
+    };
+    let err = Simulation::new(p, domain, &hybrid).unwrap_err();
+    assert!(err.to_string().contains("scheme = soft accepts"), "{err}");
+}
