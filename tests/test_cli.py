@@ -208,12 +208,9 @@ def test_soft_scheme_from_the_cli(tmp_path: Path) -> None:
     assert summary["dt"] == pytest.approx(summary["collision_time"] / 10)
 
 
-def test_a_settled_bed_from_a_data_file_continues_with_gravity(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    # A bed with contacts, written as a LAMMPS data file, continues in the soft scheme with
-    # --gravity (summary: the gravity, and the potential energy that keeps the total finite);
-    # the default scheme, the hybrid, refuses its overlaps naming the scheme that takes them.
+def test_a_settled_bed_from_a_data_file_continues_with_gravity(tmp_path: Path) -> None:
+    # A bed with contacts, written as a LAMMPS data file, continues with --gravity in either
+    # scheme (the hybrid from its soft-sphere fallback); the summary has the gravity.
     case = hd.BoundingBox(n=200, solids_fraction=0.2, restitution=0.3, seed=4)
     bed = hd.Simulation.from_case(case, scheme="soft", gravity=(0.0, 0.0, -9.81), threads=1)
     bed.run(0.1)
@@ -222,13 +219,13 @@ def test_a_settled_bed_from_a_data_file_continues_with_gravity(
     lammps.write_data(data, bed)
     common = ["--lammps-data", str(data), "--restitution", "0.3", "--end-time", "0.002"]
     common += ["--gravity", "0", "0", "-9.81", "--quiet"]
-    out = tmp_path / "bed"
-    assert main(["run", *common, "--scheme", "soft", "--out", str(out)]) == 0
-    summary = json.loads((out / "summary.json").read_text())
-    assert summary["gravity"] == [0.0, 0.0, -9.81]
-    assert summary["energy_balance_max_relative_deviation"] < 1e-3
-    assert main(["run", *common, "--out", str(tmp_path / "hybrid")]) == 2
-    assert "scheme = soft accepts initial overlaps" in capsys.readouterr().err
+    for scheme in ("soft", "hybrid"):
+        out = tmp_path / scheme
+        assert main(["run", *common, "--scheme", scheme, "--out", str(out)]) == 0
+        summary = json.loads((out / "summary.json").read_text())
+        assert summary["gravity"] == [0.0, 0.0, -9.81]
+        assert summary["energy_balance_max_relative_deviation"] < 1e-3
+    assert summary["collisions"]["fallback_entries"] >= 1
 
 
 def test_warnings_reach_stderr_and_the_summary(

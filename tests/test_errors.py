@@ -54,19 +54,18 @@ def bad_sim(match: str, **changes: object) -> None:
         ({"positions": [[0.01, 0.01]]}, r"positions.*shape \[1, 2\].*\(N, 3\)"),
         ({"velocities": [[0, 0, 0]]}, r"velocities.*shape \[1, 3\].*\(2, 3\)"),
         ({"radius": [1e-3, 1e-3, 1e-3]}, r"radius.*\(2,\)"),
-        ({"positions": [[0.01, 0.01, 0.01], [0.0115, 0.01, 0.01]]}, r"overlap.*scheme = soft"),
-        # The soft scheme accepts overlaps below the smaller radius (a packed bed), not deeper.
+        # Overlaps below the smaller radius are accepted (a packed bed), not deeper ones.
+        (
+            {"positions": [[0.01, 0.01, 0.01], [0.0105, 0.01, 0.01]]},
+            r"overlap by 1.500e-3 m.*below the smaller radius of the pair, 1.000e-3 m",
+        ),
         (
             {"positions": [[0.01, 0.01, 0.01], [0.0105, 0.01, 0.01]], "scheme": "soft"},
             r"overlap by 1.500e-3 m.*below the smaller radius of the pair, 1.000e-3 m",
         ),
         (
-            {"positions": [[-0.0001, 0.01, 0.01], [0.015, 0.01, 0.01]], "scheme": "soft"},
+            {"positions": [[-0.0001, 0.01, 0.01], [0.015, 0.01, 0.01]]},
             r"positions\[0\].*centre of a particle must lie inside the walls",
-        ),
-        (
-            {"positions": [[0.0005, 0.01, 0.01], [0.015, 0.01, 0.01]]},
-            r"positions\[0\].*inside the walls",
         ),
         (
             {"positions": [[np.nan, 0.01, 0.01], [0.015, 0.01, 0.01]]},

@@ -89,11 +89,11 @@ def test_round_trip_is_exact(tmp_path: Path) -> None:
     assert np.allclose(dump["bounds"][:, 1] - dump["bounds"][:, 0], sim.box)
 
 
-def test_a_state_with_contacts_seeds_a_soft_run(tmp_path: Path) -> None:
+def test_a_state_with_contacts_seeds_a_new_run(tmp_path: Path) -> None:
     # A bed settled under gravity has contacts (overlaps) between particles and with the floor:
     # the soft scheme continues it from a data file with the same contacts and the same elastic
     # energy (the file keeps 17 digits: the same positions, so the same overlaps to round-off);
-    # the hybrid refuses the overlaps and says which scheme takes them.
+    # the hybrid starts it in its soft-sphere fallback, with the same contacts too.
     case = hd.BoundingBox(n=300, solids_fraction=0.2, restitution=0.3, seed=2)
     g = (0.0, 0.0, -9.81)
     bed = hd.Simulation.from_case(case, scheme="soft", gravity=g, threads=1)
@@ -109,8 +109,10 @@ def test_a_state_with_contacts_seeds_a_soft_run(tmp_path: Path) -> None:
     assert after["elastic_energy"] == pytest.approx(before["elastic_energy"], rel=1e-9)
     assert after["potential_energy"] == pytest.approx(before["potential_energy"], rel=1e-12)
     assert after["elastic_energy"] > 0.0
-    with pytest.raises(hd.ConfigError, match="scheme = soft accepts initial overlaps"):
-        hd.Simulation.from_lammps_data(tmp_path / "bed.data", 2e4, 0.3, gravity=g)
+    hybrid = hd.Simulation.from_lammps_data(tmp_path / "bed.data", 2e4, 0.3, gravity=g, threads=1)
+    assert hybrid.energies()["contacts"] == before["contacts"]
+    hybrid.run(0.005)
+    assert hybrid.collision_statistics()["fallback_entries"] >= 1
 
 
 def test_bad_data_files_get_clear_errors(tmp_path: Path) -> None:

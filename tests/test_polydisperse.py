@@ -21,8 +21,9 @@ def test_box_holds_the_distribution(dist: str) -> None:
         assert np.median(d) == pytest.approx(4.5e-3, rel=0.01)
     phi = np.sum(np.pi * d**3 / 6) / np.prod(b.box)
     assert phi == pytest.approx(0.3, rel=1e-12)
-    # The packing is overlap-free with polydisperse radii (the constructor refuses overlaps).
-    hd.Simulation.from_case(b)
+    # The packing is overlap-free with polydisperse radii: the soft scheme's first force
+    # evaluation, at construction, finds no contact (particles or walls).
+    assert hd.Simulation.from_case(b, scheme="soft").energies()["contacts"] == 0
 
 
 def test_bidisperse_elastic_hybrid_conserves_momentum_and_energy() -> None:

@@ -17,10 +17,9 @@ OUT/kinetic_energy.png, the numbers to OUT/results.json. Not part of CI.
 
 A settled bed (dense, enduring contacts: the soft sphere's home ground): `--gravity 9.81
 --settle 0.3 --solids-fraction 0.2 --restitution 0.3` lets the box's gas fall onto the floor
-for 0.3 s (hybrid-dem's soft sphere, not timed), writes that state as the data file and starts
-LAMMPS and the soft sphere from it, with gravity [m/s^2] along -z (LAMMPS: `fix gravity`). The
-hybrid is not run there: it refuses a state with contacts (in a bed it hands every particle to
-its soft-sphere fallback anyway).
+for 0.3 s (hybrid-dem's soft sphere, not timed), writes that state, with its contacts, as the
+data file and starts all three codes from it, with gravity [m/s^2] along -z (LAMMPS: `fix
+gravity`); the hybrid starts a state with contacts in its soft-sphere fallback.
 
 Damping for e < 1: LAMMPS's gran/hooke force is -m_eff gamma_n v_n, so gamma_n = 2 zeta omega_0
 with omega_0 = sqrt(k_n / m_eff): particle pairs (m_eff = m/2) and walls (m_eff = m) need their
@@ -161,8 +160,7 @@ def main() -> None:
         curves["lammps"] = np.array(lmp["series"])
         # Every other round in the reverse order (the first of two runs in a row was
         # repeatably the faster on the shared machine measured here: see `hybrid-dem bench`).
-        order = ("soft", "hybrid") if rnd % 2 == 0 else ("hybrid", "soft")
-        for scheme in ("soft",) if a.settle > 0 else order:
+        for scheme in ("soft", "hybrid") if rnd % 2 == 0 else ("hybrid", "soft"):
             print(f"hybrid-dem {scheme}{tag} ...", flush=True)
             sim = soft if scheme == "soft" and rnd == 0 else simulation(scheme)
             warm_up(a.warm_up)
@@ -216,7 +214,7 @@ def main() -> None:
     if hybrid:
         print(f"hybrid / soft (hybrid-dem): {rows['hybrid']['speedup_over_soft']:.2f}x")
     else:
-        print("hybrid: not run (the bed has contacts at the start, which the hybrid refuses)")
+        print("hybrid: not run")
     if a.repeat > 1:
         print(f"(fastest of {a.repeat} rounds; each round's ratios below)")
         print(f"{'round':<7}{'soft/LAMMPS':>13}{'hybrid/LAMMPS':>15}{'hybrid/soft':>13}")

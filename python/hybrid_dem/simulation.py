@@ -100,9 +100,9 @@ class Simulation:
     Parameters
     ----------
     positions : array (N, 3)
-        Centre positions [m]. Inside the walls, not overlapping; with ``scheme="soft"``
-        overlaps below the smaller radius of the pair (or the radius, with a wall) are accepted
-        and start as contacts (a packed bed).
+        Centre positions [m], inside the walls. Overlaps below the smaller radius of the pair
+        (or the radius, with a wall) are accepted and start as contacts (a packed bed); the
+        hybrid starts such a state in its soft-sphere fallback.
     velocities : array (N, 3)
         Velocities [m/s].
     radius : float or array (N,)

@@ -423,7 +423,7 @@ impl Simulation {
         warnings.extend(restitution_warning(params, &law));
         check("skin", skin).positive("m")?;
         let mut particles = particles;
-        validate_geometry(&mut particles, &domain, skin, params.scheme == Scheme::Soft)?;
+        let contacts = validate_geometry(&mut particles, &domain, skin)?;
 
         let n = particles.len();
         let friction = law.friction > 0.0;
@@ -486,6 +486,12 @@ impl Simulation {
                 let v_max = sim.particles.velocities.iter().map(|&v| vec3::norm2(v));
                 let band = sim.gap_band(v_max.fold(0.0, f64::max).sqrt(), sim.dt);
                 sim.compute_forces(0.0, sim.dt, band);
+            } else if contacts {
+                // The hybrid's binaries start from an approach and its clusters from contacts it
+                // saw begin: a state with contacts starts in the soft-sphere fallback, which
+                // finds them touching (their springs in the initial energy) and hands those
+                // still open back as persistent soft contacts, as after any fallback stretch.
+                sim.enter_fallback();
             }
         });
         // The phase times are those of the steps (the set-up is timed by the caller).
@@ -1841,15 +1847,15 @@ fn shortest_collision_time(p: &Particles, law: &ContactLaw) -> f64 {
 }
 
 /// Refuses particles outside the walls, overlapping particles, and periodic boxes too short for
-/// the minimum-image convention; wraps positions on periodic axes into `[0, L)`. With
-/// `overlaps` (the soft scheme: a packing or a settled bed from another code, or a LAMMPS data
-/// file of a state with contacts) contacts at the start are accepted, each overlap below the
-/// smaller radius of its pair (a wall's: below the particle's radius, so its centre is inside
-/// the box): the first force evaluation, at construction, finds them touching, so the initial
-/// energy includes their springs. The hybrid's binaries start from an approach and its clusters
-/// from a contact graph of touching-free paths: it refuses them.
-fn validate_geometry(p: &mut Particles, domain: &Domain, skin: f64, overlaps: bool) -> Result<()> {
-    const SOFT_HINT: &str = "; scheme = soft accepts initial overlaps below the radius";
+/// the minimum-image convention; wraps positions on periodic axes into `[0, L)`. Contacts at
+/// the start (a packing or a settled bed from another code, a LAMMPS data file of a state with
+/// contacts) are accepted, each overlap below the smaller radius of its pair (a wall's: below
+/// the particle's radius, so that its centre is inside the box); returns whether there are any.
+/// The soft scheme's first force evaluation, at construction, finds them touching, so that the
+/// initial energy includes their springs; the hybrid, whose binaries start from an approach,
+/// starts such a state in its soft-sphere fallback (see `Simulation::new`).
+fn validate_geometry(p: &mut Particles, domain: &Domain, skin: f64) -> Result<bool> {
+    let mut contacts = false;
     let r_max = p.max_radius();
     if let Some(l) = domain.lengths {
         for k in 0..3 {
@@ -1873,7 +1879,7 @@ fn validate_geometry(p: &mut Particles, domain: &Domain, skin: f64, overlaps: bo
             } else {
                 for i in 0..p.len() {
                     let (x, r) = (p.positions[i][k], p.radii[i]);
-                    if overlaps && !(x > 0.0 && x < l[k]) {
+                    if !(x > 0.0 && x < l[k]) {
                         return Err(Error::config(
                             format!("positions[{}]", p.ids[i]),
                             format!("{x:.6e} m on {axis}"),
@@ -1883,16 +1889,7 @@ fn validate_geometry(p: &mut Particles, domain: &Domain, skin: f64, overlaps: bo
                             ),
                         ));
                     }
-                    if !overlaps && (x < r || x > l[k] - r) {
-                        return Err(Error::config(
-                            format!("positions[{}]", p.ids[i]),
-                            format!("{x:.6e} m on {axis}"),
-                            format!(
-                                "particle of radius {r:.3e} m must lie inside the walls: {r:.6e} <= {axis} <= {:.6e} m{SOFT_HINT}",
-                                l[k] - r
-                            ),
-                        ));
-                    }
+                    contacts |= x < r || x > l[k] - r;
                 }
             }
         }
@@ -1910,28 +1907,21 @@ fn validate_geometry(p: &mut Particles, domain: &Domain, skin: f64, overlaps: bo
             );
             let overlap = p.radii[i] + p.radii[j] - vec3::norm(d);
             let r_min = p.radii[i].min(p.radii[j]);
-            // (NaN-safe: a centre distance that is not finite was refused before.)
-            if overlaps && overlap < r_min {
+            contacts = true;
+            if overlap < r_min {
                 continue;
             }
             let (a, b) = (p.ids[i].min(p.ids[j]), p.ids[i].max(p.ids[j]));
-            let what = format!("particles {a} and {b} overlap by {overlap:.3e} m");
-            return Err(if overlaps {
-                Error::config(
-                    "positions",
-                    what,
-                    format!("an initial overlap must be below the smaller radius of the pair, {r_min:.3e} m"),
-                )
-            } else {
-                Error::config(
-                    "positions",
-                    what,
-                    format!("explicit particles must not overlap with scheme = hybrid{SOFT_HINT}"),
-                )
-            });
+            return Err(Error::config(
+                "positions",
+                format!("particles {a} and {b} overlap by {overlap:.3e} m"),
+                format!(
+                    "an initial overlap must be below the smaller radius of the pair, {r_min:.3e} m"
+                ),
+            ));
         }
     }
-    Ok(())
+    Ok(contacts)
 }
 
 #[cfg(test)]

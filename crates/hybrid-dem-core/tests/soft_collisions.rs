@@ -290,14 +290,16 @@ fn momentum_is_conserved_in_a_periodic_box() {
     }
 }
 
-/// Contacts present at the start (a packing or a settled bed from another code): the soft scheme
-/// accepts overlaps below the smaller radius, books their springs in the initial energy and
-/// releases them. A pair and a particle pressed into the floor, both by `delta`, at rest, e = 1:
-/// the initial elastic energy is 0.5 k delta^2 each (to round-off in the positions: the overlaps
-/// are differences of coordinates near 1e-2 m, 1e-18 m of rounding in 1e-5 m, so 1e-9 relative
-/// is safe), and once both have separated their kinetic energy is that energy. Velocity Verlet
-/// at dt = t_coll/100 keeps the energy of a linear spring within (omega0 dt)^2 / 8 = 1.2e-4 of
-/// its true value (the shadow energy's deviation; measured: -1.3e-4), so the release holds it to 1e-3.
+/// Contacts present at the start (a packing or a settled bed from another code): overlaps below
+/// the smaller radius are accepted, their springs booked in the initial energy and released. A
+/// pair and a particle pressed into the floor, both by `delta`, at rest, e = 1: the initial
+/// elastic energy is 0.5 k delta^2 each (to round-off in the positions: the overlaps are
+/// differences of coordinates near 1e-2 m, 1e-18 m of rounding in 1e-5 m, so 1e-9 relative is
+/// safe), and once both have separated their kinetic energy is that energy. Velocity Verlet at
+/// h = t_coll/100 keeps the energy of a linear spring within (omega0 h)^2 / 8 = 1.2e-4 of its
+/// true value (the shadow energy's deviation; measured: -1.3e-4), so the release holds it to
+/// 1e-3. The soft scheme at dt_factor 100, and the hybrid at n_sub 100, which starts such a
+/// state in its soft-sphere fallback (h = dt / n_sub) and returns to analytic steps after it.
 #[test]
 fn contacts_at_the_start_are_accepted_and_released() {
     let (r, l, delta) = (D / 2.0, 0.02, 1e-5);
@@ -308,42 +310,54 @@ fn contacts_at_the_start_are_accepted_and_released() {
     ];
     let p = Particles::new(x, vec![[0.0; 3]; 3], vec![r; 3], vec![RHO; 3]).unwrap();
     let domain = Domain::new(Some([l; 3]), [false; 3]).unwrap();
-    let mut sim = Simulation::new(p.clone(), domain.clone(), &params(1.0, 0.0, 100.0)).unwrap();
-    let s0 = sim.sample();
     let want = 2.0 * 0.5 * K * delta * delta;
-    assert!(
-        (s0.elastic - want).abs() <= 1e-9 * want,
-        "initial elastic energy {} J, expected {want} J",
-        s0.elastic
-    );
-    assert_eq!((s0.particle_contacts, s0.wall_contacts), (1, 1));
-    let mut steps = 0;
-    while sim.sample().contacts() > 0 {
-        sim.run_steps(1, u64::MAX).unwrap();
-        steps += 1;
-        assert!(steps < 1000, "the contacts did not release");
+    let hybrid = SimulationParams {
+        scheme: Scheme::Hybrid,
+        n_sub: 100,
+        ..params(1.0, 0.0, 100.0)
+    };
+    for params in [params(1.0, 0.0, 100.0), hybrid] {
+        let scheme = params.scheme;
+        let mut sim = Simulation::new(p.clone(), domain.clone(), &params).unwrap();
+        let s0 = sim.sample();
+        assert!(
+            (s0.elastic - want).abs() <= 1e-9 * want,
+            "{scheme:?}: initial elastic energy {} J, expected {want} J",
+            s0.elastic
+        );
+        assert_eq!(
+            (s0.particle_contacts, s0.wall_contacts),
+            (1, 1),
+            "{scheme:?}"
+        );
+        // Two collision times: past the release (half a contact; the wall's lasts sqrt 2
+        // longer) and, for the hybrid (dt = t_coll), its fallback stretch (16 steps).
+        let steps = if scheme == Scheme::Soft { 200 } else { 40 };
+        sim.run_steps(steps, u64::MAX).unwrap();
+        let s = sim.sample();
+        assert_eq!(s.contacts(), 0, "{scheme:?}: the contacts did not release");
+        assert!(
+            (s.kinetic() - want).abs() <= 1e-3 * want,
+            "{scheme:?}: kinetic energy after the release {} J, the springs held {want} J",
+            s.kinetic()
+        );
+        let stats = sim.collision_statistics();
+        assert_eq!((stats.particle_contacts, stats.wall_contacts), (1, 1));
+        if scheme == Scheme::Hybrid {
+            assert_eq!(
+                stats.fallback_entries, 1,
+                "the hybrid starts in its fallback"
+            );
+            assert!(stats.fallback_steps < 40, "and leaves it");
+        }
     }
-    let s = sim.sample();
-    assert!(
-        (s.kinetic() - want).abs() <= 1e-3 * want,
-        "kinetic energy after the release {} J, the springs held {want} J",
-        s.kinetic()
-    );
-    let stats = sim.collision_statistics();
-    assert_eq!((stats.particle_contacts, stats.wall_contacts), (1, 1));
 
-    // An overlap as deep as the smaller radius is refused, and the hybrid refuses any.
-    let mut deep = p.clone();
+    // An overlap as deep as the smaller radius is refused.
+    let mut deep = p;
     deep.positions[1][0] = deep.positions[0][0] + r;
-    let err = Simulation::new(deep, domain.clone(), &params(1.0, 0.0, 100.0)).unwrap_err();
+    let err = Simulation::new(deep, domain, &params(1.0, 0.0, 100.0)).unwrap_err();
     assert!(
         err.to_string().contains("below the smaller radius"),
         "{err}"
     );
-    let hybrid = SimulationParams {
-        scheme: Scheme::Hybrid,
-        ..params(1.0, 0.0, 100.0)
-    };
-    let err = Simulation::new(p, domain, &hybrid).unwrap_err();
-    assert!(err.to_string().contains("scheme = soft accepts"), "{err}");
 }
