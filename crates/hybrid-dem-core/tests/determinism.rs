@@ -4,7 +4,8 @@
 //! contact-graph pass replays its findings in particle order, its clusters are integrated in
 //! parallel rounds), which also re-sorts its particle storage every other neighbour-list build;
 //! a soft-sphere run large enough for the force pass to prefetch (re-sorted at every build); and
-//! a dense, frictional soft-sphere bed, whose partner shares are added in parallel.
+//! a dense, frictional soft-sphere bed, whose partner shares are added in parallel; and the
+//! hybrid started from that bed's state, contacts and all (in its soft-sphere fallback).
 
 use hybrid_dem_core::vec3::Vec3;
 use hybrid_dem_core::*;
@@ -147,4 +148,72 @@ fn soft_run_with_prefetching_and_sorting_is_bit_identical() {
     // The re-sorts in the run (beyond the one at the start) move the records: the comparison
     // must include some.
     assert!(a.3 > 1, "{} re-sorts", a.3);
+}
+
+#[test]
+fn hybrid_from_a_state_with_contacts_is_bit_identical() {
+    // A bed with contacts (300 soft steps of a dense box under gravity), then the hybrid from
+    // its positions and velocities: it starts in its fallback, which finds the contacts, and
+    // hands those still open back as persistent soft contacts of its clusters.
+    let b = setup::BoundingBox {
+        n: 2000,
+        solids_fraction: 0.57,
+        restitution: 0.3,
+        friction: 0.4,
+        equilibration_sweeps: 20,
+        ..Default::default()
+    };
+    let c = b.generate().unwrap();
+    let params = |scheme, threads| SimulationParams {
+        restitution: b.restitution,
+        friction: b.friction,
+        gravity: [0.0, 0.0, -9.81],
+        threads: Some(threads),
+        scheme,
+        ..Default::default()
+    };
+    let p = Particles::new(c.positions, c.velocities, c.radii, c.densities).unwrap();
+    let mut bed = Simulation::new(p, c.domain.clone(), &params(Scheme::Soft, 1)).unwrap();
+    bed.run_steps(300, 100).unwrap();
+    let state = bed.particles().clone();
+    let run = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            let mut sim = Simulation::new(
+                state.clone(),
+                c.domain.clone(),
+                &params(Scheme::Hybrid, threads),
+            )
+            .unwrap();
+            let at_start = sim.sample().contacts();
+            sim.run_steps(60, 20).unwrap();
+            let q = sim.particles();
+            let bits: Vec<u64> = q
+                .positions
+                .iter()
+                .chain(&q.velocities)
+                .chain(&q.angular_velocities)
+                .flatten()
+                .map(|x| x.to_bits())
+                .collect();
+            let stats = sim.collision_statistics();
+            (
+                bits,
+                format!("{stats:?} {:?}", sim.sample()),
+                at_start,
+                stats,
+            )
+        })
+    };
+    let (a, b2) = (run(1), run(2));
+    assert!(a.0 == b2.0, "the state differs between 1 and 2 threads");
+    assert_eq!(a.1, b2.1, "statistics differ between 1 and 2 threads");
+    assert!(a.2 > 2000 / 8, "only {} contacts at the start", a.2);
+    assert!(
+        a.3.fallback_entries >= 1,
+        "the hybrid did not start in its fallback"
+    );
 }
