@@ -89,7 +89,7 @@ def main() -> None:
         n=a.n, solids_fraction=a.solids_fraction, restitution=a.restitution, seed=a.seed
     )
     k, d, rho = case.config["stiffness"], case.config["diameter"], case.config["density"]
-    g = (0.0, 0.0, -a.gravity)
+    g = (0.0, 0.0, -a.gravity if a.gravity > 0 else 0.0)
     data = a.out / "box.data"
     soft = hd.Simulation.from_case(case, scheme="soft", threads=1, gravity=g)
     if a.settle > 0:
@@ -175,11 +175,7 @@ def main() -> None:
     for r in rows.values():
         r["particle_steps_per_second"] = a.n * r["steps"] / r["wall_time"]
         r["speedup_over_lammps"] = rows["lammps"]["wall_time"] / r["wall_time"]
-    hybrid = "hybrid" in rows
-    if hybrid:
-        rows["hybrid"]["speedup_over_soft"] = (
-            rows["soft"]["wall_time"] / rows["hybrid"]["wall_time"]
-        )
+    rows["hybrid"]["speedup_over_soft"] = rows["soft"]["wall_time"] / rows["hybrid"]["wall_time"]
     # The ratios of each round compare runs made next to each other; their medians.
     medians = {
         name: statistics.median(rw[a_] / rw[b_] for rw in rounds)
@@ -188,7 +184,6 @@ def main() -> None:
             ("hybrid/lammps", "lammps", "hybrid"),
             ("hybrid/soft", "soft", "hybrid"),
         )
-        if hybrid or b_ != "hybrid"
     }
 
     what = (
@@ -211,30 +206,18 @@ def main() -> None:
             f"{label:<18}{r['steps']:>8}{r['wall_time']:>10.3f}"
             f"{r['particle_steps_per_second']:>18.3e}{r['speedup_over_lammps']:>10.2f}x"
         )
-    if hybrid:
-        print(f"hybrid / soft (hybrid-dem): {rows['hybrid']['speedup_over_soft']:.2f}x")
-    else:
-        print("hybrid: not run")
+    print(f"hybrid / soft (hybrid-dem): {rows['hybrid']['speedup_over_soft']:.2f}x")
     if a.repeat > 1:
         print(f"(fastest of {a.repeat} rounds; each round's ratios below)")
         print(f"{'round':<7}{'soft/LAMMPS':>13}{'hybrid/LAMMPS':>15}{'hybrid/soft':>13}")
-
-        def ratio(x: float | None, y: float | None) -> str:
-            return "-" if x is None or y is None else f"{x / y:.2f}x"
-
         for rnd, rw in enumerate(rounds):
-            h = rw.get("hybrid")
             print(
-                f"{rnd + 1:<7}{ratio(rw['lammps'], rw['soft']):>13}"
-                f"{ratio(rw['lammps'], h):>15}{ratio(rw['soft'], h):>13}"
+                f"{rnd + 1:<7}{rw['lammps'] / rw['soft']:>12.2f}x"
+                f"{rw['lammps'] / rw['hybrid']:>14.2f}x{rw['soft'] / rw['hybrid']:>12.2f}x"
             )
         print(
             f"{'median':<7}{medians['soft/lammps']:>12.2f}x"
-            + (
-                f"{medians['hybrid/lammps']:>14.2f}x{medians['hybrid/soft']:>12.2f}x"
-                if hybrid
-                else f"{'-':>15}{'-':>13}"
-            )
+            f"{medians['hybrid/lammps']:>14.2f}x{medians['hybrid/soft']:>12.2f}x"
         )
 
     import matplotlib
@@ -244,8 +227,6 @@ def main() -> None:
 
     fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=110)
     for name, style in (("lammps", "-"), ("soft", "--"), ("hybrid", ":")):
-        if name not in curves:
-            continue
         c = curves[name]
         ax.plot(c[:, 0], c[:, 1] / c[0, 1], style, label=name)
     ax.set_xlabel("time [s]")

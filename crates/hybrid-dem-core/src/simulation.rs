@@ -1618,7 +1618,6 @@ impl Simulation {
     }
 }
 
-/// t_coll [s] of the lightest particle pair (E6), or of the wall contact for a single particle.
 /// Adds the partners' shares of the pair contacts (`bufs`, one list per particle chunk of
 /// `cuts`) to their `forces`, `torques` (empty without friction: every torque is zero) and
 /// dissipation `diss`, in the order of the chunks and, within a chunk, of the force pass, so
@@ -1828,6 +1827,7 @@ pub(crate) fn restitution_warning(params: &SimulationParams, law: &ContactLaw) -
     Some(format!("{name} = {f} {what} {range}{advice}"))
 }
 
+/// t_coll [s] of the lightest particle pair (E6), or of the wall contact for a single particle.
 fn shortest_collision_time(p: &Particles, law: &ContactLaw) -> f64 {
     let mut m1 = f64::INFINITY;
     let mut m2 = f64::INFINITY;
@@ -1846,8 +1846,9 @@ fn shortest_collision_time(p: &Particles, law: &ContactLaw) -> f64 {
     }
 }
 
-/// Refuses particles outside the walls, overlapping particles, and periodic boxes too short for
-/// the minimum-image convention; wraps positions on periodic axes into `[0, L)`. Contacts at
+/// Refuses centres outside the walls, overlaps as deep as the smaller radius of the pair, and
+/// periodic boxes too short for the minimum-image convention; wraps positions on periodic axes
+/// into `[0, L)`. Contacts at
 /// the start (a packing or a settled bed from another code, a LAMMPS data file of a state with
 /// contacts) are accepted, each overlap below the smaller radius of its pair (a wall's: below
 /// the particle's radius, so that its centre is inside the box); returns whether there are any.
