@@ -15,6 +15,18 @@ use hybrid_dem_core::*;
 /// at the end.
 type Outcome = (Vec<u64>, String, u64, u64, u64);
 
+/// Positions, velocities and angular velocities as bits.
+fn state_bits(sim: &Simulation) -> Vec<u64> {
+    let q = sim.particles();
+    q.positions
+        .iter()
+        .chain(&q.velocities)
+        .chain(&q.angular_velocities)
+        .flatten()
+        .map(|x| x.to_bits())
+        .collect()
+}
+
 fn run(
     threads: usize,
     scheme: Scheme,
@@ -41,18 +53,9 @@ fn run(
         };
         let mut sim = Simulation::new(p, c.domain, &params).unwrap();
         sim.run_steps(steps, 100).unwrap();
-        let q = sim.particles();
-        let bits = q
-            .positions
-            .iter()
-            .chain(&q.velocities)
-            .chain(&q.angular_velocities)
-            .flatten()
-            .map(|x| x.to_bits())
-            .collect();
         let stats = sim.collision_statistics();
         (
-            bits,
+            state_bits(&sim),
             format!("{:?} {:?}", stats, sim.sample()),
             stats.closure_restarts,
             sim.sorts(),
@@ -95,19 +98,24 @@ fn one_and_two_threads_are_bit_identical() {
     assert_thread_independent(Scheme::Soft, b, [0.0, -9.81, 0.0], 600, None);
 }
 
-#[test]
-fn dense_soft_bed_is_bit_identical() {
-    // With many reactions (more than one particle in eight touching) the force pass's partner
-    // shares are added in parallel, over pieces of the particles: the order of every
-    // particle's sum must stay that of one thread.
-    let b = setup::BoundingBox {
+/// A dense frictional, dissipative box, to settle under gravity into a bed.
+fn dense_bed_box() -> setup::BoundingBox {
+    setup::BoundingBox {
         n: 2000,
         solids_fraction: 0.57,
         restitution: 0.3,
         friction: 0.4,
         equilibration_sweeps: 20,
         ..Default::default()
-    };
+    }
+}
+
+#[test]
+fn dense_soft_bed_is_bit_identical() {
+    // With many reactions (more than one particle in eight touching) the force pass's partner
+    // shares are added in parallel, over pieces of the particles: the order of every
+    // particle's sum must stay that of one thread.
+    let b = dense_bed_box();
     let a = assert_thread_independent(Scheme::Soft, b, [0.0, 0.0, -9.81], 300, None);
     assert!(
         a.4 > 2000 / 8,
@@ -155,14 +163,7 @@ fn hybrid_from_a_state_with_contacts_is_bit_identical() {
     // A bed with contacts (300 soft steps of a dense box under gravity), then the hybrid from
     // its positions and velocities: it starts in its fallback, which finds the contacts, and
     // hands those still open back as persistent soft contacts of its clusters.
-    let b = setup::BoundingBox {
-        n: 2000,
-        solids_fraction: 0.57,
-        restitution: 0.3,
-        friction: 0.4,
-        equilibration_sweeps: 20,
-        ..Default::default()
-    };
+    let b = dense_bed_box();
     let c = b.generate().unwrap();
     let params = |scheme, threads| SimulationParams {
         restitution: b.restitution,
@@ -190,18 +191,9 @@ fn hybrid_from_a_state_with_contacts_is_bit_identical() {
             .unwrap();
             let at_start = sim.sample().contacts();
             sim.run_steps(60, 20).unwrap();
-            let q = sim.particles();
-            let bits: Vec<u64> = q
-                .positions
-                .iter()
-                .chain(&q.velocities)
-                .chain(&q.angular_velocities)
-                .flatten()
-                .map(|x| x.to_bits())
-                .collect();
             let stats = sim.collision_statistics();
             (
-                bits,
+                state_bits(&sim),
                 format!("{stats:?} {:?}", sim.sample()),
                 at_start,
                 stats,
