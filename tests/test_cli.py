@@ -226,6 +226,18 @@ def test_a_settled_bed_from_a_data_file_continues_with_gravity(tmp_path: Path) -
         assert summary["gravity"] == [0.0, 0.0, -9.81]
         assert summary["energy_balance_max_relative_deviation"] < 1e-3
     assert summary["collisions"]["fallback_entries"] >= 1
+    # The same from a case file whose `lammps_data` is relative to the case's folder.
+    (tmp_path / "cases").mkdir()
+    case_file = tmp_path / "cases" / "bed.toml"
+    case_file.write_text(
+        '[bounding_box]\nrestitution = 0.3\n\n[run]\nlammps_data = "../bed.data"\n'
+        "gravity = [0.0, 0.0, -9.81]\nend_time = 0.002\n"
+    )
+    out = tmp_path / "from-case"
+    assert main(["run", str(case_file), "--quiet", "--out", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["source"] == f"lammps data file {data.resolve()}"
+    assert summary["n"] == 200 and summary["gravity"] == [0.0, 0.0, -9.81]
 
 
 def test_warnings_reach_stderr_and_the_summary(

@@ -133,8 +133,9 @@ def load_case(path: str | Path) -> dict[str, Any]:
     Returns the complete case with defaults filled in: ``{"bounding_box": {...}, "run": {...}}``
     with the keys of :class:`BoundingBox` and of the run (``scheme``, ``dt_factor``,
     ``end_time`` [s], ``sample_every`` [s], ``gravity`` [m/s^2], ``threads``, ``skin`` [m],
-    ``vtk_every`` [s], ``n_sub``, ``sort_every``). Unknown keys and wrong types raise
-    :class:`ConfigError` naming the key.
+    ``vtk_every`` [s], ``n_sub``, ``sort_every``, ``lammps_data``: a LAMMPS data file of the
+    particles, relative to the case file, returned as an absolute path). Unknown keys and wrong
+    types raise :class:`ConfigError` naming the key.
     """
     p = Path(path)
     try:
@@ -145,7 +146,11 @@ def load_case(path: str | Path) -> dict[str, Any]:
         raise ConfigError(
             f"invalid case file = {str(p)!r}: cannot be read ({e.strerror})"
         ) from None
-    return json.loads(_core.parse_case(text, str(p)))
+    case = json.loads(_core.parse_case(text, str(p)))
+    data = case["run"].get("lammps_data")
+    if data is not None:
+        case["run"]["lammps_data"] = str((p.parent / data).resolve())
+    return case
 
 
 def _toml_value(key: str, v: Any) -> str:

@@ -381,8 +381,10 @@ def _start(args: argparse.Namespace) -> tuple[hd.Simulation, dict[str, Any], dic
     case = _case_from_args(args)
     _prepare_out(args.out)
     run = case["run"]
-    if args.lammps_data is not None:
-        return _from_lammps(args.lammps_data, case)
+    # --lammps-data before the case file's `lammps_data` (resolved against the case's folder).
+    data = args.lammps_data if args.lammps_data is not None else run.get("lammps_data")
+    if data is not None:
+        return _from_lammps(Path(data), case)
     bb = case["bounding_box"]
     if not args.quiet and sys.stderr.isatty() and bb["n"] >= 100_000:
         # The packing of a large box takes a while (about 80 s at 1e6 on 2 cores): say so

@@ -23,6 +23,7 @@
 //! threads = 2             # default: all cores
 //! vtk_every = 0.01        # [s]; default: no VTK output
 //! n_sub = 10              # hybrid: sub-steps per step in multi-body clusters [-]
+//! lammps_data = "bed.data"  # particles from a LAMMPS data file instead of the generated box
 //! ```
 //!
 //! Unknown keys and wrong types are refused with the key path (serde `deny_unknown_fields`).
@@ -60,6 +61,11 @@ pub struct RunConfig {
     /// Neighbour-list builds between spatial re-sorts of the particle storage (0 = never);
     /// `None` = every 10 builds from 16384 particles on (see `SimulationParams::sort_every`).
     pub sort_every: Option<u64>,
+    /// Particles (positions, velocities, angular velocities, diameters, densities and the box)
+    /// from a LAMMPS data file (`atom_style sphere`, SI units) instead of the generated box,
+    /// with `[bounding_box]`'s material (stiffness, restitution, friction, periodic axes); a
+    /// path relative to the case file. `None` = the generated box.
+    pub lammps_data: Option<String>,
 }
 
 impl Default for RunConfig {
@@ -75,6 +81,7 @@ impl Default for RunConfig {
             vtk_every: None,
             n_sub: crate::integrate::hybrid::DEFAULT_N_SUB,
             sort_every: None,
+            lammps_data: None,
         }
     }
 }
