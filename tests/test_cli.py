@@ -238,6 +238,10 @@ def test_a_settled_bed_from_a_data_file_continues_with_gravity(tmp_path: Path) -
     summary = json.loads((out / "summary.json").read_text())
     assert summary["source"] == f"lammps data file {data.resolve()}"
     assert summary["n"] == 200 and summary["gravity"] == [0.0, 0.0, -9.81]
+    # `validate` reads the file (the particles come from it), and refuses a missing one.
+    assert main(["validate", str(case_file)]) == 0
+    case_file.write_text('[run]\nlammps_data = "missing.data"\n')
+    assert main(["validate", str(case_file)]) == 2
 
 
 def test_warnings_reach_stderr_and_the_summary(

@@ -618,9 +618,15 @@ def cmd_validate(args: argparse.Namespace) -> int:
     for w in _core.case_warnings(Path(args.case).read_text(), str(args.case)):
         print(f"hybrid-dem: warning: {w}", file=sys.stderr)
     bb, run = case["bounding_box"], case["run"]
+    if run.get("lammps_data") is not None:
+        # The particles come from the file: it must read (the geometry is checked by a run).
+        d = lammps.read_data(run["lammps_data"])
+        source = f"lammps data file {run['lammps_data']} N = {len(d['radii'])}"
+    else:
+        source = f"bounding box N = {bb['n']}, phi = {bb['solids_fraction']}"
     print(
-        f"{args.case}: valid: bounding box N = {bb['n']}, phi = {bb['solids_fraction']}, "
-        f"e = {bb['restitution']}, scheme {run['scheme']}, end time {run['end_time']} s"
+        f"{args.case}: valid: {source}, e = {bb['restitution']}, scheme {run['scheme']}, "
+        f"end time {run['end_time']} s"
     )
     return 0
 
