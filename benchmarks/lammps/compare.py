@@ -91,12 +91,6 @@ def main() -> None:
     k, d, rho = case.config["stiffness"], case.config["diameter"], case.config["density"]
     g = (0.0, 0.0, -a.gravity if a.gravity > 0 else 0.0)
     data = a.out / "box.data"
-    soft = hd.Simulation.from_case(case, scheme="soft", threads=1, gravity=g)
-    if a.settle > 0:
-        print(f"settling for {a.settle} s (hybrid-dem soft, not timed) ...", flush=True)
-        soft.run(a.settle, sample_every=a.settle)
-        lammps.write_data(data, soft)
-        soft = None
 
     def simulation(scheme: str) -> hd.Simulation:
         """A simulation of the timed runs' initial state (the settled bed's data file)."""
@@ -111,12 +105,17 @@ def main() -> None:
             )
         return hd.Simulation.from_case(case, scheme=scheme, threads=1, gravity=g)
 
-    if soft is None:
+    soft = hd.Simulation.from_case(case, scheme="soft", threads=1, gravity=g)
+    if a.settle > 0:
+        print(f"settling for {a.settle} s (hybrid-dem soft, not timed) ...", flush=True)
+        soft.run(a.settle, sample_every=a.settle)
+    # The one initial state of all three codes (the settled bed's, read back by `simulation`).
+    lammps.write_data(data, soft)
+    if a.settle > 0:
         soft = simulation("soft")
     dt, t_coll = soft.dt, soft.collision_time
     steps = soft._sim.steps_until(a.end_time)
     every = max(1, steps // 100)
-    lammps.write_data(data, soft)
 
     m = rho * math.pi * d**3 / 6.0
     e = a.restitution

@@ -85,7 +85,7 @@ fn main() {
                 t.elapsed().as_secs_f64(),
                 sim.neighbor_builds(),
                 sim.neighbor_entries() as f64 / sim.particles().len() as f64,
-                sim.sample().particle_contacts + sim.sample().wall_contacts,
+                sim.sample().contacts(),
             );
             println!("{:?}", sim.timings());
         }
