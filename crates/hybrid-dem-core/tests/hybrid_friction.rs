@@ -172,3 +172,51 @@ fn frictional_box_books_its_energy() {
         assert!(hybrid < 1.5e-3, "hybrid, mu = {mu}: {hybrid}");
     }
 }
+
+/// Without friction no torque acts, so the angular velocities stay exactly zero in both
+/// schemes (binaries, walls, clusters, the hybrid's soft-sphere fallback, gravity). Exact, not
+/// within a tolerance: a binary's spin jump (E21) is taken from the tangential impulse only;
+/// from the whole impulse, n x (j_n n) left spins of about 1e-16 rad/s on frictionless
+/// particles, which then fed back into the relative velocities at round-off.
+#[test]
+fn frictionless_particles_never_spin() {
+    for (scheme, phi) in [
+        (Scheme::Soft, 0.45),
+        (Scheme::Hybrid, 0.45),
+        (Scheme::Hybrid, 0.55),
+    ] {
+        let b = setup::BoundingBox {
+            n: 1000,
+            solids_fraction: phi,
+            restitution: 0.3,
+            seed: 3,
+            ..Default::default()
+        };
+        let c = b.generate().unwrap();
+        let p = Particles::new(c.positions, c.velocities, c.radii, c.densities).unwrap();
+        let params = SimulationParams {
+            gravity: [0.0, 0.0, -9.81],
+            ..params(scheme, 0.0, 0.3, 10.0)
+        };
+        let mut sim = Simulation::new(p, c.domain, &params).unwrap();
+        sim.run_until(0.01, None).unwrap();
+        let stats = sim.collision_statistics();
+        assert!(
+            stats.binary > 1000 && stats.multibody > 10,
+            "{scheme:?}, phi {phi}: binaries and clusters both ran ({stats:?})"
+        );
+        if phi > 0.5 {
+            assert!(
+                stats.fallback_entries >= 1,
+                "phi {phi}: no fallback ({stats:?})"
+            );
+        }
+        let spinning = sim
+            .particles()
+            .angular_velocities
+            .iter()
+            .filter(|w| **w != [0.0; 3])
+            .count();
+        assert_eq!(spinning, 0, "{scheme:?}, phi {phi}: particles spinning");
+    }
+}

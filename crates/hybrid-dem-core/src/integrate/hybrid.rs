@@ -2711,7 +2711,10 @@ impl HybridState {
             p.inv_inertias[ia],
             p.inv_inertias[ib],
         );
-        let n_x_j = vec3::cross(n, j);
+        // E21: omega+ = omega- + (r/I) n x J, in which only the tangential part of J acts
+        // (n x n = 0); n x J with the whole impulse left round-off spin (about 1e-16 rad/s)
+        // on frictionless particles.
+        let n_x_j = vec3::cross(n, j_t);
         let t_coll = law.collision_time(m_eff);
         // Gravity moves both alike: the impulse applies to the falling-frame velocities, and the
         // post-collision piece meets the pre-collision one at the impulse centroid (E25).
@@ -2812,7 +2815,7 @@ impl HybridState {
             x2_a: x2,
             x2_b: vec3::ZERO,
             t_break: t_c + s * t_coll,
-            dw_a: vec3::scale(vec3::cross(n, j), r * inv_i),
+            dw_a: vec3::scale(vec3::cross(n, j_t), r * inv_i),
             dw_b: vec3::ZERO,
             dv_t_a: vec3::scale(j_t, 1.0 / m),
             dv_t_b: vec3::ZERO,

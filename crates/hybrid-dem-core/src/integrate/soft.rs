@@ -214,15 +214,21 @@ fn pair_entry<const BAND: bool>(
     let reach = if BAND { sigma + inp.band } else { sigma };
     let near = dist2 < reach * reach;
     if near && (!BAND || dist2 < sigma * sigma) {
-        let w_i = inp.angular_velocities[i];
         let dist = dist2.sqrt();
         let n = vec3::scale(d, 1.0 / dist);
         let delta = sigma - dist;
-        let spin = vec3::add(
-            vec3::scale(w_i, r_i),
-            vec3::scale(inp.angular_velocities[j], r_j),
-        );
-        let g = vec3::add(vec3::sub(v_i, inp.velocities[j]), vec3::cross(spin, n));
+        let g = vec3::sub(v_i, inp.velocities[j]);
+        // Without friction no torque acts and every angular velocity stays zero: the partner's
+        // (one more scattered load in a large bed) is not read.
+        let g = if friction {
+            let spin = vec3::add(
+                vec3::scale(inp.angular_velocities[i], r_i),
+                vec3::scale(inp.angular_velocities[j], r_j),
+            );
+            vec3::add(g, vec3::cross(spin, n))
+        } else {
+            g
+        };
         let m_eff = effective_mass(m_i, inp.masses[j]);
         let mut scratch = vec3::ZERO;
         let spring = if friction {
@@ -316,7 +322,6 @@ fn wall_contacts<const BAND: bool>(
 ) {
     let Sphere { x: xi_pos, r: r_i } = inp.spheres[i];
     let v_i = inp.velocities[i];
-    let w_i = inp.angular_velocities[i];
     let m_i = inp.masses[i];
     let friction = inp.law.friction > 0.0;
     let load = &mut sums.load;
@@ -339,7 +344,14 @@ fn wall_contacts<const BAND: bool>(
             let wall = Body::Wall(plane.index());
             if gap < 0.0 {
                 let n = plane.normal();
-                let g = vec3::add(v_i, vec3::cross(vec3::scale(w_i, r_i), n));
+                let g = if friction {
+                    vec3::add(
+                        v_i,
+                        vec3::cross(vec3::scale(inp.angular_velocities[i], r_i), n),
+                    )
+                } else {
+                    v_i
+                };
                 let mut scratch = vec3::ZERO;
                 let spring = match out.wall_xi.as_deref_mut() {
                     Some(s) => &mut s[axis],
