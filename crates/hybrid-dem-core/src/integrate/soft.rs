@@ -155,6 +155,11 @@ fn forces_of<const BAND: bool>(i: usize, inp: &ForceInputs, mut out: ForceOutput
     let (spheres, shifts) = (inp.spheres, inp.shifts);
     let band = if BAND { inp.band } else { 0.0 };
     let periodic = inp.periodic;
+    // Whether any contact (or gap band) was evaluated: most particles of a gas have none, and
+    // then return zeros from registers. (Read back from `sums`, which the out-of-line calls
+    // write through memory, the 48-byte load came from a zeroing stored in other widths: a
+    // failed store-to-load forwarding at every particle, 10 % of a gas's force pass.)
+    let mut touched = false;
     for k in 0..out.entries.len() {
         let e = out.entries[k];
         let Sphere { x: x_j, r: r_j } = spheres[e.j as usize];
@@ -168,6 +173,7 @@ fn forces_of<const BAND: bool>(i: usize, inp: &ForceInputs, mut out: ForceOutput
         let reach = r_i + r_j + band;
         if (vec3::norm2(d) < reach * reach) | e.touching {
             pair_entry::<BAND>(i, k, inp, &mut out, &mut sums);
+            touched = true;
         }
     }
     // Most particles touch no wall: one branch-free test against the wall planes (infinitely far
@@ -182,6 +188,10 @@ fn forces_of<const BAND: bool>(i: usize, inp: &ForceInputs, mut out: ForceOutput
         | (xi_pos[2] + r_b > hi[2]);
     if near | (*out.wall_touching != 0) {
         wall_contacts::<BAND>(i, inp, &mut out, &mut sums);
+        touched = true;
+    }
+    if !touched {
+        return Load::default();
     }
     // Adding zero changes no sum (none is -0): most particles dissipate nothing.
     if sums.diss != [0.0; 2] {
