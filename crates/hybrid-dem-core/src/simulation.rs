@@ -317,6 +317,11 @@ pub struct Fallback {
     /// Steps spent in the fallback, and how often it was entered.
     pub steps: u64,
     pub entries: u64,
+    /// The soft scheme's default skin [m] (0.1 mean diameter), used in the fallback in place of
+    /// the hybrid's (0 when the user chose the skin: then it is kept throughout); and the
+    /// hybrid's skin [m] to return to, while active.
+    soft_skin: f64,
+    hybrid_skin: f64,
 }
 
 #[derive(Debug, serde::Serialize, serde::Deserialize)]
@@ -452,7 +457,14 @@ impl Simulation {
             pending_events: Vec::new(),
             scan: None,
             timings: Timings::default(),
-            fallback: Fallback::default(),
+            fallback: Fallback {
+                soft_skin: if params.skin.is_some() {
+                    0.0
+                } else {
+                    0.1 * mean_d
+                },
+                ..Fallback::default()
+            },
             sort_every: params.sort_every.unwrap_or(if n >= SORT_MIN_PARTICLES {
                 DEFAULT_SORT_EVERY
             } else {
@@ -820,6 +832,26 @@ impl Simulation {
         fb.until = self.step + fb.stretch;
         fb.active = true;
         fb.entries += 1;
+        if self.fallback.soft_skin > 0.0 {
+            // The fallback is the soft scheme at dt_factor = n_sub: its list is the soft
+            // scheme's too (skin 0.1 d, widened as `speed_checks` widens it for the speeds
+            // present), not the hybrid's (0.2 d), whose extra entries cost the fallback's every
+            // sub-step (a settled bed of 4000: 4.75 entries a particle against 3.97).
+            let v_max = self
+                .particles
+                .velocities
+                .iter()
+                .map(|&v| vec3::norm2(v))
+                .fold(0.0, f64::max)
+                .sqrt();
+            let h = self.dt / self.hybrid.as_ref().expect("hybrid state").n_sub as f64;
+            self.fallback.hybrid_skin = self.neighbors.skin;
+            self.neighbors.skin = self
+                .fallback
+                .soft_skin
+                .max(8.0 * v_max * h)
+                .min(self.fallback.hybrid_skin);
+        }
         let n = self.particles.len();
         if self.forces.len() != n {
             self.forces = vec![vec3::ZERO; n];
@@ -918,6 +950,9 @@ impl Simulation {
         fb.last_exit = self.step;
         // One dense step brings it back.
         fb.share = 0.9 * FALLBACK_ENTER_SHARE;
+        if fb.soft_skin > 0.0 {
+            self.neighbors.skin = fb.hybrid_skin;
+        }
         self.rebuild_neighbors();
         self.scan = None;
     }
