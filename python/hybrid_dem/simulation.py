@@ -135,7 +135,8 @@ class Simulation:
     threads : int, optional
         Worker threads; None = all cores. Results are bit-identical for any value.
     skin : float, optional
-        Verlet-list skin [m]; None = 0.1 mean diameter (soft), 0.2 (hybrid).
+        Verlet-list skin [m]; None = 0.1 mean diameter (soft), 0.2 (hybrid; 0.1 in its
+        soft-sphere fallback for dense states). A value given here is used throughout.
     n_sub : int
         Hybrid: soft-sphere sub-steps per step in multi-body clusters [-] (default 10; 20-40
         when energy accuracy matters), above the same stability limit (so >= 2) and with the

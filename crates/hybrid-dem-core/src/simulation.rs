@@ -629,7 +629,12 @@ impl Simulation {
     pub fn neighbor_entries(&self) -> usize {
         self.neighbors.entries.len()
     }
-    /// Verlet-list skin [m].
+    /// Whether the hybrid is in its soft-sphere fallback for dense states now (see `hybrid`).
+    pub fn in_fallback(&self) -> bool {
+        self.fallback.active
+    }
+
+    /// Verlet-list skin [m] (in the hybrid's fallback the soft scheme's).
     pub fn skin(&self) -> f64 {
         self.neighbors.skin
     }

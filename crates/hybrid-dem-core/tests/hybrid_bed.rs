@@ -122,3 +122,46 @@ fn frictional_settling_bed_matches_the_soft_sphere() {
     assert!((zh / zs - 1.0).abs() < 0.02, "height {zh} vs {zs}");
     assert!((ch / cs - 1.0).abs() < 0.03, "contacts {ch} vs {cs}");
 }
+
+/// The fallback is the soft scheme at dt_factor = n_sub and integrates on the soft scheme's list
+/// (skin 0.1 mean diameter at these speeds; the hybrid's 0.2 gave it a fifth more entries a
+/// particle in a settled bed), and the hybrid gets its own skin back when it returns. A dense,
+/// strongly damped gas (phi = 0.55, e = 0.3) goes in and out of the fallback within 0.01 s.
+#[test]
+fn the_fallback_builds_on_the_soft_schemes_skin() {
+    let b = setup::BoundingBox {
+        n: 1000,
+        solids_fraction: 0.55,
+        restitution: 0.3,
+        seed: 4,
+        ..Default::default()
+    };
+    let c = b.generate().unwrap();
+    let p = Particles::new(c.positions, c.velocities, c.radii, c.densities).unwrap();
+    let d = 2.0 * p.radii.iter().sum::<f64>() / p.len() as f64;
+    let params = SimulationParams {
+        restitution: 0.3,
+        scheme: Scheme::Hybrid,
+        threads: Some(1),
+        ..Default::default()
+    };
+    let mut sim = Simulation::new(p, c.domain, &params).unwrap();
+    let (mut soft_steps, mut hybrid_steps_after) = (0, 0);
+    for _ in 0..400 {
+        sim.run_steps(1, u64::MAX).unwrap();
+        let skin = sim.skin() / d;
+        if sim.in_fallback() {
+            soft_steps += 1;
+            assert!((0.1..0.15).contains(&skin), "skin {skin} d in the fallback");
+        } else {
+            if soft_steps > 0 {
+                hybrid_steps_after += 1;
+            }
+            assert!(skin >= 0.2, "skin {skin} d in the hybrid's steps");
+        }
+    }
+    assert!(
+        soft_steps > 0 && hybrid_steps_after > 0,
+        "in the fallback for {soft_steps} steps, {hybrid_steps_after} hybrid steps after"
+    );
+}
