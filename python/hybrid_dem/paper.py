@@ -712,9 +712,10 @@ def render_report(r: dict[str, Any]) -> str:
         "hybrid step costs several soft steps here: the swept contact prediction over a list "
         "with a larger skin, the classification and the clusters. Our soft-sphere baseline is "
         "already fast (faster than LAMMPS side by side, see docs/validation.md), which leaves "
-        "less to gain than the paper's baseline did. With more than one thread the ratio falls "
-        "with N: the soft sphere's force pass parallelises fully, while the hybrid's "
-        "classification, binaries and clusters run on one thread (right panel). Larger N run a "
+        "less to gain than the paper's baseline did. With more than one thread the ratio is "
+        "lower than with one: the soft sphere's passes parallelise almost fully, while each "
+        "hybrid step keeps a serial stretch (the replay of its contact graph and its "
+        "components; docs/performance-log.md) (right panel: throughput). Larger N run a "
         "shorter simulated time (column 2), the same for both schemes.\n"
     )
 
