@@ -837,19 +837,21 @@ impl Simulation {
         fb.until = self.step + fb.stretch;
         fb.active = true;
         fb.entries += 1;
+        // The largest speed [m/s] and the sub-step [s] of the stretch (velocities do not change
+        // below until the first force evaluation).
+        let v_max = self
+            .particles
+            .velocities
+            .iter()
+            .map(|&v| vec3::norm2(v))
+            .fold(0.0, f64::max)
+            .sqrt();
+        let h = self.soft_h();
         if self.fallback.soft_skin > 0.0 {
             // The fallback is the soft scheme at dt_factor = n_sub: its list is the soft
             // scheme's too (skin 0.1 d, widened as `speed_checks` widens it for the speeds
             // present), not the hybrid's (0.2 d), whose extra entries cost the fallback's every
             // sub-step (a settled bed of 4000: 4.75 entries a particle against 3.97).
-            let v_max = self
-                .particles
-                .velocities
-                .iter()
-                .map(|&v| vec3::norm2(v))
-                .fold(0.0, f64::max)
-                .sqrt();
-            let h = self.dt / self.hybrid.as_ref().expect("hybrid state").n_sub as f64;
             self.fallback.hybrid_skin = self.neighbors.skin;
             self.neighbors.skin = self
                 .fallback
@@ -902,9 +904,7 @@ impl Simulation {
                 self.wall_xi[a as usize][w as usize / 2] = xi;
             }
         }
-        let v2 = self.particles.velocities.iter().map(|&v| vec3::norm2(v));
-        let h = self.soft_h();
-        let band = self.gap_band(v2.fold(0.0, f64::max).sqrt(), h);
+        let band = self.gap_band(v_max, h);
         self.compute_forces(0.0, h, band);
         self.pending_kick = false;
     }
