@@ -23,7 +23,7 @@ from hybrid_dem.errors import (
     HybridDemWarning,
     NumericalError,
 )
-from hybrid_dem.memory import set_malloc_mmap_threshold
+from hybrid_dem.memory import set_huge_pages, set_malloc_mmap_threshold
 from hybrid_dem.simulation import Simulation, Trace
 
 __all__ = [
@@ -38,6 +38,7 @@ __all__ = [
     "Trace",
     "__version__",
     "load_case",
+    "set_huge_pages",
     "set_malloc_mmap_threshold",
     "validate_case",
 ]

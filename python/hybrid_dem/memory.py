@@ -1,5 +1,14 @@
 """Process memory settings for large runs.
 
+Huge pages: the engine asks the kernel for transparent huge pages (2 MiB) over every array of
+at least 2 MiB it allocates (`madvise(MADV_HUGEPAGE)` on Linux, where the kernel's setting is
+`madvise`, the default of Debian and Ubuntu; elsewhere nothing changes). At N = 1e5 - 1e6 the
+particle arrays outgrow what a core's TLB covers with 4 KiB pages, and the arrays of every
+neighbour-list rebuild are page-faulted in anew; with huge pages the steps there run 3 - 19 %
+faster (docs/performance-log.md, twenty-eighth session), results bit for bit the same.
+`set_huge_pages(False)`, or `HYBRID_DEM_HUGE_PAGES=0` in the environment when the package is
+imported, turns the advice off.
+
 glibc's allocator keeps freed memory of large arrays in its heap, resident, and raises its
 threshold for handing large blocks to the operating system each time one is freed. A DEM run
 frees large arrays at every neighbour-list rebuild (the cell-sorted copy of the positions, the
@@ -11,9 +20,12 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import os
 import sys
+import warnings
 
-from hybrid_dem.errors import ConfigError
+from hybrid_dem import _core
+from hybrid_dem.errors import ConfigError, HybridDemWarning
 
 #: Blocks of at least this many bytes are mapped from and returned to the operating system
 #: directly [bytes]. At N = 1e6 (hybrid, 0.1 s, 2 threads) the resident peak was 461 - 487 bytes
@@ -46,3 +58,31 @@ def set_malloc_mmap_threshold(nbytes: int = DEFAULT_MMAP_THRESHOLD) -> bool:
     mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
     mallopt.restype = ctypes.c_int
     return bool(mallopt(_M_MMAP_THRESHOLD, nbytes))
+
+
+def set_huge_pages(on: bool = True) -> bool:
+    """Turns the engine's transparent-huge-page advice for its large arrays (see the module's
+    doc) on or off, for arrays allocated from then on; returns the previous setting. On by
+    default; `HYBRID_DEM_HUGE_PAGES=0` in the environment turns it off at import."""
+    if not isinstance(on, bool):
+        raise ConfigError(f"invalid on = {on!r}: expected True or False")
+    return bool(_core.set_huge_pages(on))
+
+
+def _huge_pages_from_environment() -> None:
+    value = os.environ.get("HYBRID_DEM_HUGE_PAGES")
+    if value is None:
+        return
+    if value not in ("0", "1"):
+        # A warning, not an error: a stray setting must not make the package unimportable.
+        warnings.warn(
+            f"ignored HYBRID_DEM_HUGE_PAGES = {value!r}: expected 0 (off) or 1 (on, the "
+            "default); huge pages stay on",
+            HybridDemWarning,
+            stacklevel=2,
+        )
+        return
+    _core.set_huge_pages(value == "1")
+
+
+_huge_pages_from_environment()

@@ -5,7 +5,15 @@
 //! 1 as `hybrid-dem bench`; MU the friction coefficient, default 0; DT_FACTOR the soft sphere's
 //! t_coll / dt, `-` for the default; PERIODIC the periodic axes, as `xy`, walls on the others).
 use hybrid_dem_core::*;
+
+/// As the Python extension: large arrays on transparent huge pages (`HYBRID_DEM_HUGE_PAGES=0`
+/// turns the advice off, for comparisons).
+#[global_allocator]
+static ALLOCATOR: alloc::HugePageAlloc = alloc::HugePageAlloc;
 fn main() {
+    if std::env::var("HYBRID_DEM_HUGE_PAGES").as_deref() == Ok("0") {
+        alloc::set_huge_pages(false);
+    }
     let a: Vec<String> = std::env::args().collect();
     let get = |k: usize, d: &str| a.get(k).cloned().unwrap_or(d.to_string());
     let n: usize = get(1, "4000").parse().unwrap();

@@ -1,6 +1,14 @@
 //! Profiling driver: the paper's box, soft sphere, one thread, `STEPS` steps (default 2000).
 use hybrid_dem_core::*;
+
+/// As the Python extension: large arrays on transparent huge pages (`HYBRID_DEM_HUGE_PAGES=0`
+/// turns the advice off, for comparisons).
+#[global_allocator]
+static ALLOCATOR: alloc::HugePageAlloc = alloc::HugePageAlloc;
 fn main() {
+    if std::env::var("HYBRID_DEM_HUGE_PAGES").as_deref() == Ok("0") {
+        alloc::set_huge_pages(false);
+    }
     let steps: u64 = std::env::args().nth(1).map_or(2000, |s| s.parse().unwrap());
     let c = setup::BoundingBox {
         equilibration_sweeps: 50,

@@ -11,10 +11,18 @@
 //! does the same).
 use hybrid_dem_core::*;
 
+/// As the Python extension: large arrays on transparent huge pages (`HYBRID_DEM_HUGE_PAGES=0`
+/// turns the advice off, for comparisons).
+#[global_allocator]
+static ALLOCATOR: alloc::HugePageAlloc = alloc::HugePageAlloc;
+
 /// Positions [m], velocities [m/s], radii [m], densities [kg/m^3] and the box.
 type Stored = (Vec<vec3::Vec3>, Vec<vec3::Vec3>, Vec<f64>, Vec<f64>, Domain);
 
 fn main() {
+    if std::env::var("HYBRID_DEM_HUGE_PAGES").as_deref() == Ok("0") {
+        alloc::set_huge_pages(false);
+    }
     let a: Vec<String> = std::env::args().collect();
     let usage = "usage: staterun gen FILE N | staterun run FILE STEPS THREADS SCHEME [SORT_EVERY [SKIN]] | staterun resume FILE STEPS THREADS";
     let arg = |k: usize| a.get(k).map(String::as_str).expect(usage);

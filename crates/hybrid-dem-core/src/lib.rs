@@ -36,9 +36,11 @@
 //! * [`diagnostics`] - energies and samples;
 //! * [`setup`] - initial packings and velocities, the paper's bounding-box case;
 //! * [`config`] - case files (TOML) and their validation;
-//! * [`simulation`] - owns the parts and advances them.
+//! * [`simulation`] - owns the parts and advances them;
+//! * [`alloc`] - an opt-in global allocator that puts large arrays on transparent huge pages.
 
 pub mod accuracy;
+pub mod alloc;
 pub mod checkpoint;
 pub mod collisions;
 pub mod config;

@@ -7,6 +7,18 @@ use numpy::{PyArray1, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArrayMethods}
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
+/// Large arrays on transparent huge pages (see `hybrid_dem_core::alloc`); only the Rust side's
+/// allocations, of which the particle arrays are the large ones.
+#[global_allocator]
+static ALLOCATOR: core::alloc::HugePageAlloc = core::alloc::HugePageAlloc;
+
+/// Turns the huge-page advice for large arrays allocated from now on on or off; returns the
+/// previous setting (see `hybrid_dem_core::alloc`).
+#[pyfunction]
+fn set_huge_pages(on: bool) -> bool {
+    core::alloc::set_huge_pages(on)
+}
+
 /// Maps a core error onto the Python hierarchy of `hybrid_dem.errors`.
 fn to_py_err(err: core::Error) -> PyErr {
     Python::attach(|py| {
@@ -520,6 +532,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(parse_case, m)?)?;
     m.add_function(wrap_pyfunction!(case_warnings, m)?)?;
     m.add_function(wrap_pyfunction!(collision_time, m)?)?;
+    m.add_function(wrap_pyfunction!(set_huge_pages, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     m.add("BUILD_TARGET", build_target())?;
     Ok(())
