@@ -38,10 +38,11 @@ def test_bad_threshold_is_a_config_error(nbytes: int) -> None:
 
 
 def _lattice_run(huge_pages: bool) -> tuple[np.ndarray, np.ndarray]:
-    """A gas of 64 000 spheres (arrays of 0.5 - 2 MB and more, advised when on) run 5 steps."""
+    """A gas of 110 592 spheres run 5 steps: its arrays of positions, velocities, forces and
+    the packed spheres (2.7 - 3.5 MB) take the allocator's large-block path, advised when on."""
     previous = hd.set_huge_pages(huge_pages)
     try:
-        k = 40  # spheres per edge
+        k = 48  # spheres per edge
         d = 2e-3  # [m] lattice spacing, twice the radius: no contacts at the start
         g = (np.arange(k) + 0.5) * d
         x = np.stack(np.meshgrid(g, g, g, indexing="ij"), axis=-1).reshape(-1, 3)
