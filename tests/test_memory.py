@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
 import sys
 from pathlib import Path
 
@@ -83,10 +85,8 @@ def test_set_huge_pages_returns_the_previous_setting() -> None:
 
 
 def test_a_bad_environment_setting_warns_and_keeps_the_default() -> None:
-    import subprocess
-
     code = "import hybrid_dem as hd; print(hd.set_huge_pages(True))"
-    env = {**__import__("os").environ, "HYBRID_DEM_HUGE_PAGES": "maybe"}
+    env = {**os.environ, "HYBRID_DEM_HUGE_PAGES": "maybe"}
     out = subprocess.run(
         [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True
     )

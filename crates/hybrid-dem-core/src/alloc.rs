@@ -27,9 +27,9 @@ use std::sync::atomic::{AtomicBool, Ordering};
 /// Size of a transparent huge page on x86-64 and most aarch64 kernels [bytes].
 const HUGE_PAGE: usize = 2 << 20;
 
-/// Blocks of at least this many bytes are advised [bytes], over the whole huge pages inside them
-/// (none for a block that spans no 2 MiB boundary pair: below 4 MiB that depends on where the
-/// block starts).
+/// Blocks of at least this many bytes are placed on a 2 MiB boundary and advised [bytes], over
+/// the whole huge pages inside them (a block's tail past its last whole huge page keeps small
+/// pages).
 pub const HUGE_PAGE_MIN: usize = HUGE_PAGE;
 
 static ENABLED: AtomicBool = AtomicBool::new(true);
@@ -224,10 +224,9 @@ mod tests {
         None
     }
 
-    /// The advice reaches the kernel: the huge page inside a large block is in a mapping marked
-    /// `hg` (advised for huge pages), and one of a block allocated with the advice off is not.
-    /// (Whether the kernel then backs it with a huge page depends on its free memory; the mark
-    /// does not.)
+    /// The advice reaches the kernel: the first huge page of a large block is in a mapping
+    /// marked `hg` (advised for huge pages). (Whether the kernel then backs it with a huge page
+    /// depends on its free memory; the mark does not.)
     #[cfg(target_os = "linux")]
     #[test]
     fn large_blocks_are_marked_for_huge_pages() {
