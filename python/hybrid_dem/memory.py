@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
-import os
 import sys
 import warnings
 
@@ -72,19 +71,11 @@ def set_huge_pages(on: bool = True) -> bool:
 
 
 def _huge_pages_from_environment() -> None:
-    value = os.environ.get("HYBRID_DEM_HUGE_PAGES")
-    if value is None:
-        return
-    if value not in ("0", "1"):
-        # A warning, not an error: a stray setting must not make the package unimportable.
-        warnings.warn(
-            f"ignored HYBRID_DEM_HUGE_PAGES = {value!r}: expected 0 (off) or 1 (on, the "
-            "default); huge pages stay on",
-            HybridDemWarning,
-            stacklevel=2,
-        )
-        return
-    _core.set_huge_pages(value == "1")
+    # (The core reads the variable; a warning, not an error, for a value it ignores: a stray
+    # setting must not make the package unimportable.)
+    message = _core.huge_pages_from_environment()
+    if message is not None:
+        warnings.warn(message, HybridDemWarning, stacklevel=2)
 
 
 _huge_pages_from_environment()

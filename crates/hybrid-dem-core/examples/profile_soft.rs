@@ -6,8 +6,8 @@ use hybrid_dem_core::*;
 #[global_allocator]
 static ALLOCATOR: alloc::HugePageAlloc = alloc::HugePageAlloc;
 fn main() {
-    if std::env::var("HYBRID_DEM_HUGE_PAGES").as_deref() == Ok("0") {
-        alloc::set_huge_pages(false);
+    if let Err(e) = alloc::huge_pages_from_environment() {
+        eprintln!("profile_soft: {e}");
     }
     let steps: u64 = std::env::args().nth(1).map_or(2000, |s| s.parse().unwrap());
     let c = setup::BoundingBox {

@@ -9,8 +9,8 @@ use hybrid_dem_core::*;
 #[global_allocator]
 static ALLOCATOR: alloc::HugePageAlloc = alloc::HugePageAlloc;
 fn main() {
-    if std::env::var("HYBRID_DEM_HUGE_PAGES").as_deref() == Ok("0") {
-        alloc::set_huge_pages(false);
+    if let Err(e) = alloc::huge_pages_from_environment() {
+        eprintln!("settle: {e}");
     }
     let a: Vec<String> = std::env::args().collect();
     let get = |k: usize, d: &str| a.get(k).cloned().unwrap_or(d.to_string());

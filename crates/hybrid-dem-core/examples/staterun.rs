@@ -20,8 +20,8 @@ static ALLOCATOR: alloc::HugePageAlloc = alloc::HugePageAlloc;
 type Stored = (Vec<vec3::Vec3>, Vec<vec3::Vec3>, Vec<f64>, Vec<f64>, Domain);
 
 fn main() {
-    if std::env::var("HYBRID_DEM_HUGE_PAGES").as_deref() == Ok("0") {
-        alloc::set_huge_pages(false);
+    if let Err(e) = alloc::huge_pages_from_environment() {
+        eprintln!("staterun: {e}");
     }
     let a: Vec<String> = std::env::args().collect();
     let usage = "usage: staterun gen FILE N | staterun run FILE STEPS THREADS SCHEME [SORT_EVERY [SKIN]] | staterun resume FILE STEPS THREADS";

@@ -45,6 +45,29 @@ pub fn huge_pages() -> bool {
     ENABLED.load(Ordering::Relaxed)
 }
 
+/// The environment variable that turns the advice off (`0`) or on (`1`, the default).
+pub const ENV_VAR: &str = "HYBRID_DEM_HUGE_PAGES";
+
+/// Applies [`ENV_VAR`] if it is set: `0` turns the advice off, `1` on; any other value changes
+/// nothing and is returned as the message to show.
+pub fn huge_pages_from_environment() -> Result<(), String> {
+    match std::env::var(ENV_VAR).as_deref() {
+        Err(_) => Ok(()),
+        Ok("0") => {
+            set_huge_pages(false);
+            Ok(())
+        }
+        Ok("1") => {
+            set_huge_pages(true);
+            Ok(())
+        }
+        Ok(other) => Err(format!(
+            "ignored {ENV_VAR} = {other:?}: expected 0 (off) or 1 (on, the default); huge pages \
+             stay as they were"
+        )),
+    }
+}
+
 /// The system allocator, with transparent huge pages asked for over large blocks (module docs).
 #[derive(Debug, Clone, Copy, Default)]
 pub struct HugePageAlloc;

@@ -19,6 +19,13 @@ fn set_huge_pages(on: bool) -> bool {
     core::alloc::set_huge_pages(on)
 }
 
+/// Applies `HYBRID_DEM_HUGE_PAGES` (see `hybrid_dem_core::alloc::huge_pages_from_environment`):
+/// None, or the message for a value it ignored.
+#[pyfunction]
+fn huge_pages_from_environment() -> Option<String> {
+    core::alloc::huge_pages_from_environment().err()
+}
+
 /// Maps a core error onto the Python hierarchy of `hybrid_dem.errors`.
 fn to_py_err(err: core::Error) -> PyErr {
     Python::attach(|py| {
@@ -533,6 +540,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(case_warnings, m)?)?;
     m.add_function(wrap_pyfunction!(collision_time, m)?)?;
     m.add_function(wrap_pyfunction!(set_huge_pages, m)?)?;
+    m.add_function(wrap_pyfunction!(huge_pages_from_environment, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     m.add("BUILD_TARGET", build_target())?;
     Ok(())
