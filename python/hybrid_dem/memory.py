@@ -4,8 +4,8 @@ Huge pages: the engine asks the kernel for transparent huge pages (2 MiB) over e
 at least 2 MiB it allocates (`madvise(MADV_HUGEPAGE)` on Linux, where the kernel's setting is
 `madvise`, the default of Debian and Ubuntu; elsewhere nothing changes). At N = 1e5 - 1e6 the
 particle arrays outgrow what a core's TLB covers with 4 KiB pages, and the arrays of every
-neighbour-list rebuild are page-faulted in anew; with huge pages the steps there ran a few
-percent faster in medians, up to 10 % in the fastest of alternated runs, and the hybrid's 0.1 s
+neighbour-list rebuild are page-faulted in anew; with huge pages the steps there ran 1 - 11 %
+faster in medians, up to 20 % in the fastest of alternated runs, and the hybrid's 0.1 s
 run at 1e6 on two threads took 119 s against 139 s (docs/performance-log.md, twenty-eighth
 session), results bit for bit the same.
 `set_huge_pages(False)`, or `HYBRID_DEM_HUGE_PAGES=0` in the environment when the package is
