@@ -141,6 +141,12 @@ def test_validate_and_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str])
     assert not (tmp_path / "x").exists(), "no work, no files before the input is checked"
     assert main(["run", "--end-time", "nan", "--n", "10"]) == 2
     assert "end_time" in capsys.readouterr().err
+    # A whole-number setting given a negative value: named, in plain words, and without the
+    # lines of the TOML that the command line was turned into.
+    assert main(["run", "--n", "-5", "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err
+    assert "invalid n = -5: " in err and "expected a whole number >= 0 (command line)" in err
+    assert "line" not in err.replace("command line", "") and "usize" not in err
 
 
 def test_run_refuses_an_output_it_cannot_write_and_periods_below_the_step(

@@ -129,8 +129,18 @@ def test_case_file_errors(tmp_path) -> None:  # type: ignore[no-untyped-def]
     with pytest.raises(hd.ConfigError, match=r"line 3.*unknown field `colour`"):
         hd.load_case(p)
     p.write_text("[run]\nend_time = 'soon'\n")
-    with pytest.raises(hd.ConfigError, match=r"end_time"):
+    with pytest.raises(hd.ConfigError, match=r"end_time") as e:
         hd.load_case(p)
+    assert (e.value.parameter, e.value.value) == ("end_time", "'soon'")
+    p.write_text("[bounding_box]\nseed = -1\n")
+    with pytest.raises(hd.ConfigError, match=r"seed = -1: line 2 of .*whole number >= 0"):
+        hd.load_case(p)
+    # An edited case dict: the setting and the origin, no lines of the TOML made from it.
+    p.write_text("[bounding_box]\nn = 100\n")
+    case = hd.load_case(p)
+    case["run"]["threads"] = 1.5
+    with pytest.raises(hd.ConfigError, match=r"^invalid threads = 1.5: .*number >= 0 \(case\)$"):
+        hd.validate_case(case)
     p.write_text("[bounding_box]\nsolids_fraction = 0.9\n")
     with pytest.raises(hd.ConfigError, match=r"solids_fraction = 0.9"):
         hd.load_case(p)

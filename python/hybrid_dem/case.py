@@ -188,4 +188,4 @@ def case_to_toml(case: dict[str, Any]) -> str:
 def validate_case(case: dict[str, Any], origin: str = "case") -> dict[str, Any]:
     """Validates a case dict (as :func:`load_case` returns, possibly edited) in the engine and
     returns it complete with defaults; raises :class:`ConfigError` naming the bad key."""
-    return json.loads(_core.parse_case(case_to_toml(case), origin))
+    return json.loads(_core.parse_case(case_to_toml(case), origin, generated=True))

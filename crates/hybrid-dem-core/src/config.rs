@@ -118,21 +118,21 @@ pub struct CaseFile {
 }
 
 impl CaseFile {
-    /// Parses and validates TOML text; `origin` names the source in messages.
+    /// Parses and validates TOML text; `origin` names the source in messages (a file: its
+    /// lines are named too).
     pub fn from_toml(text: &str, origin: &str) -> Result<Self> {
-        let case: CaseFile = toml::from_str(text).map_err(|e| {
-            let reason = e.message().trim().to_string();
-            let at = e.span().map(|span| {
-                let line_no = text[..span.start.min(text.len())].matches('\n').count() + 1;
-                let line = text.lines().nth(line_no - 1).unwrap_or("").trim();
-                format!("line {line_no}: `{line}`: ")
-            });
-            Error::config(
-                "case file",
-                origin,
-                format!("{}{reason}", at.unwrap_or_default()),
-            )
-        })?;
+        Self::parse(text, origin, true)
+    }
+
+    /// As [`CaseFile::from_toml`] for TOML made from settings that were not a file (a command
+    /// line, a dict): messages name the setting and `origin`, not the lines of the made text.
+    pub fn from_generated_toml(text: &str, origin: &str) -> Result<Self> {
+        Self::parse(text, origin, false)
+    }
+
+    fn parse(text: &str, origin: &str, file: bool) -> Result<Self> {
+        let case: CaseFile =
+            toml::from_str(text).map_err(|e| toml_error(&e, text, origin, file))?;
         case.validate()?;
         Ok(case)
     }
@@ -178,6 +178,46 @@ impl CaseFile {
     }
 }
 
+/// The error of TOML that does not parse into a case. At a `key = value` line it names the
+/// key as the parameter, with its value and the reason in plain words (serde names the Rust
+/// types it expected: `usize` is "a whole number >= 0" to a user); elsewhere (a syntax error, a
+/// table) the source and the line.
+fn toml_error(e: &toml::de::Error, text: &str, origin: &str, file: bool) -> Error {
+    let mut reason = e.message().trim().to_string();
+    for (rust, plain) in [
+        ("expected usize", "expected a whole number >= 0"),
+        ("expected u64", "expected a whole number >= 0"),
+        ("expected u32", "expected a whole number >= 0"),
+        ("expected u8", "expected a whole number from 0 to 255"),
+        ("expected f64", "expected a number"),
+    ] {
+        reason = reason.replace(rust, plain);
+    }
+    let Some(span) = e.span() else {
+        return Error::config("case file", origin, reason);
+    };
+    let line_no = text[..span.start.min(text.len())].matches('\n').count() + 1;
+    let line = text.lines().nth(line_no - 1).unwrap_or("").trim();
+    let setting = line.split_once('=').and_then(|(k, v)| {
+        let (k, v) = (k.trim(), v.trim());
+        let bare = !k.is_empty()
+            && k.chars()
+                .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-' || c == '.');
+        (bare && !v.is_empty()).then_some((k, v))
+    });
+    match (setting, file) {
+        (Some((key, value)), true) => {
+            Error::config(key, value, format!("line {line_no} of {origin}: {reason}"))
+        }
+        (Some((key, value)), false) => Error::config(key, value, format!("{reason} ({origin})")),
+        (None, _) => Error::config(
+            "case file",
+            origin,
+            format!("line {line_no}: `{line}`: {reason}"),
+        ),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -204,6 +244,36 @@ mod tests {
         assert_eq!(c.run.end_time, 0.1);
         let back = CaseFile::from_toml(&c.to_toml(), "round trip").unwrap();
         assert_eq!(back, c);
+    }
+
+    #[test]
+    fn settings_of_the_wrong_type_name_the_setting_in_plain_words() {
+        let e = CaseFile::from_toml("[bounding_box]\nn = -5\n", "x.toml").unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "invalid n = -5: line 2 of x.toml: invalid value: integer `-5`, expected a whole \
+             number >= 0"
+        );
+        let e =
+            CaseFile::from_generated_toml("[run]\nthreads = 1.5\n", "command line").unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "invalid threads = 1.5: invalid type: floating point `1.5`, expected a whole number \
+             >= 0 (command line)"
+        );
+        match CaseFile::from_toml("[run]\nend_time = 'soon'\n", "x.toml").unwrap_err() {
+            Error::Config {
+                parameter, value, ..
+            } => assert_eq!((parameter.as_str(), value.as_str()), ("end_time", "'soon'")),
+            other => panic!("{other}"),
+        }
+        // Not at a setting: the source and the line.
+        let e = CaseFile::from_toml("[bounding_box\n", "x.toml").unwrap_err();
+        assert!(
+            e.to_string()
+                .starts_with("invalid case file = x.toml: line 1: `[bounding_box`"),
+            "{e}"
+        );
     }
 
     #[test]

@@ -485,9 +485,17 @@ fn generate_bounding_box<'py>(
 }
 
 /// Parses and validates a TOML case file; returns the complete case (defaults filled) as JSON.
+/// `generated`: the text was made from settings that were not a file (a dict, a command line),
+/// so messages do not name its lines.
 #[pyfunction]
-fn parse_case(text: &str, origin: &str) -> PyResult<String> {
-    let case = core::config::CaseFile::from_toml(text, origin).map_err(to_py_err)?;
+#[pyo3(signature = (text, origin, generated = false))]
+fn parse_case(text: &str, origin: &str, generated: bool) -> PyResult<String> {
+    let case = if generated {
+        core::config::CaseFile::from_generated_toml(text, origin)
+    } else {
+        core::config::CaseFile::from_toml(text, origin)
+    }
+    .map_err(to_py_err)?;
     Ok(serde_json::to_string(&case).expect("case serialises"))
 }
 
