@@ -126,6 +126,21 @@ def test_bad_data_files_get_clear_errors(tmp_path: Path) -> None:
     f.write_text(DATA.replace("Atoms # sphere", "Atoms # atomic"))
     with pytest.raises(hd.ConfigError, match="atom_style sphere"):
         lammps.read_data(f)
+    # A row short of a column, a word for a number: the section, what is wrong, what a row
+    # holds, and nothing of the parser's own arguments.
+    for row, broken, said in [
+        (
+            "3 1 0.003 2500 0.003 0.002 0.006 1 0 0",
+            "3 1 0.003 2500 0.003 0.002 0.006 1 0",
+            "columns",
+        ),
+        ("2 1 0.003 2500 0.001 0.005 0.005 0 0 0", "2 1 0.003 2500 0.001 0.005 0.005 0 0 x", "'x'"),
+    ]:
+        f.write_text(DATA.replace(row, broken))
+        with pytest.raises(hd.ConfigError, match=said) as err:
+            lammps.read_data(f)
+        assert "section Atoms" in str(err.value) and "7 or 10 numbers" in str(err.value)
+        assert "usecols" not in str(err.value)
     f.write_text("title\n\n5 atoms\n")
     with pytest.raises(hd.ConfigError, match="not a LAMMPS data file"):
         lammps.read_data(f)

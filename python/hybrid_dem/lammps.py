@@ -47,16 +47,22 @@ _SECTION = re.compile(
 
 def _table(path: Path, name: str, body: str, columns: tuple[int, ...]) -> np.ndarray:
     """The numbers of a section, parsed by NumPy (no Python loop over atoms)."""
+    expected = " or ".join(map(str, columns))
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # an empty section is reported below
             t = np.loadtxt(io.StringIO(body), comments="#", ndmin=2)
     except ValueError as e:
-        raise ConfigError(f"invalid {path}: section {name}: {e}") from None
+        # NumPy's advice (its own `usecols` argument) means nothing to the file's author.
+        reason = str(e).split("; use `usecols`")[0]
+        raise ConfigError(
+            f"invalid {path}: section {name}: {reason} (rows of {expected} numbers expected, "
+            "atom_style sphere)"
+        ) from None
     if t.shape[0] and t.shape[1] not in columns:
         raise ConfigError(
             f"invalid {path}: section {name}: rows of {t.shape[1]} columns; expected "
-            f"{' or '.join(map(str, columns))} (atom_style sphere)"
+            f"{expected} (atom_style sphere)"
         )
     return t
 
