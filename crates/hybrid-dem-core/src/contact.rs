@@ -320,22 +320,47 @@ pub fn soft_contact(
             f_t = vec3::scale(f_t, limit / f_t_mag);
             xi_new = vec3::scale(vec3::axpy(f_t, eta_t, g_t), -1.0 / k_t);
         }
-        // Work taken from the particles by F_t minus what the spring stored is dissipated. As
-        // the normal dashpot's, the work is at the mean of the two half-step velocities around
-        // the full step: F_t moves the contacts' relative tangential velocity by h F_t (7/2) /
-        // m_eff (translation, and for solid spheres spin: R^2 / I = 5 / (2 m)). At the
-        // half-step velocity alone a sticking spring booked 0.5 k_t h^2 |g_t|^2 of loss per step
-        // that it never lost: in a box at phi = 0.4, e = 0.5, mu = 0.5, dt = t_coll/10, total +
-        // dissipated over 0.02 s was 1.060 E0; 0.991 E0 once this and the spring's energy at a
-        // contact's end are booked (see `soft.rs`), 0.988 E0 without friction.
+        // Dissipated: the work of F_t taken from the particles, less what the spring stored.
+        // F_t = -k_t xi_new - eta_t g_t also when capped (by the choice of xi_new above), and
+        // the work of a force evaluated at step n is F.(g(n - 1/2) + g(n + 1/2))/2 h, at the
+        // two half-step velocities around it (velocity Verlet: its two half kicks).
+        // * The dashpot's half-step velocity after this one is estimated as F_t alone would
+        //   move it, by h F_t (7/2) / m_eff (translation, and for solid spheres spin:
+        //   R^2 / I = 5 / (2 m)), as the normal dashpot's; the error vanishes with g_t.
+        // * The spring's work is booked by the midpoint rule, half of each force at each
+        //   velocity: here 0.5 k_t h g_t.(xi_p + xi_new), the second half of the last
+        //   evaluation's spring (xi_p, the stored one turned into this tangent plane) and the
+        //   first half of this one's. A sticking spring (xi_new = xi_p + h g_t) thus stores
+        //   exactly the work done on it; what a slipping one dissipates is its midpoint force
+        //   times the slip. The half left when the contact ends: `spring_release`.
+        // Two other forms were wrong. The whole F_t at the half-step velocity booked
+        // 0.5 k_t h^2 |g_t|^2 a step that a sticking spring never lost (a box at phi = 0.4,
+        // e = 0.5, mu = 0.5, dt = t_coll/10: total + dissipated over 0.02 s 1.060 E0). The
+        // whole F_t at the velocity that F_t alone would give at the full step is exact for an
+        // isolated contact, but a contact held by other forces (a bed at rest, a rolling
+        // sphere) keeps its velocity, and that form booked about -(7/4) h^2 |F_t|^2 / m_eff a
+        // step: energy from nothing, a settled bed's tangential loss falling steadily
+        // (`tests/friction_energy.rs`).
         let g_t_mean = vec3::axpy(g_t, 0.5 * h / (TANGENTIAL_STIFFNESS_RATIO * m_eff), f_t);
         let stored = 0.5 * k_t * (vec3::norm2(xi_new) - old_len2);
-        out.dissipated_tangential = -vec3::dot(f_t, g_t_mean) * h - stored;
+        let spring_work = 0.5 * k_t * h * vec3::dot(g_t, vec3::add(xi_new, xi_p));
+        out.dissipated_tangential = eta_t * vec3::dot(g_t, g_t_mean) * h + spring_work - stored;
         out.force = vec3::add(out.force, f_t);
         out.tangential = f_t;
         *xi = xi_new;
     }
     out
+}
+
+/// Energy [J] that a tangential spring `xi` [m] takes with it when its contact ends at this
+/// force evaluation, with the contact points' relative velocity `g` [m/s] (as in
+/// [`soft_contact`]) and the step `h` [s]: its stored energy, and the work of its last force
+/// over the half kick after the evaluation that set it (the half that [`soft_contact`]'s
+/// midpoint rule books at the next evaluation, which a contact that ended no longer has).
+#[inline]
+pub fn spring_release(law: &ContactLaw, xi: Vec3, g: Vec3, h: f64) -> f64 {
+    let k_t = law.tangential_stiffness();
+    k_t * (0.5 * vec3::norm2(xi) + 0.5 * h * vec3::dot(xi, g))
 }
 
 /// The dashpot alone, for a gap `-delta` that closes (or opened) within the kick interval of

@@ -158,8 +158,10 @@ fn box_balance(scheme: Scheme, mu: f64, dt_factor: f64, n_sub: usize) -> f64 {
 /// Kinetic + elastic (normal and tangential springs) + dissipated is conserved in a frictional
 /// box as well as in a frictionless one: what remains is the integrator's own error, which
 /// shrinks with the step (over 0.01 s, soft sphere at dt = t_coll/40 and hybrid clusters at
-/// n_sub = 40: 4.2e-4 - 6.1e-4 of E0 for mu = 0, 0.02 and 0.5). Tolerance 1.5e-3, about
-/// three times that. Before the tangential work was taken at the mean of the half-step
+/// n_sub = 40: 4.5e-4 - 7.6e-4 of E0 for mu = 0, 0.02 and 0.5; 4.2e-4 - 6.1e-4 before the
+/// spring's work was booked by the midpoint rule, see `friction_energy.rs`, which moved the
+/// hybrid's mu = 0.02 from 4.7e-4 to 7.6e-4 and the rest by less). Tolerance 1.5e-3, about
+/// twice that. Before the tangential work was taken at the mean of the half-step
 /// velocities and a spring's energy booked as dissipated when its contact ends, the same runs
 /// were off by 3.6e-2 (soft) and 7.0e-3 (hybrid) at mu = 0.02, 1.1e-2 and 1.9e-3 at mu = 0.5.
 #[test]

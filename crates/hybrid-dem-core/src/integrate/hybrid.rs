@@ -54,7 +54,8 @@
 
 use crate::collisions::{Body, ContactChange};
 use crate::contact::{
-    dashpot_weight, effective_mass, gap_dashpot, soft_contact, ContactLaw, DashpotCorrection,
+    dashpot_weight, effective_mass, gap_dashpot, soft_contact, spring_release, ContactLaw,
+    DashpotCorrection,
 };
 use crate::domain::{Domain, Wall};
 use crate::neighbor::NeighborList;
@@ -3217,7 +3218,7 @@ impl HybridState {
         let damped = law.zeta > 0.0;
         let v_members = v.iter().map(|&vk| vec3::norm(vk)).fold(0.0, f64::max);
         let band = if damped { 2.0 * h * v_members } else { 0.0 };
-        let (dashpot, k_n, k_t) = (ctx.dashpot, law.stiffness, law.tangential_stiffness());
+        let (dashpot, k_n) = (ctx.dashpot, law.stiffness);
         let eta_scale = |delta: f64, g_n: f64, m_eff: f64| {
             if damped {
                 dashpot_weight(delta, g_n, h) * dashpot.factor_for(m_eff, h, k_n)
@@ -3276,9 +3277,13 @@ impl HybridState {
                     dissipated += cf.dissipated_normal;
                     dissipated_t += cf.dissipated_tangential;
                 }
-                if !touching {
+                if !touching && pair_xi[q] != vec3::ZERO {
                     // The spring's energy goes with the contact (as in the soft sphere).
-                    dissipated_t += 0.5 * k_t * vec3::norm2(pair_xi[q]);
+                    let n = vec3::scale(d, 1.0 / dist2.sqrt());
+                    let spin =
+                        vec3::add(vec3::scale(w[la], radii[la]), vec3::scale(w[lb], radii[lb]));
+                    let g = vec3::add(vec3::sub(v[la], v[lb]), vec3::cross(spin, n));
+                    dissipated_t += spring_release(law, pair_xi[q], g, hstep);
                     pair_xi[q] = vec3::ZERO;
                 }
                 if touching != pair_touch[q] {
@@ -3334,9 +3339,11 @@ impl HybridState {
                             dissipated += cf.dissipated_normal;
                             dissipated_t += cf.dissipated_tangential;
                         }
-                        if !touching {
-                            let xi = &mut wall_xi[k][widx as usize];
-                            dissipated_t += 0.5 * k_t * vec3::norm2(*xi);
+                        let xi = &mut wall_xi[k][widx as usize];
+                        if !touching && *xi != vec3::ZERO {
+                            let n = wall.normal();
+                            let g = vec3::add(v[k], vec3::cross(vec3::scale(w[k], radii[k]), n));
+                            dissipated_t += spring_release(law, *xi, g, hstep);
                             *xi = vec3::ZERO;
                         }
                         if touching != (wall_touch[k] & bit != 0) {

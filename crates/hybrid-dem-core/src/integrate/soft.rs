@@ -27,7 +27,8 @@
 
 use crate::collisions::{Body, ContactChange};
 use crate::contact::{
-    dashpot_weight, effective_mass, gap_dashpot, soft_contact, ContactLaw, DashpotCorrection,
+    dashpot_weight, effective_mass, gap_dashpot, soft_contact, spring_release, ContactLaw,
+    DashpotCorrection,
 };
 use crate::domain::Wall;
 use crate::neighbor::Entry;
@@ -283,7 +284,13 @@ fn pair_entry<const BAND: bool>(
                 // a slip reset, -eta_t g_t / k_t, is stored there; left unbooked, a box at
                 // phi = 0.4, e = 0.5, mu = 0.02 lost 3.6 % of its energy unaccounted over
                 // 0.01 s at dt = t_coll/40, `tests/hybrid_friction.rs`).
-                sums.diss[1] += 0.5 * inp.law.tangential_stiffness() * vec3::norm2(out.xi[k]);
+                let n = vec3::scale(d, 1.0 / dist2.sqrt());
+                let spin = vec3::add(
+                    vec3::scale(inp.angular_velocities[i], r_i),
+                    vec3::scale(inp.angular_velocities[j], r_j),
+                );
+                let g = vec3::add(vec3::sub(v_i, inp.velocities[j]), vec3::cross(spin, n));
+                sums.diss[1] += spring_release(inp.law, out.xi[k], g, inp.h);
                 out.xi[k] = vec3::ZERO;
             }
             out.changes.push(pair_change(i, j, false));
@@ -389,7 +396,12 @@ fn wall_contacts<const BAND: bool>(
                     *out.wall_touching &= !bit;
                     if let Some(s) = out.wall_xi.as_deref_mut() {
                         // As a pair's: the spring's energy is dissipated.
-                        diss[1] += 0.5 * inp.law.tangential_stiffness() * vec3::norm2(s[axis]);
+                        let n = plane.normal();
+                        let g = vec3::add(
+                            v_i,
+                            vec3::cross(vec3::scale(inp.angular_velocities[i], r_i), n),
+                        );
+                        diss[1] += spring_release(inp.law, s[axis], g, inp.h);
                         s[axis] = vec3::ZERO;
                     }
                     out.changes.push(ContactChange {
