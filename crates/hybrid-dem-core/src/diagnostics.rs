@@ -2,7 +2,8 @@
 //!
 //! * kinetic energy: translational `sum 1/2 m v^2` and rotational `sum 1/2 I w^2` [J];
 //! * elastic energy stored in contacts: `sum 1/2 k_n delta^2 + 1/2 k_t |xi|^2` [J];
-//! * potential energy in uniform gravity: `-sum m g . x` [J] (zero at the origin);
+//! * potential energy in uniform gravity: `-sum m g . x` [J] (zero at the origin; x unwrapped
+//!   on periodic axes, `Particles::unwrapped`);
 //! * dissipated energy so far, normal dashpot and tangential dashpot plus Coulomb slip [J].
 //!
 //! `total = kinetic + elastic + potential`; `total + dissipated` is conserved up to the

@@ -1557,13 +1557,14 @@ impl Simulation {
             // Sums per fixed chunk, added in chunk order: the same for any thread count.
             let p = &self.particles;
             let g = self.gravity;
+            let lengths = self.domain.lengths.unwrap_or([0.0; 3]);
             let ranges: Vec<(usize, usize)> = self.cuts.windows(2).map(|w| (w[0], w[1])).collect();
             let parts = par::map(ranges, |(a, b)| {
                 let mut s = [0.0f64; 3];
                 for i in a..b {
                     s[0] += 0.5 * p.masses[i] * vec3::norm2(p.velocities[i]);
                     s[1] += 0.5 * p.inertia(i) * vec3::norm2(p.angular_velocities[i]);
-                    s[2] -= p.masses[i] * vec3::dot(g, p.positions[i]);
+                    s[2] -= p.masses[i] * vec3::dot(g, p.unwrapped(i, lengths));
                 }
                 s
             });
@@ -1600,7 +1601,7 @@ impl Simulation {
                 let v = p.velocities[i];
                 s[0] += 0.5 * p.masses[i] * vec3::norm2(v);
                 s[1] += 0.5 * p.inertia(i) * vec3::norm2(p.angular_velocities[i]);
-                s[3] -= p.masses[i] * vec3::dot(g, p.positions[i]);
+                s[3] -= p.masses[i] * vec3::dot(g, p.unwrapped(i, lengths));
                 s[4] += self.dissipated[i][0];
                 s[5] += self.dissipated[i][1];
                 let lo = nl.start[i] as usize;

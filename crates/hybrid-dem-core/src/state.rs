@@ -171,6 +171,14 @@ impl Particles {
         1.0 / self.inv_inertias[i]
     }
 
+    /// Position of particle `i` with its periodic images undone, `x + images L` [m], for box
+    /// lengths `lengths` [m] (any value on axes that are not periodic, whose images stay 0).
+    #[inline]
+    pub fn unwrapped(&self, i: usize, lengths: Vec3) -> Vec3 {
+        let (x, img) = (self.positions[i], self.images[i]);
+        [0, 1, 2].map(|k| x[k] + img[k] as f64 * lengths[k])
+    }
+
     /// Moves particle `perm[k]` to storage index k for every k (`perm` a permutation of the
     /// storage indices); ids travel with their particles.
     pub fn permute(&mut self, perm: &[u32]) {

@@ -153,3 +153,48 @@ fn falling_pair_collides_as_without_gravity() {
         }
     }
 }
+
+/// Gravity along a periodic axis (a chute's flow direction): the potential energy is taken at
+/// the unwrapped position, so a particle falling through the box's periodic ends keeps
+/// kinetic + potential constant. One sphere falling along z in a box periodic on every axis,
+/// 2 cm long, for 0.1 s (4.9 cm: two or more wraps), both schemes (free flight is exact in
+/// either: velocity Verlet under a constant force and the hybrid's parabola). Tolerance 1e-9
+/// of the kinetic energy gained (measured 5.6e-13 soft over its 10 641 steps, 3.1e-15 hybrid:
+/// round-off). With the wrapped position each wrap made the total jump by m g L, 0.41 of the
+/// energy gained over the run.
+#[test]
+fn gravity_along_a_periodic_axis_keeps_the_energy() {
+    let l = 2e-2;
+    for (scheme, dt_factor) in [(Scheme::Soft, 10.0), (Scheme::Hybrid, 10.0)] {
+        let p = Particles::new(
+            vec![[l / 2.0, l / 2.0, l / 2.0]],
+            vec![[0.0; 3]],
+            vec![D / 2.0],
+            vec![RHO],
+        )
+        .unwrap();
+        let params = SimulationParams {
+            scheme,
+            dt_factor,
+            gravity: [0.0, 0.0, -G],
+            threads: Some(1),
+            ..Default::default()
+        };
+        let domain = Domain::new(Some([l; 3]), [true; 3]).unwrap();
+        let mut sim = Simulation::new(p, domain, &params).unwrap();
+        sim.run_until(0.1, Some(0.01)).unwrap();
+        let s = sim.samples();
+        let gained = s.last().unwrap().kinetic() - s[0].kinetic();
+        let drift = s
+            .iter()
+            .map(|x| (x.total() - s[0].total()).abs())
+            .fold(0.0, f64::max);
+        let wraps = -sim.particles().images[0][2];
+        println!(
+            "{scheme:?}: {wraps} wraps, drift {:.2e} of the kinetic energy gained",
+            drift / gained
+        );
+        assert!(wraps >= 2, "{scheme:?}: {wraps} wraps");
+        assert!(drift < 1e-9 * gained, "{scheme:?}: drift {drift} J");
+    }
+}

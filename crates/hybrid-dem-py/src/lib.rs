@@ -361,12 +361,7 @@ impl Simulation {
     fn unwrapped_positions<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
         let p = self.inner.particles();
         let l = self.inner.domain.lengths.unwrap_or([0.0; 3]);
-        let u: Vec<[f64; 3]> = p
-            .positions
-            .iter()
-            .zip(&p.images)
-            .map(|(x, img)| [0, 1, 2].map(|k| x[k] + img[k] as f64 * l[k]))
-            .collect();
+        let u: Vec<[f64; 3]> = (0..p.len()).map(|i| p.unwrapped(i, l)).collect();
         to_numpy(py, &p.by_id(&u))
     }
     #[getter]
