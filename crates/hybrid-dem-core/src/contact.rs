@@ -340,7 +340,7 @@ pub fn soft_contact(
         // isolated contact, but a contact held by other forces (a bed at rest, a rolling
         // sphere) keeps its velocity, and that form booked about -(7/4) h^2 |F_t|^2 / m_eff a
         // step: energy from nothing, a settled bed's tangential loss falling steadily
-        // (`tests/friction_energy.rs`).
+        // (`tests/hybrid_friction.rs`).
         let g_t_mean = vec3::axpy(g_t, 0.5 * h / (TANGENTIAL_STIFFNESS_RATIO * m_eff), f_t);
         let stored = 0.5 * k_t * (vec3::norm2(xi_new) - old_len2);
         let spring_work = 0.5 * k_t * h * vec3::dot(g_t, vec3::add(xi_new, xi_p));
