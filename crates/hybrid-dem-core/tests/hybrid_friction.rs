@@ -357,7 +357,7 @@ fn a_rolling_sphere_dissipates_nothing() {
 /// hybrid; with the spring's work at the velocity of its force alone the loss fell steadily,
 /// up to 5.1e-4 of it a sample). Total + dissipated stays within 1e-2 of the initial energy
 /// (measured 3.6e-3 soft, 3.2e-3 hybrid; 1.8e-2 and growing with the old form; a frictionless
-/// bed's own integration error is of the same size: 5.4e-3 for 2000 particles at
+/// bed's own integration error is of the same size: 5.4e-3 for 2000 particles over 0.15 s at
 /// dt = t_coll/10).
 #[test]
 fn a_settling_bed_never_dissipates_a_negative_amount() {
