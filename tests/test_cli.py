@@ -214,6 +214,24 @@ def test_soft_scheme_from_the_cli(tmp_path: Path) -> None:
     assert summary["dt"] == pytest.approx(summary["collision_time"] / 10)
 
 
+def test_a_fast_dense_gas_runs_in_the_fallback_and_says_so(tmp_path: Path) -> None:
+    # 600 particles at phi = 0.4 and up to 10 m/s (1.5 collisions a particle-step): every
+    # hybrid step finds clusters holding most particles and hands itself to the soft-sphere
+    # fallback before integrating them (once they took seconds each); the summary counts
+    # those entries, and the stiffness warning is there (overlaps far above 10 %).
+    out = tmp_path / "fast"
+    args = ["run", "--n", "600", "--max-velocity", "10", "--end-time", "0.002", "--quiet"]
+    assert main([*args, "--out", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    collisions = summary["collisions"]
+    assert collisions["fallback_dense_entries"] >= 1
+    assert collisions["fallback_dense_entries"] == collisions["fallback_entries"]
+    assert collisions["fallback_steps"] == summary["steps"]
+    assert any("stiffness" in w for w in summary["warnings"])
+    # e = 1: the energy the soft sphere keeps at these overlaps (measured 2.5e-3 over 0.005 s).
+    assert summary["total_energy_max_relative_deviation"] < 1e-2
+
+
 def test_a_settled_bed_from_a_data_file_continues_with_gravity(tmp_path: Path) -> None:
     # A bed with contacts, written as a LAMMPS data file, continues with --gravity in either
     # scheme (the hybrid from its soft-sphere fallback); the summary has the gravity.

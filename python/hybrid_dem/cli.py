@@ -291,6 +291,7 @@ def _summary(
             "demotions": stats["demotions"],
             "fallback_steps": stats["fallback_steps"],
             "fallback_entries": stats["fallback_entries"],
+            "fallback_dense_entries": stats["fallback_dense_entries"],
         },
         "collision_order_histogram": {
             str(k): v for k, v in enumerate(stats["order_histogram"]) if k >= 2

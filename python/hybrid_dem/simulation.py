@@ -396,7 +396,9 @@ class Simulation:
         ``open_events``; for the hybrid also ``analytic_binaries``, ``clusters``,
         ``cluster_particle_step_share``, ``sub_steps``, ``closure_restarts``, ``demotions``,
         ``fallback_steps`` and ``fallback_entries`` (steps in, and entries into, the global
-        soft-sphere fallback for dense states) (zero for the soft scheme)."""
+        soft-sphere fallback for dense states) and ``fallback_dense_entries`` (of those entries,
+        the ones at a dense step: clusters holding more than half the particles, at least 64,
+        handed to the fallback before anything was committed) (zero for the soft scheme)."""
         return json.loads(self._sim.collision_statistics_json())
 
     def timings(self) -> dict[str, float]:

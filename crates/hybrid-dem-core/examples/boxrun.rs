@@ -1,9 +1,10 @@
 //! The paper's box with either scheme:
-//! `boxrun N THREADS SCHEME [PHI E END N_SUB SEED SKIN_D SORT_EVERY SHUFFLE SAMPLES MU DT_FACTOR PERIODIC]` (SKIN_D
+//! `boxrun N THREADS SCHEME [PHI E END N_SUB SEED SKIN_D SORT_EVERY SHUFFLE SAMPLES MU DT_FACTOR PERIODIC VMAX]` (SKIN_D
 //! in diameters, `-` for the default; SORT_EVERY in builds, `-` for the default; SHUFFLE = 1
 //! starts from a randomly ordered storage; SAMPLES energy samples over the run, default 100,
 //! 1 as `hybrid-dem bench`; MU the friction coefficient, default 0; DT_FACTOR the soft sphere's
-//! t_coll / dt, `-` for the default; PERIODIC the periodic axes, as `xy`, walls on the others).
+//! t_coll / dt, `-` for the default; PERIODIC the periodic axes, as `xy`, walls on the others, `-`
+//! for none; VMAX the velocity cap [m/s], `-` for the default).
 use hybrid_dem_core::*;
 
 /// As the Python extension: large arrays on transparent huge pages (`HYBRID_DEM_HUGE_PAGES=0`
@@ -32,8 +33,10 @@ fn main() {
     let friction: f64 = get(13, "0").parse().unwrap();
     let dt_factor: Option<f64> = opt(14).map(|s| s.parse().unwrap());
     let periodic = opt(15).map_or([false; 3], |s| ['x', 'y', 'z'].map(|c| s.contains(c)));
+    let max_velocity: Option<f64> = opt(16).map(|s| s.parse().unwrap());
     let b = setup::BoundingBox {
         n,
+        max_velocity: max_velocity.unwrap_or(setup::BoundingBox::default().max_velocity),
         solids_fraction: phi,
         restitution: e,
         seed,

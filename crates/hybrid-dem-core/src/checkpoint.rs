@@ -28,7 +28,7 @@ use crate::simulation::Simulation;
 
 /// Version of the checkpoint layout and of the encoded state. Any change to a serialized
 /// struct must bump it: files of other versions are refused, never half-read.
-pub const FORMAT_VERSION: u32 = 9;
+pub const FORMAT_VERSION: u32 = 10;
 const MAGIC: &[u8; 8] = b"HDEMCKPT";
 const HEADER: usize = 8 + 4 + 8 + 8 + 4;
 

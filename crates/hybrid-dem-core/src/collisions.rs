@@ -170,6 +170,10 @@ pub struct CollisionStatistics {
     /// `cluster_particle_step_share` too), and how often it was entered.
     pub fallback_steps: u64,
     pub fallback_entries: u64,
+    /// Hybrid only: of `fallback_entries`, those made at a dense step, one whose clusters held
+    /// more than half the particles (at least 64): handed to the fallback before they were
+    /// integrated or, grown by closure restarts, committed.
+    pub fallback_dense_entries: u64,
 }
 
 impl CollisionTracker {
@@ -442,6 +446,7 @@ impl CollisionTracker {
             demotions: 0,
             fallback_steps: 0,
             fallback_entries: 0,
+            fallback_dense_entries: 0,
         }
     }
 }

@@ -314,9 +314,11 @@ pub struct Fallback {
     last_exit: u64,
     /// Running mean of the share of particles in clusters per hybrid step [-].
     share: f64,
-    /// Steps spent in the fallback, and how often it was entered.
+    /// Steps spent in the fallback, and how often it was entered; of the entries, those at a
+    /// dense step (handed over before its clusters were committed, see `hybrid::dense_step`).
     pub steps: u64,
     pub entries: u64,
+    pub dense_entries: u64,
     /// The soft scheme's default skin [m] (0.1 mean diameter), used in the fallback in place of
     /// the hybrid's (0 when the user chose the skin: then it is kept throughout); and the
     /// hybrid's skin [m] to return to, while active.
@@ -654,6 +656,7 @@ impl Simulation {
             s.demotions = c.demotions;
             s.fallback_steps = self.fallback.steps;
             s.fallback_entries = self.fallback.entries;
+            s.fallback_dense_entries = self.fallback.dense_entries;
         }
         s
     }
@@ -1029,6 +1032,13 @@ impl Simulation {
         let mut t = Instant::now();
         self.pending_events = events;
         self.events = pending;
+        let Some(scan) = scan else {
+            // A dense step, handed back with nothing committed (the last step's events are
+            // fed, this one's list is empty): the fallback integrates it from the same state.
+            self.fallback.dense_entries += 1;
+            self.enter_fallback();
+            return self.fallback_step();
+        };
         self.step += 1;
         self.scan = Some(self.judge_scan(scan)?);
         self.timings.bookkeeping += lap(&mut t);

@@ -23,6 +23,8 @@
 //!   tentative outcome of every binary: impulse (E18-E21), virtual path (E25)
 //!   pass 2: re-test the neighbours of each tentative binary against its virtual path
 //!           (and walls); a hit demotes the binary and the hit body into a cluster    5.2-3
+//!   dense step (clusters hold more than half the particles, at least 64): return with
+//!           nothing written; the caller's soft-sphere fallback integrates the step
 //!   clusters: start from the exact state (E27 for open windows), velocity Verlet with
 //!           h = dt / n_sub (KDK), closure against the paths of the other particles at
 //!           every sub-step; on a hit absorb that body and restart from t_n          section 6
@@ -45,7 +47,9 @@
 //! than `REST_SPEEDS` g_n t_w are enduring contacts and go to clusters.
 //!
 //! Dense states: when most particles are in clusters, `Simulation` hands the whole system to
-//! the soft-sphere integrator for a while (`release_to_soft` / `adopt_from_soft`).
+//! the soft-sphere integrator for a while (`release_to_soft` / `adopt_from_soft`): after the
+//! step, when the running share of particles in clusters is high, or at once, before its
+//! clusters are integrated, when one step's clusters hold most particles (`dense_step`).
 //!
 //! Friction: binaries use the 3-parameter impulse (E18-E22) with the tangential restitution
 //! beta = e, matched to the soft tangential spring (`binary_impulse`, spec A12); open windows
@@ -1255,7 +1259,9 @@ impl HybridState {
     }
 
     /// One hybrid step of length `ctx.dt` from `ctx.t_n` (module docs). Contact starts and ends
-    /// are appended to `events` with their times, in no particular order.
+    /// are appended to `events` with their times, in no particular order. Returns `None`, with
+    /// nothing committed and the state as it was, when the step's clusters hold most particles
+    /// (see [`dense_step`]): the caller integrates the step with the soft sphere instead.
     pub(crate) fn step<F: FnOnce() + Send>(
         &mut self,
         p: &mut Particles,
@@ -1263,9 +1269,12 @@ impl HybridState {
         ctx: &StepContext,
         events: &mut Vec<(f64, ContactChange)>,
         beside: Option<F>,
-    ) -> StepScan {
+    ) -> Option<StepScan> {
         let n = p.len();
         let dt = ctx.dt;
+        // Restored if the step is handed back (see `dense_step`): the counts of a step that
+        // did not happen would mislead.
+        let counters_before = self.counters;
         let t_n = ctx.t_n;
         let law = ctx.law;
         let lengths = ctx.domain.lengths.unwrap_or([0.0; 3]);
@@ -1632,6 +1641,36 @@ impl HybridState {
         self.in_cluster = in_cluster;
 
         self.timings.classify += lap(&mut clock);
+        if dense_step(members.len(), n) {
+            // Handed back before any cluster is integrated: the per-step scratch is reset as
+            // at the end of a step, and nothing that describes the state (particles, windows,
+            // soft contacts, statuses) has been written. The line predictions are kept: they
+            // describe the stored lines, which have not changed (and the fallback that takes
+            // the step over drops them).
+            spare_lists.append(&mut clusters);
+            self.buffers.spare_clusters = spare_lists;
+            self.buffers.clusters = clusters;
+            self.index_binaries(&[]);
+            for &i in &forced {
+                self.forced[i as usize] = false;
+            }
+            self.uf.reset_some(&involved);
+            self.uf.reset_some(&members);
+            let outcomes = std::mem::take(&mut self.buffers.outcomes);
+            self.return_buffers(
+                (forced, involved, members, grouping),
+                (
+                    pp_edges,
+                    wall_edges,
+                    comps,
+                    binary_comps,
+                    binaries,
+                    outcomes,
+                ),
+            );
+            self.counters = counters_before;
+            return None;
+        }
         // 5. Clusters with closure restarts; nothing is committed until every cluster has
         // converged, so absorbing an already integrated cluster only discards its outcome.
         let mut outcomes = std::mem::take(&mut self.buffers.outcomes);
@@ -1919,6 +1958,35 @@ impl HybridState {
         // absorbed bodies), to each other.
         self.uf.reset_some(&involved);
         self.uf.reset_some(&members);
+        self.return_buffers(
+            (forced, involved, members, grouping),
+            (
+                pp_edges,
+                wall_edges,
+                comps,
+                binary_comps,
+                binaries,
+                outcomes,
+            ),
+        );
+        self.timings.commit += lap(&mut clock);
+        Some(scan)
+    }
+
+    /// Puts the step's working lists back for the next step (the per-particle lists emptied).
+    #[allow(clippy::type_complexity)]
+    fn return_buffers(
+        &mut self,
+        (forced, involved, members, mut grouping): (Vec<u32>, Vec<u32>, Vec<u32>, Vec<(u32, u32)>),
+        (pp_edges, wall_edges, comps, binary_comps, binaries, outcomes): (
+            Vec<(u32, u32, f64, u8)>,
+            Vec<(u32, u8, f64)>,
+            Vec<Component>,
+            Vec<Component>,
+            Vec<Binary>,
+            Vec<Option<ClusterOutcome>>,
+        ),
+    ) {
         let b = &mut self.buffers;
         for (v, keep) in [
             (&mut b.forced, forced),
@@ -1933,8 +2001,6 @@ impl HybridState {
         (b.pp_edges, b.wall_edges) = (pp_edges, wall_edges);
         (b.comps, b.binary_comps) = (comps, binary_comps);
         (b.binaries, b.outcomes) = (binaries, outcomes);
-        self.timings.commit += lap(&mut clock);
-        scan
     }
 
     /// Spec 5.2-5: the components of the involved particles (`involved`, ascending) over the
@@ -3884,6 +3950,25 @@ fn merge_sorted_union(list: &mut Vec<u32>, add: &[u32]) {
         list.truncate(i + end - w);
     }
 }
+
+/// Whether a step whose clusters hold `members` of the `n` particles is dense: handed to the
+/// soft-sphere fallback before its clusters are integrated, whatever the running share that
+/// otherwise decides (see `Simulation`). Most particles would take such a step in cluster
+/// sub-steps, each dearer than a plain soft sub-step (closure tests against the paths outside,
+/// on the hybrid's list, which holds every pair within four steps of the fastest motion), and
+/// closure restarts integrate a merged cluster again: in a fast dense gas (2000 particles at up to
+/// 10 m/s, 1.5 collisions a particle-step, 884 list entries a particle) the first step's
+/// clusters held 1739 particles, grew by 93 restarts and took 3.4 s, a fallback step about
+/// 2 ms. A few members (a three-body collision in a small system) are not a dense state: at
+/// least `DENSE_MIN_MEMBERS`.
+fn dense_step(members: usize, n: usize) -> bool {
+    members >= DENSE_MIN_MEMBERS && members as f64 > DENSE_SHARE * n as f64
+}
+
+/// Share of particles in a step's clusters above which the step is dense (see `dense_step`).
+pub const DENSE_SHARE: f64 = 0.5;
+/// Fewest cluster members of a dense step (see `dense_step`).
+pub const DENSE_MIN_MEMBERS: usize = 64;
 
 fn is_binary(c: &Component) -> bool {
     !c.forced
