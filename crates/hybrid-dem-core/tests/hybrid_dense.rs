@@ -17,7 +17,7 @@ use hybrid_dem_core::*;
 
 const N: usize = 600;
 
-fn fast_gas(scheme: Scheme, dt_factor: f64) -> Simulation {
+fn fast_gas(scheme: Scheme, dt_factor: f64, threads: usize) -> Simulation {
     let b = setup::BoundingBox {
         n: N,
         solids_fraction: 0.4,
@@ -29,7 +29,7 @@ fn fast_gas(scheme: Scheme, dt_factor: f64) -> Simulation {
     let params = SimulationParams {
         scheme,
         dt_factor,
-        threads: Some(2),
+        threads: Some(threads),
         ..Default::default()
     };
     Simulation::new(p, c.domain, &params).unwrap()
@@ -39,7 +39,7 @@ fn fast_gas(scheme: Scheme, dt_factor: f64) -> Simulation {
 fn a_dense_step_goes_to_the_fallback_from_the_state_it_found() {
     let n_sub = SimulationParams::default().n_sub;
     let stretch = simulation::FALLBACK_MIN_STRETCH;
-    let mut hybrid = fast_gas(Scheme::Hybrid, 10.0);
+    let mut hybrid = fast_gas(Scheme::Hybrid, 10.0, 2);
     hybrid.run_steps(stretch, 1).unwrap();
     let stats = hybrid.collision_statistics();
     assert_eq!(
@@ -52,7 +52,7 @@ fn a_dense_step_goes_to_the_fallback_from_the_state_it_found() {
         "no cluster of a dense step integrated"
     );
     // The same state, the soft scheme at dt_factor = n_sub.
-    let mut soft = fast_gas(Scheme::Soft, n_sub as f64);
+    let mut soft = fast_gas(Scheme::Soft, n_sub as f64, 2);
     assert_eq!(soft.dt(), hybrid.dt() / n_sub as f64);
     soft.run_steps(stretch * n_sub as u64, 1).unwrap();
     // Bit for bit: the same sub-steps on the same list.
@@ -65,12 +65,20 @@ fn a_dense_step_goes_to_the_fallback_from_the_state_it_found() {
         a.velocities == b.velocities,
         "velocities differ from the soft scheme's"
     );
+    // And on one thread the same (the decision counts particles, whatever the split).
+    let mut one = fast_gas(Scheme::Hybrid, 10.0, 1);
+    one.run_steps(stretch, 1).unwrap();
+    assert!(
+        one.particles().positions == a.positions,
+        "one thread differs from two"
+    );
+    assert_eq!(one.collision_statistics(), stats);
 }
 
 #[test]
 fn a_fast_dense_gas_commits_no_dense_step() {
     // 0.005 s: the first stretch, the probe steps after it and the longer stretches they open.
-    let mut sim = fast_gas(Scheme::Hybrid, 10.0);
+    let mut sim = fast_gas(Scheme::Hybrid, 10.0, 2);
     sim.run_until(0.005, Some(0.0005)).unwrap();
     let stats = sim.collision_statistics();
     let steps = sim.steps();
