@@ -171,8 +171,8 @@ pub struct CollisionStatistics {
     pub fallback_steps: u64,
     pub fallback_entries: u64,
     /// Hybrid only: of `fallback_entries`, those made at a dense step, one whose clusters held
-    /// more than half the particles (at least 64): handed to the fallback before they were
-    /// integrated or, grown by closure restarts, committed.
+    /// more than half the particles (at least 64), handed to the fallback before they were
+    /// integrated.
     pub fallback_dense_entries: u64,
 }
 

@@ -315,7 +315,7 @@ pub struct Fallback {
     /// Running mean of the share of particles in clusters per hybrid step [-].
     share: f64,
     /// Steps spent in the fallback, and how often it was entered; of the entries, those at a
-    /// dense step (handed over before its clusters were committed, see `hybrid::dense_step`).
+    /// dense step (handed over before its clusters were integrated, see `hybrid::dense_step`).
     pub steps: u64,
     pub entries: u64,
     pub dense_entries: u64,
