@@ -78,6 +78,7 @@ def test_default_run_is_the_papers_case(tmp_path: Path) -> None:
     assert t["contact_graph"] > 0 and t["neighbor"] > 0 and t["soft"] == 0
     assert sum(t.values()) == pytest.approx(summary["wall_time"], rel=1e-6)
     assert "time by phase" in res.stdout
+    assert "soft-sphere fallback 0 of 1071 steps (0 entries, 0 at dense steps)" in res.stdout
     with open(out / "trace.csv") as f:
         rows = list(csv.DictReader(f))
     assert "time [s]" in rows[0] and "total_energy [J]" in rows[0]

@@ -351,6 +351,18 @@ def _table(summary: dict[str, Any]) -> str:
             f"({100 * c['binary_share']:.2f} % binary)",
         ),
     ]
+    if summary["scheme"] == "hybrid":
+        # Where the hybrid's steps went: analytic binaries, clusters, or the soft-sphere
+        # fallback for dense states (whose particle-steps count as cluster particle-steps).
+        rows.append(
+            (
+                "clusters",
+                f"{100 * c['cluster_particle_step_share']:.1f} % of particle-steps; "
+                f"soft-sphere fallback {c['fallback_steps']} of {summary['steps']} steps "
+                f"({c['fallback_entries']} entries, {c['fallback_dense_entries']} at dense "
+                "steps)",
+            )
+        )
     t = summary["timings"]
     total = sum(t.values())
     if total > 0:
