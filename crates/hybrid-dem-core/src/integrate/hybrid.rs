@@ -1647,17 +1647,9 @@ impl HybridState {
             // soft contacts, statuses) has been written. The line predictions are kept: they
             // describe the stored lines, which have not changed (and the fallback that takes
             // the step over drops them).
-            spare_lists.append(&mut clusters);
-            self.buffers.spare_clusters = spare_lists;
-            self.buffers.clusters = clusters;
-            self.index_binaries(&[]);
-            for &i in &forced {
-                self.forced[i as usize] = false;
-            }
-            self.uf.reset_some(&involved);
-            self.uf.reset_some(&members);
             let outcomes = std::mem::take(&mut self.buffers.outcomes);
-            self.return_buffers(
+            self.end_step(
+                (clusters, spare_lists),
                 (forced, involved, members, grouping),
                 (
                     pp_edges,
@@ -1872,13 +1864,6 @@ impl HybridState {
                 self.cluster_of[i as usize] = 0;
             }
         }
-        spare_lists.append(&mut clusters);
-        self.buffers.spare_clusters = spare_lists;
-        self.buffers.clusters = clusters;
-        self.index_binaries(&[]);
-        for &i in &forced {
-            self.forced[i as usize] = false;
-        }
         // 7. Windows that end within this step close their contact, in particle order (as a scan
         // over every particle would), from the list of the ones opened. Each piece of the list
         // reads and closes the records of its own particles (in parallel); the freed records
@@ -1954,11 +1939,8 @@ impl HybridState {
         let pr = &mut self.predictions;
         pr.clock = pr.clock.saturating_add(1);
         pr.changed.iter_mut().for_each(|c| *c >>= 1);
-        // Every union joined involved particles, or cluster members (partners, demoted and
-        // absorbed bodies), to each other.
-        self.uf.reset_some(&involved);
-        self.uf.reset_some(&members);
-        self.return_buffers(
+        self.end_step(
+            (clusters, spare_lists),
             (forced, involved, members, grouping),
             (
                 pp_edges,
@@ -1973,10 +1955,12 @@ impl HybridState {
         Some(scan)
     }
 
-    /// Puts the step's working lists back for the next step (the per-particle lists emptied).
+    /// Resets the step's per-particle scratch that its lists name (binary indices, forced flags,
+    /// union-find sets) and puts the lists back for the next step, emptied.
     #[allow(clippy::type_complexity)]
-    fn return_buffers(
+    fn end_step(
         &mut self,
+        (mut clusters, mut spare_lists): (Vec<Vec<u32>>, Vec<Vec<u32>>),
         (forced, involved, members, mut grouping): (Vec<u32>, Vec<u32>, Vec<u32>, Vec<(u32, u32)>),
         (pp_edges, wall_edges, comps, binary_comps, binaries, outcomes): (
             Vec<(u32, u32, f64, u8)>,
@@ -1987,6 +1971,17 @@ impl HybridState {
             Vec<Option<ClusterOutcome>>,
         ),
     ) {
+        spare_lists.append(&mut clusters);
+        self.buffers.spare_clusters = spare_lists;
+        self.buffers.clusters = clusters;
+        self.index_binaries(&[]);
+        for &i in &forced {
+            self.forced[i as usize] = false;
+        }
+        // Every union joined involved particles, or cluster members (partners, demoted and
+        // absorbed bodies), to each other.
+        self.uf.reset_some(&involved);
+        self.uf.reset_some(&members);
         let b = &mut self.buffers;
         for (v, keep) in [
             (&mut b.forced, forced),
