@@ -1767,20 +1767,33 @@ impl HybridState {
                     Ok(outcome) => outcomes[k] = Some(outcome),
                     Err(hits) => {
                         self.counters.closure_restarts += 1;
+                        // What joins cluster k, each body once: `in_cluster` (all false
+                        // during the rounds) marks the bodies in `add`, so that absorbing a
+                        // large cluster costs its size, not its size times the list's (a
+                        // search of `add` for every body pushed).
                         let mut add: Vec<u32> = hits;
+                        let in_add = &mut self.in_cluster;
+                        for &q in &add {
+                            in_add[q as usize] = true;
+                        }
+                        let mut push = |add: &mut Vec<u32>, r: u32| {
+                            if !std::mem::replace(&mut in_add[r as usize], true) {
+                                add.push(r);
+                            }
+                        };
                         let mut i = 0;
                         while i < add.len() {
                             let q = add[i] as usize;
                             i += 1;
                             let w = self.windows[q];
-                            if w.open_at(t_n) && w.partner != NONE && !add.contains(&w.partner) {
-                                add.push(w.partner);
+                            if w.open_at(t_n) && w.partner != NONE {
+                                push(&mut add, w.partner);
                             }
                             if let kb @ 1.. = self.binary_of[q] {
                                 let bin = &mut binaries[kb as usize - 1];
                                 for r in [bin.a, bin.b] {
-                                    if r != NONE && !add.contains(&r) {
-                                        add.push(r);
+                                    if r != NONE {
+                                        push(&mut add, r);
                                     }
                                 }
                                 self.binary_of[bin.a as usize] = 0;
@@ -1794,14 +1807,15 @@ impl HybridState {
                                 if kc != k {
                                     let absorbed = std::mem::take(&mut clusters[kc]);
                                     for &r in &absorbed {
-                                        if !add.contains(&r) {
-                                            add.push(r);
-                                        }
+                                        push(&mut add, r);
                                     }
                                     spare_lists.push(absorbed);
                                     pool.extend(outcomes[kc].take());
                                 }
                             }
+                        }
+                        for &q in &add {
+                            self.in_cluster[q as usize] = false;
                         }
                         let c = &mut clusters[k];
                         c.extend(add);
