@@ -6,7 +6,7 @@
 //! range, which is why the stiffness warning stands). There the hybrid's first step found
 //! clusters spanning the box and grew them by closure restarts (93 in the first step of 2000
 //! particles), each restart integrating the merged cluster again: 3.4 s for that step, where a
-//! fallback step about 2 ms.
+//! fallback step takes about 2 ms.
 //!
 //! What the hand-over must keep: the fallback is the soft scheme at dt_factor = n_sub with the
 //! same law and the same list (the soft scheme's skin), so from the same state the hybrid's
