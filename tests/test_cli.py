@@ -324,6 +324,25 @@ def test_bench_repeats_and_keeps_the_fastest_round(
     assert "--repeat = 0" in capsys.readouterr().err
 
 
+def test_bench_on_a_terminal_shows_each_run_s_progress_and_clears_it(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # A terminal: the runs of a large N take minutes, and the table's line comes at the end.
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: True)
+    args = ["bench", "--n", "200", "--threads", "1", "--end-time", "0.002", "--warm-up", "0"]
+    assert main([*args, "--scheme", "hybrid"]) == 0
+    captured = capsys.readouterr()
+    # The bar counts the run's steps (t_coll = 9.34e-5 s at the default stiffness: 22 steps),
+    # and is cleared at the run's end (blanked, the cursor back at the line's start).
+    assert "hybrid N=200 threads=1" in captured.err
+    assert "/22 [" in captured.err
+    assert captured.err.rstrip("\r").endswith(" ")
+    # The table (stdout) holds no trace of it.
+    rows = [line for line in captured.out.splitlines() if line.split()[:2] == ["200", "hybrid"]]
+    assert len(rows) == 1 and rows[0].split()[3] == "22"
+    assert "step/s" not in captured.out
+
+
 def test_warm_up_keeps_the_core_busy_for_at_least_its_seconds() -> None:
     from hybrid_dem.cli import warm_up
 

@@ -699,12 +699,28 @@ def _bench_run(
     box: Any, n: int, scheme: str, threads: int, end_time: float, warm: float = 0.0
 ) -> dict[str, Any]:
     """One benchmark run: wall time, speed and the run's own peak memory; `warm` [s] of busy
-    waiting just before the timed run (see `warm_up`)."""
+    waiting just before the timed run (see `warm_up`). On a terminal a progress bar shows the
+    run's steps while it lasts (fed once per chunk of about a second of the engine's work, so
+    it costs the timing nothing measurable) and is cleared when it ends."""
     measured = _reset_peak()
     before = _proc_status("VmRSS")
     sim = hd.Simulation.from_case(box, scheme=scheme, threads=threads)
     warm_up(warm)
-    sim.run(end_time, sample_every=end_time)
+    bar = None
+    if sys.stderr.isatty():
+        from tqdm import tqdm
+
+        bar = tqdm(
+            total=sim._sim.steps_until(end_time),
+            unit="step",
+            desc=f"{scheme} N={n} threads={threads}",
+            leave=False,
+        )
+    try:
+        sim.run(end_time, sample_every=end_time, progress=bar or False)
+    finally:
+        if bar is not None:
+            bar.close()
     peak = _proc_status("VmHWM") if measured else None
     # The run's own memory: peak resident set during it minus what was resident before the
     # simulation was built (the case and the interpreter).
@@ -829,6 +845,13 @@ def _bench_n(
 ) -> None:
     """The rounds of every scheme and thread count at `n` particles: appends the fastest round
     of each to `rows` and writes them all to the JSON file."""
+    if sys.stderr.isatty() and n >= 100_000:
+        # As `run`: the packing of a large box takes a while (about 80 s at 1e6 on 2 cores).
+        print(
+            f"hybrid-dem: packing {n} particles (overlap removal, then Monte-Carlo sweeps)",
+            file=sys.stderr,
+            flush=True,
+        )
     box = hd.BoundingBox(n=n, solids_fraction=args.solids_fraction)
     best: dict[tuple[str, int], dict[str, Any]] = {}
     combos = [(scheme, threads) for scheme in schemes for threads in thread_counts]
