@@ -324,6 +324,23 @@ def test_bench_repeats_and_keeps_the_fastest_round(
     assert "--repeat = 0" in capsys.readouterr().err
 
 
+def test_bench_gives_the_cost_growth_over_the_smallest_n(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "bench.json"
+    args = ["bench", "--n", "100,300", "--threads", "1", "--end-time", "0.002", "--warm-up", "0"]
+    assert main([*args, "--scheme", "hybrid", "--json", str(out)]) == 0
+    small, large = json.loads(out.read_text())["rows"]
+    assert (small["n"], large["n"]) == (100, 300)
+    assert "cost_growth_over_smallest_n" not in small
+    # The ratio of the costs per particle-step, i.e. of the speeds, of the fastest rounds.
+    expected = small["particle_steps_per_second"] / large["particle_steps_per_second"]
+    assert large["cost_growth_over_smallest_n"] == pytest.approx(expected, rel=1e-12)
+    assert large["smallest_n"] == 100
+    line = f"cost per particle-step {expected:.2f}x that at N=100"
+    assert line in capsys.readouterr().out
+
+
 def test_bench_on_a_terminal_shows_each_run_s_progress_and_clears_it(
     monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:

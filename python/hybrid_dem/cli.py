@@ -788,6 +788,28 @@ def _bench_ratios(rows: list[dict[str, Any]]) -> None:
             )
 
 
+def _bench_growth(new: list[dict[str, Any]], earlier: list[dict[str, Any]]) -> None:
+    """Adds to the rows of a new N, and prints, the cost per particle-step relative to the
+    smallest N measured before with the same scheme and thread count (issue 5: at most 1.5x
+    from 1e3 to 1e6), from the fastest rounds of each."""
+    for r in new:
+        base = [
+            q
+            for q in earlier
+            if q["scheme"] == r["scheme"] and q["threads"] == r["threads"] and q["n"] < r["n"]
+        ]
+        if not base:
+            continue
+        b = min(base, key=lambda q: q["n"])
+        growth = b["particle_steps_per_second"] / r["particle_steps_per_second"]
+        r["cost_growth_over_smallest_n"] = growth
+        r["smallest_n"] = b["n"]
+        print(
+            f"N={r['n']:>8}  {r['scheme']:<6} {r['threads']} thread(s): cost per particle-step "
+            f"{growth:.2f}x that at N={b['n']}"
+        )
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     ns = _list(args.n, int)
     schemes = _list(args.scheme, str)
@@ -886,6 +908,7 @@ def _bench_n(
         for row in best.values():
             print(_bench_line(row), flush=True)
     _bench_ratios(list(best.values()))
+    _bench_growth(list(best.values()), rows)
     rows.extend(best.values())
     # Written after every N: a long benchmark stopped later keeps what it measured.
     if args.json:
