@@ -127,6 +127,10 @@ pub struct CellGrid {
     pub rank: Vec<u32>,
 }
 
+/// Share of the particles at risk [-] above which [`NeighborList::holds_exact`] asks for a
+/// rebuild instead of testing them (a particle at risk costs about 35 distance tests).
+pub const EXACT_RISK_SHARE: f64 = 0.05;
+
 /// Places of each run of cells that the list search tests in straight-line code, below
 /// `STRAIGHT_MAX_PARTICLES` particles (see there).
 const RUN_LANES: usize = 6;
@@ -491,6 +495,11 @@ pub struct NeighborList {
     /// The arrays of a build, kept for the next one (see [`BuildBuffers`]).
     #[serde(skip)]
     spare: BuildBuffers,
+    /// The build's positions bucketed into cells of the build's reach, for
+    /// [`NeighborList::holds_exact`]: made at its first call after a build (from `reference`,
+    /// so the same with or without a restart in between), dropped at the next build.
+    #[serde(skip)]
+    reference_grid: Option<CellGrid>,
 }
 
 /// The previous list's CSR arrays, kept from one build to the next as the arrays of the next
@@ -658,6 +667,106 @@ impl NeighborList {
         Some(budget - worst)
     }
 
+    /// Whether the list holds every pair whose surface gap is below `need` [m] at `positions`,
+    /// tested pair by pair at the present positions: `Some(true)` when it does, `Some(false)`
+    /// when a rebuild is due, `None` where this test does not apply (periodic axes; then see
+    /// [`NeighborList::holds_near`]).
+    ///
+    /// A pair that is not in the list had a gap of at least the skin at the build, and has
+    /// closed it by at most d_i + d_j, its particles' displacements since; so one of any pair
+    /// that can be within `need` has moved by at least (skin - need) / 2 (it is "at risk").
+    /// Each particle at risk is tested against every particle whose build position lies in the
+    /// 27 cells of the build's reach (2 R_max + skin) around its present position, which holds
+    /// every particle within 2 R_max + need of it while no particle has moved by more than
+    /// skin - need (beyond that, `Some(false)`: the hybrid's wall candidates ask for it too).
+    /// Where more than `EXACT_RISK_SHARE` of the particles are at risk, a rebuild is cheaper
+    /// (`Some(false)`). Unlike the bounds of [`NeighborList::holds_near`], a pair of particles
+    /// that moved far but not towards each other keeps the list: it lasts until a pair
+    /// outside it comes within `need`, or a particle has moved by skin - need.
+    pub fn holds_exact(
+        &mut self,
+        positions: &[Vec3],
+        radii: &[f64],
+        domain: &Domain,
+        need: f64,
+    ) -> Option<bool> {
+        if domain.periodic.iter().any(|&p| p) {
+            return None;
+        }
+        let n = positions.len();
+        let budget = self.skin - need;
+        if !(budget > 0.0 && self.r_max > 0.0) || self.reference.len() != n || radii.len() != n {
+            return Some(false);
+        }
+        let refs = &self.reference;
+        // The displacements: those at risk (ascending, whatever the split) and the largest.
+        let half2 = 0.25 * budget * budget;
+        let cuts = par::chunk_cuts(n);
+        let found = par::map(cuts.windows(2).collect(), |c| {
+            let mut risk = Vec::new();
+            let mut largest = 0.0f64;
+            for i in c[0]..c[1] {
+                let d2 = vec3::norm2(vec3::sub(positions[i], refs[i]));
+                largest = largest.max(d2);
+                if d2 >= half2 {
+                    risk.push(i as u32);
+                }
+            }
+            (risk, largest)
+        });
+        let largest = found.iter().fold(0.0f64, |m, f| m.max(f.1));
+        let at_risk: usize = found.iter().map(|f| f.0.len()).sum();
+        if largest > budget * budget || at_risk as f64 > EXACT_RISK_SHARE * n as f64 {
+            return Some(false);
+        }
+        let cell = 2.0 * self.r_max + self.skin;
+        let (bounds, skin_reach) = (self.reference_bounds, cell);
+        let grid = self.reference_grid.get_or_insert_with(|| {
+            let mut g = CellGrid::new_within(bounds, refs, domain, skin_reach);
+            // Only the cells' particles are read.
+            (g.cell_of, g.rank) = (Vec::new(), Vec::new());
+            g
+        });
+        let grid = &*grid;
+        let (starts, cells_of) = (&self.start, &grid.particles);
+        let (entries, half, upper_end) = (&self.entries, self.half, &self.upper_end);
+        let listed = |i: usize, j: u32| {
+            let row = &entries[starts[i] as usize..starts[i + 1] as usize];
+            // A half list holds each pair in the row of the particle that found it.
+            row.iter().any(|e| e.j == j)
+                || (half && {
+                    let jr = &entries[starts[j as usize] as usize..upper_end[j as usize] as usize];
+                    jr.iter().any(|e| e.j == i as u32)
+                })
+        };
+        let missing = par::map(found.iter().map(|f| &f.0).collect(), |risk| {
+            risk.iter().any(|&i| {
+                let i = i as usize;
+                let (xi, ri) = (positions[i], radii[i]);
+                let at = grid.coords(xi);
+                let lo = |k: usize| at[k].saturating_sub(1);
+                let hi = |k: usize| (at[k] + 1).min(grid.dims[k] - 1);
+                for z in lo(2)..=hi(2) {
+                    for y in lo(1)..=hi(1) {
+                        for x in lo(0)..=hi(0) {
+                            let c = grid.cell_index([x, y, z]);
+                            let run = grid.cell_start[c] as usize..grid.cell_start[c + 1] as usize;
+                            for &j in &cells_of[run] {
+                                let reach = ri + radii[j as usize] + need;
+                                let d2 = vec3::norm2(vec3::sub(positions[j as usize], xi));
+                                if j as usize != i && d2 < reach * reach && !listed(i, j) {
+                                    return true;
+                                }
+                            }
+                        }
+                    }
+                }
+                false
+            })
+        });
+        Some(!missing.into_iter().any(|m| m))
+    }
+
     /// Rebuilds the list from scratch and carries over `touching` and `xi` of existing pairs.
     pub fn build(
         &mut self,
@@ -697,6 +806,7 @@ impl NeighborList {
             spare.entries = std::mem::take(&mut self.entries);
             spare.xi = std::mem::take(&mut self.xi);
         }
+        self.reference_grid = None;
         self.reference_bounds = bounds(positions);
         let mut grid = CellGrid::new_within(
             self.reference_bounds,

@@ -320,3 +320,115 @@ fn both_list_searches_equal_brute_force() {
         assert_eq!(list.pairs(), oracle, "n = {n}, periodic = {periodic}");
     }
 }
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(256))]
+    /// The exact list check (`NeighborList::holds_exact`, each particle at risk tested at the
+    /// present positions) never passes a list that misses a pair whose gap is now below
+    /// `need`, nor one after a particle has moved by more than skin - need; it does not apply
+    /// to periodic domains. Most particles move less than half of skin - need (not at risk); a
+    /// few pairs (the fast ones: a particle and its nearest particle outside the list) move
+    /// straight at each other, each by 0.5 to 1.05 times skin - need, the worst directions.
+    #[test]
+    fn exact_check_never_passes_a_list_that_misses_a_pair(
+        n in 2usize..600,
+        seed in 0u64..1_000_000,
+        periodic in proptest::array::uniform3(any::<bool>()),
+        bounded in any::<bool>(),
+        skin_rel in 0.05f64..0.5,
+        need_rel in 0.0f64..0.4,
+        slow_rel in 0.0f64..0.5,
+        fast in 1usize..8,
+        far_rel in 0.5f64..1.05,
+        dilute in 1.0f64..2.0,
+    ) {
+        let mut rand = uniform(seed);
+        let r0 = 1e-3;
+        let radii: Vec<f64> = (0..n).map(|_| r0 * (0.75 + 0.5 * rand())).collect();
+        let skin = skin_rel * r0;
+        let l = dilute * (2.0 * r0 * (n as f64 / 0.3).cbrt()).max(12.0 * r0);
+        let (domain, x) = random_box(&mut rand, n, l, [1.0, 0.9, 1.1], bounded, periodic);
+        let mut list = NeighborList::new(skin);
+        list.build(&x, &radii, &domain, &domain.image_shifts(), false);
+        let need = need_rel * skin;
+        let budget = skin - need;
+        let mut d = displacements(&mut rand, n, 0, slow_rel * budget, 0.0);
+        let kept: std::collections::BTreeSet<(u32, u32, u8)> = list.pairs().into_iter().collect();
+        let len = |v: &[f64; 3]| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+        for _ in 0..fast.min(n) {
+            let i = ((rand() * n as f64) as usize).min(n - 1);
+            let listed = |j: usize| {
+                let (a, b) = (i.min(j) as u32, i.max(j) as u32);
+                kept.iter().any(|&(p, q, _)| (p, q) == (a, b))
+            };
+            let nearest = (0..n)
+                .filter(|&j| j != i && !listed(j))
+                .map(|j| ([0, 1, 2].map(|k| x[j][k] - x[i][k]), j))
+                .min_by(|a, b| len(&a.0).total_cmp(&len(&b.0)));
+            if let Some((v, j)) = nearest {
+                let s = budget / len(&v).max(1e-300);
+                d[i] = v.map(|c| c * s * far_rel);
+                let other = 0.5 + 0.5 * rand();
+                d[j] = v.map(|c| -c * s * other);
+            }
+        }
+        let y: Vec<[f64; 3]> = x.iter().zip(&d).map(|(p, v)| [0, 1, 2].map(|k| p[k] + v[k])).collect();
+        let got = list.holds_exact(&y, &radii, &domain, need);
+        if domain.periodic.iter().any(|&p| p) {
+            prop_assert_eq!(got, None);
+            return Ok(());
+        }
+        if got == Some(true) {
+            prop_assert!(d.iter().all(|v| len(v) <= skin - need), "a particle moved beyond skin - need");
+            for pair in brute_force_pairs(&y, &radii, &domain, need) {
+                prop_assert!(kept.contains(&pair), "pair {:?} within need is not in the list", pair);
+            }
+        }
+    }
+}
+
+/// The exact check keeps a list that the bounds of the finer check give up: two neighbours
+/// that moved 0.45 skin each in the same direction (their sum 0.9 skin, with need 0.2 skin,
+/// above the skin); it gives the list up when the two move 0.7 skin each towards each other
+/// (their gap, outside the list, then below need), and when one particle alone moves by more
+/// than skin - need.
+#[test]
+fn exact_check_tells_parallel_from_converging_neighbours() {
+    let r0 = 1e-3;
+    let (side, spacing) = (10, 2.0 * r0 + 0.3 * r0);
+    let domain = Domain::new(Some([side as f64 * spacing; 3]), [false; 3]).unwrap();
+    let x: Vec<[f64; 3]> = (0..side * side * side)
+        .map(|k| {
+            [k % side, (k / side) % side, k / (side * side)].map(|c| (c as f64 + 0.5) * spacing)
+        })
+        .collect();
+    let n = x.len();
+    let radii = vec![r0; n];
+    // Gaps of 0.3 r0 between lattice neighbours: outside a list of skin 0.2 r0.
+    let skin = 0.2 * r0;
+    let mut list = NeighborList::new(skin);
+    list.build(&x, &radii, &domain, &domain.image_shifts(), false);
+    assert!(list.pairs().is_empty());
+    let need = 0.2 * skin;
+    let (a, b) = (
+        side * side * 5 + side * 5 + 4,
+        side * side * 5 + side * 5 + 5,
+    );
+    let mut y = x.clone();
+    y[a][1] += 0.45 * skin;
+    y[b][1] += 0.45 * skin;
+    assert_eq!(list.holds_near(&y, &domain, 0.9 * skin, need), None);
+    assert_eq!(list.holds_exact(&y, &radii, &domain, need), Some(true));
+    // Towards each other: the gap 1.5 skin - 1.4 skin < need.
+    let mut z = x.clone();
+    z[a][0] += 0.7 * skin;
+    z[b][0] -= 0.7 * skin;
+    assert_eq!(list.holds_exact(&z, &radii, &domain, need), Some(false));
+    // One particle 0.85 skin sideways (no gap below need: 1.5 skin - 0.85 skin), beyond the
+    // 0.8 skin that the wall candidates and the cells' reach allow.
+    let mut w = x.clone();
+    w[a][1] += 0.85 * skin;
+    assert_eq!(list.holds_exact(&w, &radii, &domain, need), Some(false));
+    w[a][1] -= 0.1 * skin;
+    assert_eq!(list.holds_exact(&w, &radii, &domain, need), Some(true));
+}
