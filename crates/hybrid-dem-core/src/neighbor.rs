@@ -719,10 +719,9 @@ impl NeighborList {
         if largest > budget * budget || at_risk as f64 > EXACT_RISK_SHARE * n as f64 {
             return Some(false);
         }
-        let cell = 2.0 * self.r_max + self.skin;
-        let (bounds, skin_reach) = (self.reference_bounds, cell);
+        let (bounds, cell) = (self.reference_bounds, 2.0 * self.r_max + self.skin);
         let grid = self.reference_grid.get_or_insert_with(|| {
-            let mut g = CellGrid::new_within(bounds, refs, domain, skin_reach);
+            let mut g = CellGrid::new_within(bounds, refs, domain, cell);
             // Only the cells' particles are read.
             (g.cell_of, g.rank) = (Vec::new(), Vec::new());
             g
