@@ -59,10 +59,12 @@ def test_default_run_is_the_papers_case(tmp_path: Path) -> None:
     assert summary["scheme"] == "hybrid" and summary["n_sub"] == 10
     # dt = t_coll = 9.3384e-5 s: 1071 steps (the soft scheme at t_coll/10 takes 10709).
     assert summary["steps"] == 1071 and summary["simulated_time"] == pytest.approx(0.1, abs=1e-4)
-    # The list is rebuilt every ten steps or so, and the hybrid checks it pair by pair among
-    # near particles before most rebuilds (when the two largest displacements ask for one).
-    assert 1 < summary["neighbor_builds"] < summary["steps"] / 4
-    assert summary["neighbor_builds"] / 2 < summary["near_checks"] < summary["steps"] / 4
+    # The list is rebuilt every 15 steps or so (68 builds): from the step at which the two
+    # largest displacements first ask for a rebuild the hybrid checks it exactly, pair by pair
+    # for the particles at risk, at every step until a pair outside it comes close (465 checks;
+    # with the bounds of the near check alone, 103 builds after 102 checks).
+    assert 1 < summary["neighbor_builds"] < summary["steps"] / 12
+    assert summary["neighbor_builds"] < summary["near_checks"] < summary["steps"] / 2
     assert abs(summary["total_energy_final"] / summary["total_energy_initial"] - 1) < 5e-3
     assert {"binary", "multibody", "per_particle"} <= summary["collisions"].keys()
     assert 40 < summary["collisions"]["per_particle"] < 60

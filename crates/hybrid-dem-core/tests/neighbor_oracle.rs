@@ -175,6 +175,28 @@ fn displacements(
     d
 }
 
+/// `n` spheres of radii 0.75 to 1.25 mm at random in a box (see `random_box`) dense enough for
+/// near pairs and long enough for one image of each within the cut-off (`dilute` > 1: in some
+/// cases dilute enough for cells that are not all neighbours), and their list of skin
+/// `skin_rel` mm, built there: radii [m], domain, positions [m], list and skin [m].
+fn listed_box(
+    rand: &mut impl FnMut() -> f64,
+    n: usize,
+    periodic: [bool; 3],
+    bounded: bool,
+    skin_rel: f64,
+    dilute: f64,
+) -> (Vec<f64>, Domain, Vec<[f64; 3]>, NeighborList, f64) {
+    let r0 = 1e-3;
+    let radii: Vec<f64> = (0..n).map(|_| r0 * (0.75 + 0.5 * rand())).collect();
+    let skin = skin_rel * r0;
+    let l = dilute * (2.0 * r0 * (n as f64 / 0.3).cbrt()).max(12.0 * r0);
+    let (domain, x) = random_box(rand, n, l, [1.0, 0.9, 1.1], bounded, periodic);
+    let mut list = NeighborList::new(skin);
+    list.build(&x, &radii, &domain, &domain.image_shifts(), false);
+    (radii, domain, x, list, skin)
+}
+
 /// The sum of the two largest lengths of `d` [m], as the list check of every step takes it.
 fn two_largest(d: &[[f64; 3]]) -> f64 {
     let mut len: Vec<f64> = d
@@ -209,15 +231,8 @@ proptest! {
         dilute in 1.0f64..4.0,
     ) {
         let mut rand = uniform(seed);
-        let r0 = 1e-3;
-        let radii: Vec<f64> = (0..n).map(|_| r0 * (0.75 + 0.5 * rand())).collect();
-        let skin = skin_rel * r0;
-        // Dense enough for near pairs, long enough for one image of each within the cut-off.
-        // (Dilute enough, in some cases, for cells that are not all neighbours.)
-        let l = dilute * (2.0 * r0 * (n as f64 / 0.3).cbrt()).max(12.0 * r0);
-        let (domain, x) = random_box(&mut rand, n, l, [1.0, 0.9, 1.1], bounded, periodic);
-        let mut list = NeighborList::new(skin);
-        list.build(&x, &radii, &domain, &domain.image_shifts(), false);
+        let (radii, domain, x, list, skin) =
+            listed_box(&mut rand, n, periodic, bounded, skin_rel, dilute);
         let d = displacements(&mut rand, n, fast, slow_rel * skin, far_rel * skin);
         let y: Vec<[f64; 3]> = x.iter().zip(&d).map(|(p, v)| [0, 1, 2].map(|k| p[k] + v[k])).collect();
         let reach = two_largest(&d);
@@ -343,13 +358,8 @@ proptest! {
         dilute in 1.0f64..2.0,
     ) {
         let mut rand = uniform(seed);
-        let r0 = 1e-3;
-        let radii: Vec<f64> = (0..n).map(|_| r0 * (0.75 + 0.5 * rand())).collect();
-        let skin = skin_rel * r0;
-        let l = dilute * (2.0 * r0 * (n as f64 / 0.3).cbrt()).max(12.0 * r0);
-        let (domain, x) = random_box(&mut rand, n, l, [1.0, 0.9, 1.1], bounded, periodic);
-        let mut list = NeighborList::new(skin);
-        list.build(&x, &radii, &domain, &domain.image_shifts(), false);
+        let (radii, domain, x, mut list, skin) =
+            listed_box(&mut rand, n, periodic, bounded, skin_rel, dilute);
         let need = need_rel * skin;
         let budget = skin - need;
         let mut d = displacements(&mut rand, n, 0, slow_rel * budget, 0.0);
