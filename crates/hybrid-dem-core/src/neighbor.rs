@@ -128,7 +128,8 @@ pub struct CellGrid {
 }
 
 /// Share of the particles at risk [-] above which [`NeighborList::holds_exact`] asks for a
-/// rebuild instead of testing them (a particle at risk costs about 35 distance tests).
+/// rebuild instead of testing them (a particle at risk is tested against the particles of 27
+/// cells, about 1.3 each at the paper's solids fraction 0.4).
 pub const EXACT_RISK_SHARE: f64 = 0.05;
 
 /// Places of each run of cells that the list search tests in straight-line code, below
