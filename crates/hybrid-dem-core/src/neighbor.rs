@@ -497,8 +497,9 @@ pub struct NeighborList {
     #[serde(skip)]
     spare: BuildBuffers,
     /// The build's positions bucketed into cells of the build's reach, for
-    /// [`NeighborList::holds_exact`]: made at its first call after a build (from `reference`,
-    /// so the same with or without a restart in between), dropped at the next build.
+    /// [`NeighborList::holds_exact`]: the build's own grid (none for periodic domains), or,
+    /// after a restart or a re-sort, made anew from `reference` at the first check (the same
+    /// cells and order either way); replaced at the next build.
     #[serde(skip)]
     reference_grid: Option<CellGrid>,
 }
@@ -1002,7 +1003,17 @@ impl NeighborList {
         // The search's copies go before the list is assembled (the peak memory of a build).
         drop(packed);
         drop(lanes);
-        drop(grid);
+        // The grid is the one the list check buckets the build's positions into (the same
+        // frame, cells and order: `holds_exact`), kept for it where it applies, less the
+        // arrays it does not read. (Made anew at the first check, it took 18 ms a build at
+        // 1e6 particles on two threads, 2 % of a hybrid step.)
+        if domain.periodic.iter().any(|&p| p) {
+            drop(grid);
+        } else {
+            grid.particles.truncate(n);
+            (grid.cell_of, grid.rank) = (Vec::new(), Vec::new());
+            self.reference_grid = Some(grid);
+        }
         // CSR: each particle's own finds first (`upper`), then the transposed ones, in the order
         // of the particles that found them. Assembled in parallel over pieces of the rows (whole
         // chunks, one piece per thread), each writing only into its own rows: the finds of a
@@ -1314,6 +1325,8 @@ impl NeighborList {
         std::mem::swap(&mut self.entries, entries);
         std::mem::swap(&mut self.xi, xi);
         crate::state::permute_in_place(&mut self.reference, perm, &mut Vec::new());
+        // Its cells name the particles by their old places.
+        self.reference_grid = None;
     }
 
     /// Largest squared displacement since the last build [m^2].

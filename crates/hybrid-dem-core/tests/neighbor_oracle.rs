@@ -441,4 +441,17 @@ fn exact_check_tells_parallel_from_converging_neighbours() {
     assert_eq!(list.holds_exact(&w, &radii, &domain, need), Some(false));
     w[a][1] -= 0.1 * skin;
     assert_eq!(list.holds_exact(&w, &radii, &domain, need), Some(true));
+    // After a re-sort of the storage (here: a cyclic shift, which no symmetry of the lattice
+    // undoes), the check names the particles by their new places: the converging pair is
+    // still seen (the build's cells named them by the old).
+    let perm: Vec<u32> = (0..n).map(|k| ((k + 337) % n) as u32).collect();
+    let mut inv = vec![0u32; n];
+    for (k, &old) in perm.iter().enumerate() {
+        inv[old as usize] = k as u32;
+    }
+    list.permute(&perm, &inv);
+    let moved: Vec<[f64; 3]> = perm.iter().map(|&k| z[k as usize]).collect();
+    assert_eq!(list.holds_exact(&moved, &radii, &domain, need), Some(false));
+    let rest: Vec<[f64; 3]> = perm.iter().map(|&k| y[k as usize]).collect();
+    assert_eq!(list.holds_exact(&rest, &radii, &domain, need), Some(true));
 }
