@@ -685,12 +685,18 @@ impl NeighborList {
     /// (`Some(false)`). Unlike the bounds of [`NeighborList::holds_near`], a pair of particles
     /// that moved far but not towards each other keeps the list: it lasts until a pair
     /// outside it comes within `need`, or a particle has moved by skin - need.
+    ///
+    /// `far`: where known, the particles that moved at least (skin - need) / 2 (and maybe
+    /// others), ascending in pieces, and the largest squared displacement [m^2] of all (as the
+    /// hybrid's end-of-step scan finds them): then only those are read (the answer is the
+    /// same).
     pub fn holds_exact(
         &mut self,
         positions: &[Vec3],
         radii: &[f64],
         domain: &Domain,
         need: f64,
+        far: Option<(&[Vec<u32>], f64)>,
     ) -> Option<bool> {
         if domain.periodic.iter().any(|&p| p) {
             return None;
@@ -703,19 +709,25 @@ impl NeighborList {
         let refs = &self.reference;
         // The displacements: those at risk (ascending, whatever the split) and the largest.
         let half2 = 0.25 * budget * budget;
-        let cuts = par::chunk_cuts(n);
-        let found = par::map(cuts.windows(2).collect(), |c| {
-            let mut risk = Vec::new();
-            let mut largest = 0.0f64;
-            for i in c[0]..c[1] {
-                let d2 = vec3::norm2(vec3::sub(positions[i], refs[i]));
-                largest = largest.max(d2);
-                if d2 >= half2 {
-                    risk.push(i as u32);
+        let d2 = |i: usize| vec3::norm2(vec3::sub(positions[i], refs[i]));
+        let found: Vec<(Vec<u32>, f64)> = match far {
+            Some((pieces, largest)) => par::map(pieces.iter().collect(), |piece| {
+                let risk = piece.iter().copied().filter(|&i| d2(i as usize) >= half2);
+                (risk.collect(), largest)
+            }),
+            None => par::map(par::chunk_cuts(n).windows(2).collect(), |c| {
+                let mut risk = Vec::new();
+                let mut largest = 0.0f64;
+                for i in c[0]..c[1] {
+                    let d2 = d2(i);
+                    largest = largest.max(d2);
+                    if d2 >= half2 {
+                        risk.push(i as u32);
+                    }
                 }
-            }
-            (risk, largest)
-        });
+                (risk, largest)
+            }),
+        };
         let largest = found.iter().fold(0.0f64, |m, f| m.max(f.1));
         let at_risk: usize = found.iter().map(|f| f.0.len()).sum();
         if largest > budget * budget || at_risk as f64 > EXACT_RISK_SHARE * n as f64 {

@@ -268,10 +268,11 @@ impl StepScan {
         reference: Vec3,
         lo: Vec3,
         hi: Vec3,
-    ) {
+    ) -> f64 {
         let v2 = vec3::norm2(v);
         self.v2_max = larger(self.v2_max, v2);
-        self.d2.push(vec3::norm2(vec3::sub(x, reference)));
+        let d2 = vec3::norm2(vec3::sub(x, reference));
+        self.d2.push(d2);
         // NaN fails every comparison; open axes have infinite bounds. The squared speed is
         // finite for a finite velocity (an infinite or NaN component makes it infinite or NaN;
         // speeds beyond 1e154 m/s count as unhealthy too). A centre within the wall planes is
@@ -290,6 +291,7 @@ impl StepScan {
         if !within(0.0) && !within(r) {
             self.first_bad = self.first_bad.min(i);
         }
+        d2
     }
     /// Merges chunks given in ascending particle order (maxima do not depend on the order;
     /// the first bad particle is the one of lowest index, as in a serial scan).
@@ -300,6 +302,19 @@ impl StepScan {
             first_bad: self.first_bad.min(o.first_bad),
         }
     }
+}
+
+/// The positions for which a hybrid step's end-of-step scan listed the particles that had
+/// moved far since the list build (`HybridState::far_moved`): those after step `step`, with
+/// the list of build `builds`; listed from a displacement of (skin - `need`) / 2 on, at most
+/// the list check's threshold while its need is at most `need` [m]; `largest2` [m^2] the
+/// largest squared displacement of all.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct FarMoved {
+    step: u64,
+    builds: u64,
+    need: f64,
+    largest2: f64,
 }
 
 /// State of the hybrid's global soft-sphere fallback for dense states.
@@ -394,6 +409,11 @@ pub struct Simulation {
     /// The least margin [m] of the last such check that passed since the list's build, and
     /// the sum of the two largest displacements [m] then.
     near_slack: Option<(f64, f64)>,
+    /// What the last hybrid step's end-of-step scan left for the next list check (with the
+    /// particles in `HybridState::far_moved`); not part of a checkpoint (a check without it
+    /// scans every particle, with the same answer).
+    #[serde(skip)]
+    far_moved: Option<FarMoved>,
     /// Not part of a checkpoint: results do not depend on it, and a restart picks its own.
     #[serde(skip)]
     threads: std::sync::Arc<par::Threads>,
@@ -458,6 +478,7 @@ impl Simulation {
             events: Vec::new(),
             pending_events: Vec::new(),
             scan: None,
+            far_moved: None,
             timings: Timings::default(),
             fallback: Fallback {
                 soft_skin: if params.skin.is_some() {
@@ -826,6 +847,7 @@ impl Simulation {
     fn enter_fallback(&mut self) {
         // The soft steps feed the statistics directly, after the last hybrid step's events.
         self.flush_events();
+        self.far_moved = None;
         let t = self.time();
         let h = self.hybrid.as_mut().expect("hybrid state");
         let (pairs, walls) = h.release_to_soft(&mut self.particles, &self.law, t, self.gravity);
@@ -994,6 +1016,18 @@ impl Simulation {
         } else if d + need > self.neighbors.skin && !self.list_holds_near(d, need) {
             self.rebuild_neighbors_sorted();
         }
+        // The end-of-step scan lists the particles that the next step's list check will test
+        // if its need is at most a quarter larger than this step's (a particle at risk has moved
+        // (skin - need) / 2; see `NeighborList::holds_exact`), so that the check need not scan
+        // every particle again. (Periodic domains have no such check.)
+        let far_need = 1.25 * need;
+        let periodic = self.domain.periodic.iter().any(|&p| p);
+        let far_floor2 = if far_need < self.neighbors.skin && !periodic {
+            (0.5 * (self.neighbors.skin - far_need)).powi(2)
+        } else {
+            f64::INFINITY
+        };
+        self.far_moved = None;
         let ctx = StepContext {
             law: &self.law,
             domain: &self.domain,
@@ -1004,6 +1038,7 @@ impl Simulation {
             planes: self.wall_planes(),
             v_max,
             dashpot: &self.dashpot,
+            risk_floor2: far_floor2,
         };
         let mut events = std::mem::take(&mut self.events);
         events.clear();
@@ -1041,6 +1076,12 @@ impl Simulation {
         };
         self.step += 1;
         self.scan = Some(self.judge_scan(scan)?);
+        self.far_moved = far_floor2.is_finite().then_some(FarMoved {
+            step: self.step,
+            builds: self.neighbors.builds,
+            need: far_need,
+            largest2: scan.d2.0,
+        });
         self.timings.bookkeeping += lap(&mut t);
         let in_clusters = self
             .hybrid
@@ -1243,6 +1284,7 @@ impl Simulation {
     pub fn sort_particles(&mut self) {
         // The pending events name particles by their present storage index.
         self.flush_events();
+        self.far_moved = None;
         // The cells of `BoundingBox::generate`'s order, so that a generated box is in order at
         // the first build. (With the list's cells, 2 R_max + skin, the first sort moved every
         // particle: 0.2 s at 1e6 particles on one thread, 2 % of a 0.01 s run.)
@@ -1332,9 +1374,15 @@ impl Simulation {
     fn list_holds_near(&mut self, reach: f64, need: f64) -> bool {
         let start = Instant::now();
         let (positions, radii) = (&self.particles.positions, &self.particles.radii);
+        // The last step's list of the particles that moved far, if it is for these positions
+        // and was made from a threshold at most this check's.
+        let far = self
+            .far_moved
+            .filter(|f| f.step == self.step && f.builds == self.neighbors.builds && need <= f.need)
+            .and_then(|f| Some((&self.hybrid.as_ref()?.far_moved[..], f.largest2)));
         let holds = match self
             .neighbors
-            .holds_exact(positions, radii, &self.domain, need)
+            .holds_exact(positions, radii, &self.domain, need, far)
         {
             Some(holds) => holds,
             None => {

@@ -110,6 +110,51 @@ fn hybrid_restart_after_finer_list_checks() {
 }
 
 #[test]
+fn hybrid_restarts_between_exact_list_checks() {
+    // In a box walled on every axis the hybrid checks its list pair by pair at the present
+    // positions, from the particles that the last step's scan found to have moved far (not
+    // saved) and the build's cells (not saved): a run restarted every 9 steps, which makes
+    // both anew from the saved positions, takes the same decisions (builds, checks) and the
+    // same states as one that goes straight on.
+    let walled = || {
+        let b = setup::BoundingBox {
+            n: 1500,
+            solids_fraction: 0.4,
+            restitution: 1.0,
+            equilibration_sweeps: 50,
+            ..Default::default()
+        };
+        let c = b.generate().unwrap();
+        let p = Particles::new(c.positions, c.velocities, c.radii, c.densities).unwrap();
+        let params = SimulationParams {
+            threads: Some(2),
+            scheme: Scheme::Hybrid,
+            ..Default::default()
+        };
+        Simulation::new(p, c.domain, &params).unwrap()
+    };
+    let (pieces, every) = (12, 9);
+    let mut straight = walled();
+    straight.run_steps(pieces * every, 7).unwrap();
+    assert!(
+        straight.near_checks() > 2 * straight.neighbor_builds(),
+        "{} checks, {} builds: too few checks to compare",
+        straight.near_checks(),
+        straight.neighbor_builds()
+    );
+    let mut s = walled();
+    for _ in 0..pieces {
+        s.run_steps(every, 7).unwrap();
+        let bytes = checkpoint::encode(&s, "{}").unwrap();
+        s = checkpoint::decode(&bytes, Path::new("mem"), Some(2)).unwrap().0;
+    }
+    let (x, y) = (fingerprint(&straight), fingerprint(&s));
+    assert_eq!(x.2, y.2, "steps, builds, sorts, checks");
+    assert!(x.0 == y.0, "state differs after the restarts");
+    assert_eq!(x.1, y.1, "diagnostics differ after the restarts");
+}
+
+#[test]
 fn hybrid_restart_in_and_out_of_the_soft_fallback() {
     // The dense box falls back to the global soft-sphere integration; the checkpoint falls
     // inside a fallback stretch, and the run returns to the hybrid and falls back again after it;

@@ -356,6 +356,8 @@ proptest! {
         fast in 1usize..8,
         far_rel in 0.5f64..1.05,
         dilute in 1.0f64..2.0,
+        floor_rel in 0.0f64..0.999,
+        piece in 1usize..200,
     ) {
         let mut rand = uniform(seed);
         let (radii, domain, x, mut list, skin) =
@@ -383,7 +385,22 @@ proptest! {
             }
         }
         let y: Vec<[f64; 3]> = x.iter().zip(&d).map(|(p, v)| [0, 1, 2].map(|k| p[k] + v[k])).collect();
-        let got = list.holds_exact(&y, &radii, &domain, need);
+        let got = list.holds_exact(&y, &radii, &domain, need, None);
+        // The same answer from a list of the particles that moved far, as the hybrid's
+        // end-of-step scan gives it: every particle from a threshold below the check's (at
+        // most half of skin - need), in pieces, and the largest squared displacement.
+        let d2: Vec<f64> = y
+            .iter()
+            .zip(&list.reference)
+            .map(|(p, r)| [0, 1, 2].map(|k| p[k] - r[k]))
+            .map(|v| v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+            .collect();
+        let floor2 = floor_rel * 0.25 * budget * budget;
+        let far: Vec<u32> = (0..n as u32).filter(|&i| d2[i as usize] >= floor2).collect();
+        let pieces: Vec<Vec<u32>> = far.chunks(piece).map(|c| c.to_vec()).collect();
+        let largest2 = d2.iter().cloned().fold(0.0, f64::max);
+        let hinted = list.holds_exact(&y, &radii, &domain, need, Some((&pieces, largest2)));
+        prop_assert_eq!(hinted, got);
         if domain.periodic.iter().any(|&p| p) {
             prop_assert_eq!(got, None);
             return Ok(());
@@ -428,19 +445,31 @@ fn exact_check_tells_parallel_from_converging_neighbours() {
     y[a][1] += 0.45 * skin;
     y[b][1] += 0.45 * skin;
     assert_eq!(list.holds_near(&y, &domain, 0.9 * skin, need), None);
-    assert_eq!(list.holds_exact(&y, &radii, &domain, need), Some(true));
+    assert_eq!(
+        list.holds_exact(&y, &radii, &domain, need, None),
+        Some(true)
+    );
     // Towards each other: the gap 1.5 skin - 1.4 skin < need.
     let mut z = x.clone();
     z[a][0] += 0.7 * skin;
     z[b][0] -= 0.7 * skin;
-    assert_eq!(list.holds_exact(&z, &radii, &domain, need), Some(false));
+    assert_eq!(
+        list.holds_exact(&z, &radii, &domain, need, None),
+        Some(false)
+    );
     // One particle 0.85 skin sideways (no gap below need: 1.5 skin - 0.85 skin), beyond the
     // 0.8 skin that the wall candidates and the cells' reach allow.
     let mut w = x.clone();
     w[a][1] += 0.85 * skin;
-    assert_eq!(list.holds_exact(&w, &radii, &domain, need), Some(false));
+    assert_eq!(
+        list.holds_exact(&w, &radii, &domain, need, None),
+        Some(false)
+    );
     w[a][1] -= 0.1 * skin;
-    assert_eq!(list.holds_exact(&w, &radii, &domain, need), Some(true));
+    assert_eq!(
+        list.holds_exact(&w, &radii, &domain, need, None),
+        Some(true)
+    );
     // After a re-sort of the storage (here: a cyclic shift, which no symmetry of the lattice
     // undoes), the check names the particles by their new places: the converging pair is
     // still seen (the build's cells named them by the old).
@@ -451,7 +480,13 @@ fn exact_check_tells_parallel_from_converging_neighbours() {
     }
     list.permute(&perm, &inv);
     let moved: Vec<[f64; 3]> = perm.iter().map(|&k| z[k as usize]).collect();
-    assert_eq!(list.holds_exact(&moved, &radii, &domain, need), Some(false));
+    assert_eq!(
+        list.holds_exact(&moved, &radii, &domain, need, None),
+        Some(false)
+    );
     let rest: Vec<[f64; 3]> = perm.iter().map(|&k| y[k as usize]).collect();
-    assert_eq!(list.holds_exact(&rest, &radii, &domain, need), Some(true));
+    assert_eq!(
+        list.holds_exact(&rest, &radii, &domain, need, None),
+        Some(true)
+    );
 }

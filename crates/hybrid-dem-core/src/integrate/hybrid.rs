@@ -823,6 +823,12 @@ pub struct HybridState {
     predictions: Predictions,
     #[serde(skip)]
     buffers: StepBuffers,
+    /// The particles that the last step's end-of-step scan found at least
+    /// `StepContext::risk_floor2` from their place at the list build, per particle chunk,
+    /// ascending (the candidates of the next list check, see `NeighborList::holds_exact`;
+    /// valid for the positions of that scan only, which the simulation keeps track of).
+    #[serde(skip)]
+    pub(crate) far_moved: Vec<Vec<u32>>,
 }
 
 /// What the pair pass knows about pairs of two plain particles between steps. Two particles
@@ -993,6 +999,9 @@ pub struct StepContext<'a> {
     /// The soft sphere's correction of the dashpot for the clusters' sub-steps dt / n_sub
     /// (see [`DashpotCorrection`]).
     pub dashpot: &'a DashpotCorrection,
+    /// Squared displacement since the list build [m^2] from which the end-of-step scan lists
+    /// a particle in `HybridState::far_moved` (infinite: none).
+    pub risk_floor2: f64,
 }
 
 impl HybridState {
@@ -1030,6 +1039,7 @@ impl HybridState {
             timings: Timings::default(),
             predictions: Predictions::default(),
             buffers: StepBuffers::default(),
+            far_moved: Vec::new(),
         }
     }
 
@@ -1038,6 +1048,7 @@ impl HybridState {
     /// renamed, soft-contact keys keep the lower index first (a swapped pair's spring, kept
     /// from the lower index's side, changes sign) and the line predictions lapse.
     pub fn permute(&mut self, perm: &[u32], inv: &[u32]) {
+        self.far_moved.clear();
         let mut done = Vec::new();
         let rename = |k: u32| if k == NONE { NONE } else { inv[k as usize] };
         permute_in_place(&mut self.status, perm, &mut done);
@@ -1843,10 +1854,20 @@ impl HybridState {
             let (cluster_of, binary_of) = (&self.cluster_of, &self.binary_of);
             let (radii, refs) = (&p.radii, &nl.reference);
             let (lo, hi) = ctx.planes;
+            let floor2 = ctx.risk_floor2;
             let xs = par::split_at_cuts(&mut p.positions, &cuts);
             let vs = par::split_at_cuts(&mut p.velocities, &cuts);
-            let parts: Vec<_> = xs.into_iter().zip(vs).zip(cuts.windows(2)).collect();
-            par::map(parts, |((x, v), c)| {
+            let far = &mut self.far_moved;
+            far.resize_with(cuts.len() - 1, Vec::new);
+            far.truncate(cuts.len() - 1);
+            let parts: Vec<_> = xs
+                .into_iter()
+                .zip(vs)
+                .zip(far.iter_mut())
+                .zip(cuts.windows(2))
+                .collect();
+            par::map(parts, |(((x, v), far), c)| {
+                far.clear();
                 let mut scan = StepScan::default();
                 let (i0, m) = (c[0], x.len());
                 let v = &mut v[..m];
@@ -1866,7 +1887,10 @@ impl HybridState {
                         }
                         x[k] = xk;
                     }
-                    scan.push(i0 + k, xk, vk, radii[k], refs[k], lo, hi);
+                    let d2 = scan.push(i0 + k, xk, vk, radii[k], refs[k], lo, hi);
+                    if d2 >= floor2 {
+                        far.push((i0 + k) as u32);
+                    }
                 }
                 scan
             })
