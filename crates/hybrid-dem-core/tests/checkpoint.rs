@@ -146,7 +146,9 @@ fn hybrid_restarts_between_exact_list_checks() {
     for _ in 0..pieces {
         s.run_steps(every, 7).unwrap();
         let bytes = checkpoint::encode(&s, "{}").unwrap();
-        s = checkpoint::decode(&bytes, Path::new("mem"), Some(2)).unwrap().0;
+        s = checkpoint::decode(&bytes, Path::new("mem"), Some(2))
+            .unwrap()
+            .0;
     }
     let (x, y) = (fingerprint(&straight), fingerprint(&s));
     assert_eq!(x.2, y.2, "steps, builds, sorts, checks");
