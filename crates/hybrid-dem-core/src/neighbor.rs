@@ -752,22 +752,30 @@ impl NeighborList {
                     jr.iter().any(|e| e.j == i as u32)
                 })
         };
+        let r_max = self.r_max;
         let missing = par::map(found.iter().map(|f| &f.0).collect(), |risk| {
             risk.iter().any(|&i| {
                 let i = i as usize;
                 let (xi, ri) = (positions[i], radii[i]);
+                // The largest radius first: the partner's own is read only for the few within
+                // that reach (an addition rounds monotonically, so none within its own reach
+                // is passed over).
+                let wide = ri + r_max + need;
                 let at = grid.coords(xi);
                 let lo = |k: usize| at[k].saturating_sub(1);
                 let hi = |k: usize| (at[k] + 1).min(grid.dims[k] - 1);
                 for z in lo(2)..=hi(2) {
                     for y in lo(1)..=hi(1) {
-                        for x in lo(0)..=hi(0) {
-                            let c = grid.cell_index([x, y, z]);
-                            let run = grid.cell_start[c] as usize..grid.cell_start[c + 1] as usize;
-                            for &j in &cells_of[run] {
+                        // A row of cells in x is one run of the cells' particles.
+                        let first = grid.cell_index([lo(0), y, z]);
+                        let last = grid.cell_index([hi(0), y, z]);
+                        let run =
+                            grid.cell_start[first] as usize..grid.cell_start[last + 1] as usize;
+                        for &j in &cells_of[run] {
+                            let d2 = vec3::norm2(vec3::sub(positions[j as usize], xi));
+                            if d2 < wide * wide && j as usize != i {
                                 let reach = ri + radii[j as usize] + need;
-                                let d2 = vec3::norm2(vec3::sub(positions[j as usize], xi));
-                                if j as usize != i && d2 < reach * reach && !listed(i, j) {
+                                if d2 < reach * reach && !listed(i, j) {
                                     return true;
                                 }
                             }
