@@ -1024,10 +1024,11 @@ impl NeighborList {
         drop(packed);
         drop(lanes);
         // The grid is the one the list check buckets the build's positions into (the same
-        // frame, cells and order: `holds_exact`), kept for it where it applies, less the
-        // arrays it does not read. (Made anew at the first check, it took 18 ms a build at
-        // 1e6 particles on two threads, 2 % of a hybrid step.)
-        if domain.periodic.iter().any(|&p| p) {
+        // frame, cells and order: `holds_exact`), kept for it where it applies (the hybrid's
+        // full lists without periodic axes; the soft sphere's half lists are never checked so),
+        // less the arrays it does not read. (Made anew at the first check, it took 18 ms a
+        // build at 1e6 particles on two threads, 2 % of a hybrid step.)
+        if self.half || domain.periodic.iter().any(|&p| p) {
             drop(grid);
         } else {
             grid.particles.truncate(n);
