@@ -710,26 +710,32 @@ impl NeighborList {
         // The displacements: those at risk (ascending, whatever the split) and the largest.
         let half2 = 0.25 * budget * budget;
         let d2 = |i: usize| vec3::norm2(vec3::sub(positions[i], refs[i]));
-        let found: Vec<(Vec<u32>, f64)> = match far {
-            Some((pieces, largest)) => par::map(pieces.iter().collect(), |piece| {
-                let risk = piece.iter().copied().filter(|&i| d2(i as usize) >= half2);
-                (risk.collect(), largest)
-            }),
-            None => par::map(par::chunk_cuts(n).windows(2).collect(), |c| {
-                let mut risk = Vec::new();
-                let mut largest = 0.0f64;
-                for i in c[0]..c[1] {
-                    let d2 = d2(i);
-                    largest = largest.max(d2);
-                    if d2 >= half2 {
-                        risk.push(i as u32);
+        let (found, largest): (Vec<Vec<u32>>, f64) = match far {
+            Some((pieces, largest)) => {
+                let found = par::map(pieces.iter().collect(), |piece| {
+                    let risk = piece.iter().copied().filter(|&i| d2(i as usize) >= half2);
+                    risk.collect()
+                });
+                (found, largest)
+            }
+            None => {
+                let scanned = par::map(par::chunk_cuts(n).windows(2).collect(), |c| {
+                    let mut risk = Vec::new();
+                    let mut largest = 0.0f64;
+                    for i in c[0]..c[1] {
+                        let di2 = d2(i);
+                        largest = largest.max(di2);
+                        if di2 >= half2 {
+                            risk.push(i as u32);
+                        }
                     }
-                }
-                (risk, largest)
-            }),
+                    (risk, largest)
+                });
+                let largest = scanned.iter().fold(0.0f64, |m, f| m.max(f.1));
+                (scanned.into_iter().map(|f| f.0).collect(), largest)
+            }
         };
-        let largest = found.iter().fold(0.0f64, |m, f| m.max(f.1));
-        let at_risk: usize = found.iter().map(|f| f.0.len()).sum();
+        let at_risk: usize = found.iter().map(Vec::len).sum();
         if largest > budget * budget || at_risk as f64 > EXACT_RISK_SHARE * n as f64 {
             return Some(false);
         }
@@ -753,7 +759,7 @@ impl NeighborList {
                 })
         };
         let r_max = self.r_max;
-        let missing = par::map(found.iter().map(|f| &f.0).collect(), |risk| {
+        let missing = par::map(found.iter().collect(), |risk: &Vec<u32>| {
             risk.iter().any(|&i| {
                 let i = i as usize;
                 let (xi, ri) = (positions[i], radii[i]);
