@@ -362,6 +362,10 @@ pub struct HybridState {
     pub(crate) far_moved: Vec<Vec<u32>>,
 }
 
+/// Items from which a list of the step is sorted in parallel (below, the threads' start costs
+/// more than they save).
+const PARALLEL_SORT_MIN: usize = 1 << 14;
+
 /// List entries of a tentative binary's particles whose data pass 2 prefetches (the full rows
 /// hold about six; see there).
 const PASS2_PREFETCH_ENTRIES: usize = 6;
@@ -1013,15 +1017,34 @@ impl HybridState {
                 }
             }
         }
-        binaries.retain(|b| !in_cluster[b.a as usize]);
-        self.index_binaries(&binaries);
+        // The binaries that joined a cluster are dropped where they stand (`a` = NONE, as the
+        // cluster rounds below drop the ones they absorb), so the others keep their places and
+        // index: found from the members (both particles of such a binary are members), not by
+        // moving every later 296-byte record down (at 1e6 particles, with the index made anew,
+        // 0.65 ms of a step on two threads).
+        for &i in &members {
+            if let kb @ 1.. = self.binary_of[i as usize] {
+                let bin = &mut binaries[kb as usize - 1];
+                self.binary_of[bin.a as usize] = 0;
+                if bin.b != NONE {
+                    self.binary_of[bin.b as usize] = 0;
+                }
+                bin.a = NONE;
+            }
+        }
         // The clusters in the order of their roots, each listing its particles by index.
         let mut grouping = std::mem::take(&mut self.buffers.grouping);
         grouping.clear();
         for &i in &members {
             grouping.push((self.uf.find(i), i));
         }
-        grouping.sort_unstable();
+        // Every pair is distinct (a particle is in one cluster): the same order on any number
+        // of threads. (At 1e6 particles a serial sort took 0.7 ms of a step.)
+        if grouping.len() >= PARALLEL_SORT_MIN {
+            par::sort_unstable_by(&mut grouping, |a, b| a.cmp(b));
+        } else {
+            grouping.sort_unstable();
+        }
         // (Each cluster's list is one of an earlier step's, refilled.)
         let mut spare_lists = std::mem::take(&mut self.buffers.spare_clusters);
         let mut clusters = std::mem::take(&mut self.buffers.clusters);
