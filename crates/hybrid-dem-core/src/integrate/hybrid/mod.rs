@@ -1039,7 +1039,8 @@ impl HybridState {
             grouping.push((self.uf.find(i), i));
         }
         // Every pair is distinct (a particle is in one cluster): the same order on any number
-        // of threads. (At 1e6 particles a serial sort took 0.7 ms of a step.)
+        // of threads. (At 1e6 particles on two threads the grouping, with its sort serial,
+        // took 0.7 ms of a step: 25 000 pairs.)
         if grouping.len() >= PARALLEL_SORT_MIN {
             par::sort_unstable_by(&mut grouping, |a, b| a.cmp(b));
         } else {
