@@ -190,6 +190,16 @@ pub(super) struct Binary {
 }
 
 impl Binary {
+    /// Drops the binary from the step (its particles joined a cluster): `a` = NONE, which the
+    /// commit skips, and its particles no longer indexed in `binary_of`.
+    pub(super) fn drop_from(&mut self, binary_of: &mut [u32]) {
+        binary_of[self.a as usize] = 0;
+        if self.b != NONE {
+            binary_of[self.b as usize] = 0;
+        }
+        self.a = NONE;
+    }
+
     /// The virtual path of particle `i` (a or b) over the step, from its stored state.
     fn path(&self, p: &Particles, i: usize, g: Vec3) -> Path {
         let (x2, v2) = if self.a as usize == i {

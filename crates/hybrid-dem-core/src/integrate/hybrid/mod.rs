@@ -1024,12 +1024,7 @@ impl HybridState {
         // 0.65 ms of a step on two threads).
         for &i in &members {
             if let kb @ 1.. = self.binary_of[i as usize] {
-                let bin = &mut binaries[kb as usize - 1];
-                self.binary_of[bin.a as usize] = 0;
-                if bin.b != NONE {
-                    self.binary_of[bin.b as usize] = 0;
-                }
-                bin.a = NONE;
+                binaries[kb as usize - 1].drop_from(&mut self.binary_of);
             }
         }
         // The clusters in the order of their roots, each listing its particles by index.
@@ -1215,11 +1210,7 @@ impl HybridState {
                                         push(&mut add, r);
                                     }
                                 }
-                                self.binary_of[bin.a as usize] = 0;
-                                if bin.b != NONE {
-                                    self.binary_of[bin.b as usize] = 0;
-                                }
-                                bin.a = NONE;
+                                bin.drop_from(&mut self.binary_of);
                             }
                             if let kc @ 1.. = self.cluster_of[q] {
                                 let kc = kc as usize - 1;
