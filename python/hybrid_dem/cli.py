@@ -117,7 +117,11 @@ def _parser() -> argparse.ArgumentParser:
     )
     run.add_argument("--sample-every", type=float, help="diagnostics period [s]")
     run.add_argument("--seed", type=int, help="random seed of the initial state, >= 0")
-    run.add_argument("--threads", type=int, help="worker threads (default: all cores)")
+    run.add_argument(
+        "--threads",
+        type=int,
+        help="worker threads (default: all cores; one for the hybrid below 10 000 particles)",
+    )
     run.add_argument("--out", type=Path, default=Path("hybrid-dem-out"), help="output folder")
     run.add_argument("--vtk-every", type=float, help="write VTU/PVD particle files every T [s]")
     run.add_argument("--quiet", action="store_true", help="no progress bar and no table")
@@ -206,7 +210,11 @@ def _parser() -> argparse.ArgumentParser:
     )
     paper.add_argument("--quick", action="store_true", help="small sizes and short times (CI)")
     paper.add_argument("--out", type=Path, default=Path("hybrid-dem-paper"), help="report folder")
-    paper.add_argument("--threads", type=int, help="worker threads (default: all cores)")
+    paper.add_argument(
+        "--threads",
+        type=int,
+        help="worker threads (default: all cores; one for the hybrid below 10 000 particles)",
+    )
     return p
 
 
