@@ -257,8 +257,13 @@ def study_speedup(
         case = hd.BoundingBox(n=n, solids_fraction=0.4, restitution=1.0, seed=1)
         setup = time.perf_counter() - t0
         row: dict[str, Any] = {"n": n, "end_time": end, "setup_time": setup}
+        count = threads
         for scheme in ("soft", "hybrid"):
-            sim = _sim(case, scheme, threads)
+            # Both schemes on the same number of threads: the soft sphere's (the default
+            # differs below 10 000 particles, one thread for the hybrid there).
+            sim = _sim(case, scheme, count)
+            count = sim.threads
+            row["threads"] = count
             sim.run(end, sample_every=end)
             row[scheme] = {
                 "wall_time": sim.wall_time,
