@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -87,22 +86,6 @@ def test_run_continues_and_chunking_does_not_change_results(
     b.run(0.004)
     assert np.array_equal(a.positions, b.positions)
     assert np.array_equal(a.velocities, b.velocities)
-
-
-def test_default_threads_are_one_for_a_small_hybrid_run(
-    small_box: hd.BoundingBox, tmp_path: Path
-) -> None:
-    """Below 10 000 particles the hybrid's default is one thread (a second costs more than
-    it saves there); a count given is used, and a checkpoint loaded without one takes the
-    default again."""
-    hybrid = hd.Simulation.from_case(small_box, scheme="hybrid")
-    assert hybrid.threads == 1
-    assert hd.Simulation.from_case(small_box, scheme="hybrid", threads=2).threads == 2
-    hybrid.save(tmp_path / "h.hdem")
-    assert hd.Simulation.load(tmp_path / "h.hdem").threads == 1
-    assert hd.Simulation.load(tmp_path / "h.hdem", threads=2).threads == 2
-    # (Every core: at least as many as the hybrid's one, equal on a one-core machine.)
-    assert hd.Simulation.from_case(small_box, scheme="soft").threads >= 1
 
 
 @pytest.mark.parametrize("scheme", ["hybrid", "soft"])

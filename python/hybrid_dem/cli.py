@@ -117,11 +117,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     run.add_argument("--sample-every", type=float, help="diagnostics period [s]")
     run.add_argument("--seed", type=int, help="random seed of the initial state, >= 0")
-    run.add_argument(
-        "--threads",
-        type=int,
-        help="worker threads (default: all cores; one for the hybrid below 10 000 particles)",
-    )
+    run.add_argument("--threads", type=int, help="worker threads (default: all cores)")
     run.add_argument("--out", type=Path, default=Path("hybrid-dem-out"), help="output folder")
     run.add_argument("--vtk-every", type=float, help="write VTU/PVD particle files every T [s]")
     run.add_argument("--quiet", action="store_true", help="no progress bar and no table")
@@ -210,11 +206,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     paper.add_argument("--quick", action="store_true", help="small sizes and short times (CI)")
     paper.add_argument("--out", type=Path, default=Path("hybrid-dem-paper"), help="report folder")
-    paper.add_argument(
-        "--threads",
-        type=int,
-        help="worker threads (default: all cores; one for the hybrid below 10 000 particles)",
-    )
+    paper.add_argument("--threads", type=int, help="worker threads (default: all cores)")
     return p
 
 

@@ -855,7 +855,7 @@ def run_paper(
         "version": hd.__version__,
         "date": datetime.date.today().isoformat(),
         "machine": f"{platform.machine()}, Python {platform.python_version()}",
-        "threads": threads or "default (all cores; one for the hybrid below 10 000 particles)",
+        "threads": threads or "all cores",
         "sizes": asdict(sz),
     }
     studies: list[tuple[str, Callable[[], dict[str, Any]]]] = [

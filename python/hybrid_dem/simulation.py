@@ -133,9 +133,7 @@ class Simulation:
         collision's restitution is more than 5 % off e, naming the dt_factor that suffices
         (docs/schemes.md, "Stability and accuracy of a step").
     threads : int, optional
-        Worker threads; None = all cores, except one for ``scheme="hybrid"`` below 10 000
-        particles (there a second thread costs more than it saves). Results are bit-identical
-        for any value.
+        Worker threads; None = all cores. Results are bit-identical for any value.
     skin : float, optional
         Verlet-list skin [m]; None = 0.1 mean diameter (soft), 0.2 (hybrid; 0.1 in its
         soft-sphere fallback for dense states). A value given here is used throughout.

@@ -36,8 +36,7 @@ pub struct SimulationParams {
     pub dt_factor: f64,
     /// Verlet-list skin [m]; `None` = 0.1 mean diameter (soft) or 0.2 (hybrid).
     pub skin: Option<f64>,
-    /// Worker threads; `None` = all cores, except one for the hybrid scheme below
-    /// [`HYBRID_ONE_THREAD_BELOW`] particles. Results do not depend on it.
+    /// Worker threads; `None` = all cores. Results do not depend on it.
     pub threads: Option<usize>,
     /// Hybrid: soft-sphere sub-steps per step in multi-body clusters [-], more than
     /// [`accuracy::min_steps_per_collision`] (so >= 2; 17 at e = 1e-6), with the same warning.
@@ -57,21 +56,6 @@ pub const DEFAULT_SORT_EVERY: u64 = 10;
 /// Smallest system that is re-sorted by default: below it the whole state (about 0.5 kB per
 /// particle, 8 MB at this size) stays in the last-level cache, where the order matters little.
 pub const SORT_MIN_PARTICLES: usize = 16384;
-/// Particles below which the hybrid scheme runs on one thread unless told otherwise: a hybrid
-/// step there is a few hundred microseconds of work in about a dozen parallel passes, and their
-/// forks and joins, and the particles' data moving between the cores, cost more than a second
-/// thread saves (the hybrid on two threads against one, 0.05 s of the paper's box, fastest of
-/// three rounds: 0.84x at 2000 particles, 0.90x at 4000, 0.96x at 8000, 1.13x at 16 000).
-pub const HYBRID_ONE_THREAD_BELOW: usize = 10_000;
-
-/// The worker threads to use for `threads` as given (`None`: the default, see
-/// [`SimulationParams::threads`]).
-fn threads_for(scheme: Scheme, n: usize, threads: Option<usize>) -> Option<usize> {
-    match threads {
-        None if scheme == Scheme::Hybrid && n < HYBRID_ONE_THREAD_BELOW => Some(1),
-        given => given,
-    }
-}
 
 /// Particles from which the soft sphere's force pass prefetches the partners of a particle
 /// some places ahead (see `compute_forces`).
@@ -512,11 +496,7 @@ impl Simulation {
             sorts: 0,
             near_checks: 0,
             near_slack: None,
-            threads: std::sync::Arc::new(par::Threads::new(threads_for(
-                params.scheme,
-                n,
-                params.threads,
-            ))?),
+            threads: std::sync::Arc::new(par::Threads::new(params.threads)?),
             neighbors: NeighborList::new(skin),
             dashpot: DashpotCorrection::default(),
             samples: Vec::new(),
@@ -640,17 +620,15 @@ impl Simulation {
         }
     }
 
-    /// Uses `threads` workers from now on (`None`: the default, see
-    /// [`SimulationParams::threads`]); results do not depend on it.
+    /// Uses `threads` workers from now on (`None` = all cores); results do not depend on it.
     pub fn set_threads(&mut self, threads: Option<usize>) -> Result<()> {
         if threads == Some(0) {
             return Err(Error::config(
                 "threads",
                 0,
-                "must be >= 1 (or None for the default)",
+                "must be >= 1 (or None for all cores)",
             ));
         }
-        let threads = threads_for(self.scheme, self.particles.len(), threads);
         self.threads = std::sync::Arc::new(par::Threads::new(threads)?);
         Ok(())
     }
@@ -2061,10 +2039,7 @@ fn validate_geometry(p: &mut Particles, domain: &Domain, skin: f64) -> Result<bo
 
 #[cfg(test)]
 mod tests {
-    use super::{
-        apply_reactions, par, threads_for, Reaction, Scheme, StepScan, Top2,
-        HYBRID_ONE_THREAD_BELOW,
-    };
+    use super::{apply_reactions, par, Reaction, StepScan, Top2};
     use crate::integrate::soft::Load;
 
     #[test]
@@ -2155,20 +2130,6 @@ mod tests {
         // About 2.8 reactions per particle: most particles sum several.
         let hit = f0.iter().filter(|&&f| f != [0.0; 3]).count();
         assert!(hit > 9 * n / 10, "only {hit} particles got a reaction");
-    }
-
-    #[test]
-    fn the_hybrid_defaults_to_one_thread_below_its_threshold() {
-        let below = HYBRID_ONE_THREAD_BELOW - 1;
-        assert_eq!(threads_for(Scheme::Hybrid, below, None), Some(1));
-        assert_eq!(
-            threads_for(Scheme::Hybrid, HYBRID_ONE_THREAD_BELOW, None),
-            None
-        );
-        assert_eq!(threads_for(Scheme::Soft, below, None), None);
-        // A count given is used.
-        assert_eq!(threads_for(Scheme::Hybrid, below, Some(2)), Some(2));
-        assert_eq!(threads_for(Scheme::Soft, below, Some(3)), Some(3));
     }
 
     #[test]
