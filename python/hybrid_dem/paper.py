@@ -259,8 +259,8 @@ def study_speedup(
         row: dict[str, Any] = {"n": n, "end_time": end, "setup_time": setup}
         count = threads
         for scheme in ("soft", "hybrid"):
-            # Both schemes on the same number of threads: the soft sphere's (the default
-            # differs below 10 000 particles, one thread for the hybrid there).
+            # Both schemes on the same number of threads, the soft sphere's, whatever the
+            # default is: the speed-up compares the schemes, not thread counts.
             sim = _sim(case, scheme, count)
             count = sim.threads
             row["threads"] = count
